@@ -1,0 +1,176 @@
+"""What every agent shares: the stored transition, the traced hyperparameters, the `Agent` record.
+
+An agent is a frozen record of three pure functions (``init``, ``act``, ``learn``) built by a
+``make_agent`` factory that fixes everything static (network sizes, schedules in steps, action
+space). Everything a user may sweep is a leaf of `AgentHParams`, a traced array, so a stack of
+them can be ``vmap``ped over runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+
+class Transition(NamedTuple):
+    """One stored transition; the replay buffer holds a pytree of these with a leading [N] axis."""
+
+    obs: jax.Array  # [*obs_shape] float32: s_{t-1}
+    action: jax.Array  # [] int32 (discrete) or [action_dim] float32 (continuous): a_{t-1}
+    reward: jax.Array  # [] float32: r_t
+    terminated: jax.Array  # [] bool: s_t is terminal, so no bootstrap. Truncation is not stored.
+    next_obs: jax.Array  # [*obs_shape] float32: the true s_t (the final obs at an episode's end)
+
+
+@struct.dataclass
+class AgentHParams:
+    """Traced agent hyperparameters; every leaf is a scalar array, so runs can be vmapped.
+
+    Build one with `AgentHParams.create`; stack several (``jax.tree.map(jnp.stack, ...)``) to
+    vmap a sweep. Fields an agent does not use are ignored by it.
+    """
+
+    lr: jax.Array  # [] float32: learning rate of every optimizer of the agent
+    gamma: jax.Array  # [] float32: discount factor γ
+    tau: jax.Array  # [] float32: soft target rate (DDPG, TD3); DQN copies its target instead
+    eps_start: jax.Array  # [] float32: DQN ε-greedy ε at step 0
+    eps_end: jax.Array  # [] float32: DQN ε-greedy ε from `eps_decay_steps` on
+    noise: jax.Array  # [] float32: Gaussian exploration std, in units of the action half-range
+    policy_noise: jax.Array  # [] float32: TD3 target smoothing std, in units of the half-range
+    noise_clip: jax.Array  # [] float32: TD3 target smoothing clip, in units of the half-range
+    double: jax.Array  # [] bool: Double-DQN targets (online net picks, target net evaluates)
+
+    @classmethod
+    def create(
+        cls,
+        lr: float = 5e-4,
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        eps_start: float = 1.0,
+        eps_end: float = 0.1,
+        noise: float = 0.1,
+        policy_noise: float = 0.2,
+        noise_clip: float = 0.5,
+        double: bool = False,
+    ) -> AgentHParams:
+        """Hyperparameters as float32 / bool scalar arrays. Defaults: the paper's Dueling DQN
+        (lr 5e-4, γ .99, ε 1.0→0.1) and DDPG (τ .005, noise 0.1) settings; TD3's smoothing
+        defaults (0.2, clip 0.5) are Fujimoto et al.'s. DDPG/TD3 presets should pass lr=3e-4."""
+        f32 = lambda x: jnp.asarray(x, dtype=jnp.float32)
+        return cls(
+            lr=f32(lr),
+            gamma=f32(gamma),
+            tau=f32(tau),
+            eps_start=f32(eps_start),
+            eps_end=f32(eps_end),
+            noise=f32(noise),
+            policy_noise=f32(policy_noise),
+            noise_clip=f32(noise_clip),
+            double=jnp.asarray(double, dtype=jnp.bool_),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """An agent's three pure functions; static settings live in their closures.
+
+    - ``init(key, obs_example, hp) -> AgentState``: ``obs_example`` is one observation
+      [*obs_shape]; the state is a `flax.struct.dataclass` with the online and target params,
+      optimizer states and an update counter.
+    - ``act(agent_state, obs, key, step, hp, explore) -> action``: ``obs`` is [*obs_shape] or
+      [*batch, *obs_shape]; ``step`` the env step (drives the schedules); ``explore`` a static
+      Python bool (True: ε-greedy / random-then-noisy; False: greedy / deterministic).
+    - ``learn(agent_state, batch, weights, hp) -> (agent_state, td_error, metrics)``: ``batch``
+      a `Transition` with a leading [B] axis, ``weights`` [B] importance weights; ``td_error``
+      [B] is the signed TD error δ of the updated critic's input batch (before the update), and
+      ``metrics`` a dict of float32 scalars with namespaced names (``loss/critic``, ``q/mean``).
+    """
+
+    init: Callable[..., Any]
+    act: Callable[..., jax.Array]
+    learn: Callable[..., tuple[Any, jax.Array, dict[str, jax.Array]]]
+
+
+def select_tree(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Leafwise ``jnp.where(pred, on_true, on_false)`` for two pytrees of one structure.
+
+    Used instead of ``lax.cond`` for periodic updates inside a scanned step (both branches are
+    computed; on GPU a select is far cheaper than a conditional, see PERF_FACTS.md)."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def soft_update(online: Any, target: Any, tau: jax.Array) -> Any:
+    """Polyak averaging θ' ← τ θ + (1 - τ) θ' (DDPG, TD3 target networks)."""
+    return jax.tree.map(lambda p, t: tau * p + (1.0 - tau) * t, online, target)
+
+
+def make_optimizer(name: str, lr: jax.Array) -> optax.GradientTransformation:
+    """The optimizer of a network, with its learning rate held (traced) in its state.
+
+    ``rmsprop`` follows PyTorch's defaults (decay α = 0.99, ε = 1e-8 added outside the square
+    root, no momentum, not centred), on the reading that the paper's code used them; optax's own
+    defaults (decay 0.9, ε inside the root) would differ. ``adam`` is optax's (= PyTorch's)."""
+    if name == "rmsprop":
+        factory = optax.inject_hyperparams(optax.rmsprop, static_args=("eps_in_sqrt",))
+        return factory(learning_rate=lr, decay=0.99, eps=1e-8, eps_in_sqrt=False)
+    if name == "adam":
+        return optax.inject_hyperparams(optax.adam)(learning_rate=lr)
+    raise ValueError(f"optimizer must be 'rmsprop' or 'adam', got {name!r}")
+
+
+def with_learning_rate(opt_state: Any, lr: jax.Array) -> Any:
+    """Set the learning rate held in an ``inject_hyperparams`` state to ``lr`` (so ``hp.lr`` is
+    the one source of truth, also if the caller changes it between calls)."""
+    current = opt_state.hyperparams["learning_rate"]
+    hyperparams = {**opt_state.hyperparams, "learning_rate": jnp.asarray(lr, current.dtype)}
+    return opt_state._replace(hyperparams=hyperparams)
+
+
+def check_obs_shape(obs_shape: Sequence[int]) -> tuple[int, ...]:
+    """Validate an observation shape in plain Python; return it as a tuple."""
+    try:
+        shape = tuple(int(d) for d in obs_shape)
+    except TypeError as err:
+        raise ValueError(f"obs_shape must be a tuple of ints, got {obs_shape!r}") from err
+    if not shape or any(d < 1 for d in shape):
+        raise ValueError(f"obs_shape must be a non-empty tuple of positive ints, got {obs_shape!r}")
+    return shape
+
+
+def check_layer_sizes(name: str, sizes: Sequence[int]) -> tuple[int, ...]:
+    """Validate hidden layer sizes in plain Python; return them as a tuple."""
+    try:
+        layers = tuple(int(d) for d in sizes)
+    except TypeError as err:
+        raise ValueError(f"{name} must be a tuple of ints, got {sizes!r}") from err
+    if not layers or any(d < 1 for d in layers):
+        raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {sizes!r}")
+    return layers
+
+
+def check_positive_int(name: str, value: int, minimum: int = 1) -> int:
+    """Validate a static integer setting in plain Python."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_huber_delta(huber_delta: float | None) -> float | None:
+    """Validate the optional Huber threshold (None: squared loss)."""
+    if huber_delta is not None and not float(huber_delta) > 0:
+        raise ValueError(f"huber_delta must be None or > 0, got {huber_delta!r}")
+    return None if huber_delta is None else float(huber_delta)
+
+
+def batch_shape_of(obs: jax.Array, obs_shape: tuple[int, ...]) -> tuple[int, ...]:
+    """Leading batch dims of ``obs`` [*batch, *obs_shape] (empty for a single observation)."""
+    if obs.shape[obs.ndim - len(obs_shape) :] != obs_shape:
+        raise ValueError(f"obs of shape {obs.shape} does not end with obs_shape {obs_shape}")
+    return obs.shape[: obs.ndim - len(obs_shape)]

@@ -1,0 +1,174 @@
+"""Dueling DQN (Wang et al. 2016) with optional Double-DQN targets, as in the paper's Sec. 5.1.
+
+Network: a shared ReLU torso (paper: 512 -> 128) and linear value / advantage heads combined by
+Eq. (4). Loss: IS-weighted ½ δ² of the Eq. (8) TD error. Target network: a hard copy of the
+online params every ``target_period`` learner updates (the paper says "from time to time").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from fper_jax.agents.base import (
+    Agent,
+    AgentHParams,
+    Transition,
+    batch_shape_of,
+    check_huber_delta,
+    check_layer_sizes,
+    check_obs_shape,
+    check_positive_int,
+    make_optimizer,
+    select_tree,
+    with_learning_rate,
+)
+from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
+from fper_jax.agents.networks import DuelingQNetwork
+
+
+@struct.dataclass
+class DQNState:
+    """Learner state of one Dueling DQN run."""
+
+    params: Any  # pytree of float32: online Q-network
+    target_params: Any  # pytree of float32: target Q-network (hard copy of `params`)
+    opt_state: Any  # optax state of the Q-network optimizer; holds the learning rate
+    update_count: jax.Array  # [] int32: learner updates done so far
+
+
+def linear_epsilon(
+    step: jax.Array, eps_start: jax.Array, eps_end: jax.Array, decay_steps: int
+) -> jax.Array:
+    """ε of the ε-greedy policy: linear from ``eps_start`` at step 0 to ``eps_end`` at
+    ``decay_steps``, constant after (paper: 1.0 -> 0.1 over 20,000 steps).
+
+    Args:
+      step: [] int env step.
+      eps_start, eps_end: [] float.
+      decay_steps: static int >= 1.
+
+    Returns:
+      [] float32 ε.
+    """
+    fraction = jnp.clip(jnp.asarray(step, jnp.float32) / decay_steps, 0.0, 1.0)
+    return eps_start + fraction * (eps_end - eps_start)
+
+
+def make_agent(
+    obs_shape: Sequence[int],
+    num_actions: int,
+    torso: Sequence[int] = (512, 128),
+    target_period: int = 1_000,
+    eps_decay_steps: int = 20_000,
+    optimizer: str = "rmsprop",
+    huber_delta: float | None = None,
+) -> Agent:
+    """Build a Dueling DQN agent.
+
+    Args:
+      obs_shape: shape of one observation, e.g. (4,) for CartPole.
+      num_actions: number of discrete actions (>= 2).
+      torso: widths of the shared ReLU layers (paper: (512, 128)).
+      target_period: learner updates between hard target copies (not given in the paper).
+      eps_decay_steps: env steps over which ε decays linearly (paper: 20,000).
+      optimizer: "rmsprop" (paper; PyTorch defaults, see `base.make_optimizer`) or "adam".
+      huber_delta: None for the squared TD loss (default), else the Huber threshold.
+
+    Returns:
+      An `Agent` whose state is a `DQNState` and whose actions are int32.
+
+    Example:
+      >>> agent = make_agent((4,), 2)
+      >>> hp = AgentHParams.create()
+      >>> state = agent.init(jax.random.key(0), jnp.zeros(4), hp)
+      >>> action = agent.act(state, jnp.zeros(4), jax.random.key(1), 0, hp, explore=True)
+    """
+    obs_shape = check_obs_shape(obs_shape)
+    num_actions = check_positive_int("num_actions", num_actions, minimum=2)
+    torso = check_layer_sizes("torso", torso)
+    target_period = check_positive_int("target_period", target_period)
+    eps_decay_steps = check_positive_int("eps_decay_steps", eps_decay_steps)
+    huber_delta = check_huber_delta(huber_delta)
+    make_optimizer(optimizer, 1e-3)  # validates the name before anything is traced
+
+    network = DuelingQNetwork(torso=torso, num_actions=num_actions, obs_ndim=len(obs_shape))
+
+    def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
+        batch_shape_of(obs_example, obs_shape)
+        params = network.init(key, obs_example)
+        opt_state = make_optimizer(optimizer, hp.lr).init(params)
+        return DQNState(
+            params=params,
+            target_params=params,
+            opt_state=opt_state,
+            update_count=jnp.zeros((), jnp.int32),
+        )
+
+    def act(
+        state: DQNState,
+        obs: jax.Array,
+        key: jax.Array,
+        step: jax.Array,
+        hp: AgentHParams,
+        explore: bool,
+    ) -> jax.Array:
+        batch_shape = batch_shape_of(obs, obs_shape)
+        greedy = jnp.argmax(network.apply(state.params, obs), axis=-1).astype(jnp.int32)
+        if not explore:
+            return greedy
+        k_coin, k_random = jax.random.split(key)
+        epsilon = linear_epsilon(step, hp.eps_start, hp.eps_end, eps_decay_steps)
+        random_action = jax.random.randint(k_random, batch_shape, 0, num_actions, jnp.int32)
+        take_random = jax.random.uniform(k_coin, batch_shape) < epsilon
+        return jnp.where(take_random, random_action, greedy)
+
+    def loss_fn(params, target_params, batch: Transition, weights, hp: AgentHParams):
+        q_tm1 = network.apply(params, batch.obs)
+        q_t_online = jax.lax.stop_gradient(network.apply(params, batch.next_obs))
+        q_t_target = network.apply(target_params, batch.next_obs)
+        td_error = jax.vmap(dqn_td_error, in_axes=(0, 0, 0, 0, 0, 0, None))(
+            q_tm1,
+            batch.action,
+            batch.reward,
+            discount(hp.gamma, batch.terminated),
+            q_t_target,
+            q_t_online,
+            hp.double,
+        )
+        q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=-1)[:, 0]
+        return weighted_td_loss(td_error, weights, huber_delta), (td_error, q_taken)
+
+    def learn(
+        state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams
+    ) -> tuple[DQNState, jax.Array, dict[str, jax.Array]]:
+        chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
+        (loss, (td_error, q_taken)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.target_params, batch, weights, hp
+        )
+        tx = make_optimizer(optimizer, hp.lr)
+        opt_state = with_learning_rate(state.opt_state, hp.lr)
+        updates, opt_state = tx.update(grads, opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        update_count = state.update_count + 1
+        copy_target = update_count % target_period == 0
+        new_state = DQNState(
+            params=params,
+            target_params=select_tree(copy_target, params, state.target_params),
+            opt_state=opt_state,
+            update_count=update_count,
+        )
+        metrics = {
+            "loss/critic": loss,
+            "q/mean": jnp.mean(q_taken),
+            "td/abs_mean": jnp.mean(jnp.abs(td_error)),
+        }
+        return new_state, td_error, metrics
+
+    return Agent(init=init, act=act, learn=learn)

@@ -1,0 +1,202 @@
+"""TD3 (Fujimoto et al. 2018), the stronger continuous-control baseline beside DDPG.
+
+Twin critics trained on the clipped double-Q target with target policy smoothing; the actor
+(Eq. 7 on the first critic) and all target networks move only every ``policy_delay`` learner
+updates. The delayed update is computed every update and kept with ``jnp.where`` on
+``update_count % policy_delay == 0`` (no ``lax.cond`` in the scanned step). Exploration is
+DDPG's (`ddpg.make_continuous_act`).
+
+The TD error handed back to the prioritized buffer is the first critic's δ1 (both critics share
+one target; δ1 is the error of the critic the actor follows).
+The smoothing noise needs randomness inside ``learn``, so the state carries its own key.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from fper_jax.agents.base import (
+    Agent,
+    AgentHParams,
+    Transition,
+    batch_shape_of,
+    check_huber_delta,
+    check_layer_sizes,
+    check_obs_shape,
+    check_positive_int,
+    make_optimizer,
+    select_tree,
+    soft_update,
+    with_learning_rate,
+)
+from fper_jax.agents.ddpg import check_action_space, make_continuous_act
+from fper_jax.agents.losses import (
+    ddpg_actor_objective,
+    discount,
+    td3_critic_td_errors,
+    td3_smoothed_target_action,
+    weighted_td_loss,
+)
+from fper_jax.agents.networks import Actor, TwinCritic
+
+
+@struct.dataclass
+class TD3State:
+    """Learner state of one TD3 run."""
+
+    actor_params: Any  # pytree of float32: online actor π
+    critic_params: Any  # pytree of float32: online twin critics {q1, q2}
+    target_actor_params: Any  # pytree of float32: π', Polyak average of `actor_params`
+    target_critic_params: Any  # pytree of float32: twin Q', Polyak average of `critic_params`
+    actor_opt_state: Any  # optax state of the actor optimizer; holds the learning rate
+    critic_opt_state: Any  # optax state of the critic optimizer; holds the learning rate
+    update_count: jax.Array  # [] int32: learner updates done so far
+    key: jax.Array  # PRNG key: target policy smoothing noise, split at every update
+
+
+def make_agent(
+    obs_shape: Sequence[int],
+    action_dim: int,
+    action_low: Any,
+    action_high: Any,
+    hidden: Sequence[int] = (256, 256),
+    random_steps: int = 10_000,
+    policy_delay: int = 2,
+    optimizer: str = "adam",
+    huber_delta: float | None = None,
+) -> Agent:
+    """Build a TD3 agent.
+
+    Args:
+      obs_shape: shape of one observation, e.g. (17,) for HalfCheetah.
+      action_dim: number of action dims, e.g. 6 for HalfCheetah.
+      action_low, action_high: scalars or [action_dim] bounds.
+      hidden: widths of the ReLU layers of the actor and of each critic (paper's DDPG: 256, 256).
+      random_steps: env steps of uniform random actions before the actor acts.
+      policy_delay: learner updates per actor and target update (Fujimoto et al.: 2).
+      optimizer: "adam" (default) or "rmsprop"; all nets use it with ``hp.lr``.
+      huber_delta: None for the squared critic loss (default), else the Huber threshold.
+
+    Returns:
+      An `Agent` whose state is a `TD3State` and whose actions are [action_dim] float32.
+    """
+    obs_shape = check_obs_shape(obs_shape)
+    action_dim, low, high = check_action_space(action_dim, action_low, action_high)
+    hidden = check_layer_sizes("hidden", hidden)
+    random_steps = check_positive_int("random_steps", random_steps, minimum=0)
+    policy_delay = check_positive_int("policy_delay", policy_delay)
+    huber_delta = check_huber_delta(huber_delta)
+    make_optimizer(optimizer, 1e-3)
+
+    obs_ndim = len(obs_shape)
+    actor = Actor(hidden, tuple(low.tolist()), tuple(high.tolist()), obs_ndim)
+    critic = TwinCritic(hidden, obs_ndim)
+    action_low = jnp.asarray(low)
+    action_high = jnp.asarray(high)
+
+    def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> TD3State:
+        batch_shape_of(obs_example, obs_shape)
+        k_actor, k_critic, k_state = jax.random.split(key, 3)
+        action_example = jnp.zeros((*obs_example.shape[: obs_example.ndim - obs_ndim], action_dim))
+        actor_params = actor.init(k_actor, obs_example)
+        critic_params = critic.init(k_critic, obs_example, action_example)
+        tx = make_optimizer(optimizer, hp.lr)
+        return TD3State(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=actor_params,
+            target_critic_params=critic_params,
+            actor_opt_state=tx.init(actor_params),
+            critic_opt_state=tx.init(critic_params),
+            update_count=jnp.zeros((), jnp.int32),
+            key=k_state,
+        )
+
+    def critic_loss_fn(critic_params, state: TD3State, batch: Transition, weights, k_smooth, hp):
+        target_action = actor.apply(state.target_actor_params, batch.next_obs)
+        standard_normal = jax.random.normal(k_smooth, target_action.shape, jnp.float32)
+        smoothed_action = td3_smoothed_target_action(
+            target_action, standard_normal, hp.policy_noise, hp.noise_clip, action_low, action_high
+        )
+        q1_t, q2_t = critic.apply(state.target_critic_params, batch.next_obs, smoothed_action)
+        q1_tm1, q2_tm1 = critic.apply(critic_params, batch.obs, batch.action)
+        td1, td2 = jax.vmap(td3_critic_td_errors)(
+            q1_tm1, q2_tm1, batch.reward, discount(hp.gamma, batch.terminated), q1_t, q2_t
+        )
+        loss = weighted_td_loss(td1, weights, huber_delta) + weighted_td_loss(
+            td2, weights, huber_delta
+        )
+        return loss, (td1, q1_tm1)
+
+    def actor_loss_fn(actor_params, critic_params, obs):
+        q1, _ = critic.apply(critic_params, obs, actor.apply(actor_params, obs))
+        return jnp.mean(jax.vmap(ddpg_actor_objective)(q1))
+
+    def learn(
+        state: TD3State, batch: Transition, weights: jax.Array, hp: AgentHParams
+    ) -> tuple[TD3State, jax.Array, dict[str, jax.Array]]:
+        chex.assert_rank([batch.reward, batch.terminated, weights], 1)
+        chex.assert_rank(batch.action, 2)
+        tx = make_optimizer(optimizer, hp.lr)
+        key, k_smooth = jax.random.split(state.key)
+
+        (critic_loss, (td_error, q1_tm1)), critic_grads = jax.value_and_grad(
+            critic_loss_fn, has_aux=True
+        )(state.critic_params, state, batch, weights, k_smooth, hp)
+        critic_updates, critic_opt_state = tx.update(
+            critic_grads, with_learning_rate(state.critic_opt_state, hp.lr), state.critic_params
+        )
+        critic_params = optax.apply_updates(state.critic_params, critic_updates)
+
+        actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(
+            state.actor_params, critic_params, batch.obs
+        )
+        actor_updates, delayed_actor_opt_state = tx.update(
+            actor_grads, with_learning_rate(state.actor_opt_state, hp.lr), state.actor_params
+        )
+        delayed_actor_params = optax.apply_updates(state.actor_params, actor_updates)
+
+        update_count = state.update_count + 1
+        is_policy_update = update_count % policy_delay == 0
+        actor_params = select_tree(is_policy_update, delayed_actor_params, state.actor_params)
+        actor_opt_state = select_tree(
+            is_policy_update, delayed_actor_opt_state, state.actor_opt_state
+        )
+        target_actor_params = select_tree(
+            is_policy_update,
+            soft_update(actor_params, state.target_actor_params, hp.tau),
+            state.target_actor_params,
+        )
+        target_critic_params = select_tree(
+            is_policy_update,
+            soft_update(critic_params, state.target_critic_params, hp.tau),
+            state.target_critic_params,
+        )
+
+        new_state = TD3State(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=target_actor_params,
+            target_critic_params=target_critic_params,
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            update_count=update_count,
+            key=key,
+        )
+        metrics = {
+            "loss/critic": critic_loss,
+            "loss/actor": actor_loss,
+            "q/mean": jnp.mean(q1_tm1),
+            "td/abs_mean": jnp.mean(jnp.abs(td_error)),
+        }
+        return new_state, td_error, metrics
+
+    act = make_continuous_act(actor, obs_shape, low, high, random_steps)
+    return Agent(init=init, act=act, learn=learn)
