@@ -1,0 +1,48 @@
+"""Environments behind one functional interface: `make(name) -> Env`.
+
+Names: "cartpole" (native JAX CartPole-v1), "halfcheetah" and "ant" (brax, MJX backend),
+"lunarlander" (alias of "gym:LunarLander-v3") and "gym:<any gymnasium id>" (host bridge).
+"""
+
+from __future__ import annotations
+
+from fper_jax.envs.base import Env, EnvSpec, TimeStep
+
+ALIASES = {"lunarlander": "gym:LunarLander-v3"}
+GYM_PREFIX = "gym:"
+
+__all__ = ["Env", "EnvSpec", "TimeStep", "make", "names"]
+
+
+def names() -> tuple[str, ...]:
+    """The names `make` accepts; "gym:<id>" stands for any gymnasium id."""
+    return ("cartpole", "halfcheetah", "ant", *ALIASES, f"{GYM_PREFIX}<gymnasium id>")
+
+
+def make(name: str) -> Env:
+    """Builds an environment by name.
+
+    Each call for a bridged ("gym:...") env creates its own host-side pool, so make one Env for
+    training and another for evaluation.
+
+    Args:
+      name: one of `names()`.
+    Returns:
+      Env with single-run `reset(key)` and auto-resetting `step(state, action, key)`.
+    Raises:
+      ValueError: unknown name, or a gymnasium id that cannot be made.
+    """
+    name = ALIASES.get(name, name)
+    if name == "cartpole":
+        from fper_jax.envs.cartpole import make_cartpole
+
+        return make_cartpole()
+    if name in ("halfcheetah", "ant"):
+        from fper_jax.envs.brax import make_brax_env
+
+        return make_brax_env(name)
+    if name.startswith(GYM_PREFIX) and len(name) > len(GYM_PREFIX):
+        from fper_jax.envs.gym_bridge import make_gym_env
+
+        return make_gym_env(name[len(GYM_PREFIX) :])
+    raise ValueError(f"unknown env {name!r}; known: {', '.join(names())}")

@@ -1,0 +1,228 @@
+"""Any gymnasium environment behind the `Env` interface, stepped from compiled code.
+
+How it works
+------------
+`make_gym_env(env_id)` builds a host-side *pool*: a Python list of plain `gymnasium.make(env_id)`
+environments (with gymnasium's usual `TimeLimit`; no vector-env autoreset, so the final
+observation is exact). `reset` and `step` are pure JAX functions whose only real work is one
+`jax.pure_callback` into that pool, with `vmap_method="broadcast_all"`:
+
+* Under `jax.vmap` (any number of nested vmaps) the callback is called ONCE per step with the
+  whole batch: every input carries the full batch shape, the pool steps each run's env in one
+  Python loop and returns numpy batch arrays.
+* The pool is sized by the batch that `reset` sees: `reset` with batch shape `[*B]` (re)uses
+  envs `0 .. prod(B)-1` of the pool (creating missing ones), reseeds env `i` from run `i`'s key
+  (`seed_from_key`), and gives each run its slot `i` in the env state. Later steps must use the
+  env state of that latest reset: each reset starts a new *generation* and the host checks the
+  generation and a per-slot step counter on every step, so a stale or replayed env state fails
+  loudly instead of silently stepping the wrong env.
+* Ordering: each step's callback takes the previous callback's outputs (`slot`, `generation`,
+  `tick`) as inputs, so XLA cannot reorder, merge or drop the calls of one env while its state
+  is used; inside `lax.scan` every iteration calls the host once. No `ordered` effect is needed.
+* One pool per `make_gym_env` call: make one `Env` for training and another for evaluation, and
+  keep at most one live batch of env states per `Env`.
+* After an episode ends the host env is reset without a seed, continuing its own generator, as
+  a plain gymnasium env would be; the `key` given to `step` is not used.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fper_jax.envs.base import Env, EnvSpec, TimeStep
+
+
+class GymBridgeState(NamedTuple):
+    slot: jax.Array  # [] int32: index of this run's env in the host pool
+    generation: jax.Array  # [] int32: which reset of the pool this state belongs to
+    tick: jax.Array  # [] int32: steps taken since that reset (checked by the host)
+
+
+def seed_from_key(key: jax.Array) -> jax.Array:
+    """The gymnasium seed for a run's env at reset. Args: key. Returns [] uint32."""
+    return jax.random.bits(key, (), jnp.uint32)
+
+
+def _make_host_env(env_id: str, make_kwargs: dict[str, Any]):
+    import gymnasium as gym
+
+    try:
+        return gym.make(env_id, disable_env_checker=True, **make_kwargs)
+    except (gym.error.Error, ImportError, ModuleNotFoundError) as error:
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        raise ValueError(
+            f"gymnasium id {env_id!r} cannot be made: {type(error).__name__}: {first_line}"
+        ) from None
+
+
+def _spec_from_gym_env(name: str, gym_env, max_episode_steps: int | None) -> EnvSpec:
+    from gymnasium import spaces
+
+    obs_space = gym_env.observation_space
+    if not isinstance(obs_space, spaces.Box):
+        raise ValueError(f"{name}: observation space {obs_space} is not a Box")
+    limit = max_episode_steps or (gym_env.spec.max_episode_steps if gym_env.spec else None)
+    if limit is None:
+        raise ValueError(f"{name}: gymnasium sets no time limit; pass max_episode_steps")
+    action_space = gym_env.action_space
+    if isinstance(action_space, spaces.Discrete):
+        if int(action_space.start) != 0:
+            raise ValueError(f"{name}: discrete actions start at {action_space.start}, not 0")
+        return EnvSpec(name, tuple(obs_space.shape), int(action_space.n), (), None, None, limit)
+    if isinstance(action_space, spaces.Box):
+        low, high = np.unique(action_space.low), np.unique(action_space.high)
+        if low.size != 1 or high.size != 1 or low[0] != -high[0]:
+            raise ValueError(
+                f"{name}: action box [{action_space.low}, {action_space.high}] is not one "
+                "symmetric scalar range"
+            )
+        return EnvSpec(
+            name,
+            tuple(obs_space.shape),
+            None,
+            tuple(action_space.shape),
+            float(low[0]),
+            float(high[0]),
+            limit,
+        )
+    raise ValueError(f"{name}: action space {action_space} is neither Discrete nor Box")
+
+
+class _HostPool:
+    """The host side of one bridged env: a list of gymnasium envs and their bookkeeping.
+
+    Mutable by nature (it wraps stateful simulators); only the bridge's callbacks touch it.
+    """
+
+    def __init__(self, env_id: str, make_kwargs: dict[str, Any], first_env, spec: EnvSpec):
+        self.env_id = env_id
+        self.make_kwargs = make_kwargs
+        self.spec = spec
+        self.envs = [first_env]
+        self.generation = 0
+        self.ticks = np.zeros(0, np.int32)  # [num_live_slots]
+
+    def reset(self, seeds: np.ndarray):
+        seeds = np.asarray(seeds)  # the callback receives jax Arrays
+        batch_shape = seeds.shape
+        flat_seeds = seeds.reshape(-1)
+        num_slots = flat_seeds.size
+        while len(self.envs) < num_slots:
+            self.envs.append(_make_host_env(self.env_id, self.make_kwargs))
+        obs = np.empty((num_slots, *self.spec.obs_shape), np.float32)
+        for slot in range(num_slots):
+            obs[slot] = self.envs[slot].reset(seed=int(flat_seeds[slot]))[0]
+        self.generation += 1
+        self.ticks = np.zeros(num_slots, np.int32)
+        slots = np.arange(num_slots, dtype=np.int32).reshape(batch_shape)
+        generation = np.full(batch_shape, self.generation, np.int32)
+        return obs.reshape(*batch_shape, *self.spec.obs_shape), slots, generation
+
+    def step(self, slots, generation, ticks, actions):
+        slots, generation, ticks, actions = (
+            np.asarray(array) for array in (slots, generation, ticks, actions)
+        )
+        batch_shape = slots.shape
+        slots, ticks = slots.reshape(-1), ticks.reshape(-1)
+        actions = actions.reshape(slots.size, *self.spec.action_shape)
+        if np.any(generation != self.generation) or np.any(ticks != self.ticks[slots]):
+            raise RuntimeError(
+                f"{self.spec.name}: stepped with a stale env state (pool generation "
+                f"{self.generation}, state generation {np.unique(generation).tolist()}); keep one "
+                "live batch of env states per Env and make a separate Env for evaluation"
+            )
+        num_rows = slots.size
+        obs = np.empty((num_rows, *self.spec.obs_shape), np.float32)
+        final_obs = np.empty_like(obs)
+        reward = np.empty(num_rows, np.float32)
+        terminated = np.empty(num_rows, np.bool_)
+        truncated = np.empty(num_rows, np.bool_)
+        envs = self.envs
+        for row in range(num_rows):
+            env = envs[slots[row]]
+            step_obs, step_reward, step_terminated, step_truncated, _ = env.step(actions[row])
+            final_obs[row] = step_obs
+            reward[row] = step_reward
+            terminated[row] = step_terminated
+            truncated[row] = step_truncated and not step_terminated
+            if step_terminated or step_truncated:
+                step_obs = env.reset()[0]
+            obs[row] = step_obs
+        self.ticks[slots] += 1
+        shape = lambda array: array.reshape(*batch_shape, *array.shape[1:])
+        return (
+            shape(obs),
+            shape(reward),
+            shape(terminated),
+            shape(truncated),
+            shape(final_obs),
+            shape(ticks + 1),
+        )
+
+
+def make_gym_env(
+    env_id: str,
+    name: str | None = None,
+    max_episode_steps: int | None = None,
+    **make_kwargs: Any,
+) -> Env:
+    """A gymnasium environment stepped from compiled code through a host-side pool.
+
+    Args:
+      env_id: gymnasium id, e.g. "CartPole-v1", "LunarLander-v3", "HalfCheetah-v5".
+      name: name for the spec; defaults to "gym:<env_id>".
+      max_episode_steps: overrides gymnasium's registered time limit.
+      **make_kwargs: passed to `gymnasium.make`.
+    Returns:
+      Env whose `reset`/`step` call the host once per call for a whole vmapped batch; obs are
+      float32 [*observation_space.shape]; actions int32 [] (Discrete) or float32 [action_dim].
+    Raises:
+      ValueError: the id does not exist, needs a missing extra, or has unsupported spaces.
+    """
+    name = name or f"gym:{env_id}"
+    if max_episode_steps is not None:
+        make_kwargs = {**make_kwargs, "max_episode_steps": max_episode_steps}
+    first_env = _make_host_env(env_id, make_kwargs)
+    spec = _spec_from_gym_env(name, first_env, max_episode_steps)
+    pool = _HostPool(env_id, make_kwargs, first_env, spec)
+    obs_struct = jax.ShapeDtypeStruct(spec.obs_shape, jnp.float32)
+    int_struct = jax.ShapeDtypeStruct((), jnp.int32)
+    action_dtype = jnp.int32 if spec.is_discrete else jnp.float32
+
+    def reset(key: jax.Array) -> tuple[GymBridgeState, jax.Array]:
+        obs, slot, generation = jax.pure_callback(
+            pool.reset,
+            (obs_struct, int_struct, int_struct),
+            seed_from_key(key),
+            vmap_method="broadcast_all",
+        )
+        return GymBridgeState(slot, generation, jnp.zeros((), jnp.int32)), obs
+
+    def step(
+        state: GymBridgeState, action: jax.Array, key: jax.Array
+    ) -> tuple[GymBridgeState, TimeStep]:
+        del key  # host envs draw their next start states from their own seeded generators
+        obs, reward, terminated, truncated, final_obs, tick = jax.pure_callback(
+            pool.step,
+            (
+                obs_struct,
+                jax.ShapeDtypeStruct((), jnp.float32),
+                jax.ShapeDtypeStruct((), jnp.bool_),
+                jax.ShapeDtypeStruct((), jnp.bool_),
+                obs_struct,
+                int_struct,
+            ),
+            state.slot,
+            state.generation,
+            state.tick,
+            jnp.asarray(action, action_dtype),
+            vmap_method="broadcast_all",
+        )
+        next_state = GymBridgeState(state.slot, state.generation, tick)
+        return next_state, TimeStep(obs, reward, terminated, truncated, final_obs)
+
+    return Env(spec=spec, reset=reset, step=step)
