@@ -1,0 +1,279 @@
+"""The FPER replay buffer: uniform, PER, CER, FPER and FPER + lifetime pointer in one state.
+
+Which variant runs is decided by traced ``ReplayHParams`` leaves, so a single ``vmap`` over a
+stack of hyperparameters runs every variant side by side in one program:
+
+| variant   | prioritized | combined | lifetime_pointer | mu    |
+|-----------|-------------|----------|------------------|-------|
+| uniform   | False       | False    | False            | 1.0   |
+| per       | True        | False    | False            | 1.0   |
+| cer       | True        | True     | False            | 1.0   |
+| fper      | True        | False    | False            | < 1   |
+| fper_lp   | True        | False    | True             | < 1   |
+
+Paper references (Ma et al. 2022): Eq. (9) p = |delta| + eps (PER), Eq. (12) p = mu^C |delta| + eps
+(FPER), Eq. (10) P(i) = p_i^alpha / sum_k p_k^alpha, Eq. (11) w_i = (N P(i))^-beta / max_j w_j,
+Section 3.4 and Algorithm 1 lines 8-11 for the lifetime pointer.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from fper_jax.replay import sum_tree
+
+ArrayLike = jax.typing.ArrayLike
+
+
+@struct.dataclass
+class ReplayHParams:
+    """Replay hyperparameters; every leaf is a (traceable, vmappable) array.
+
+    Attributes:
+      mu: [] float, freshness discount factor in (0, 1]; 1.0 is plain PER (Eq. 12).
+      alpha: [] float, priority exponent (Eq. 10); 0 samples uniformly among filled slots.
+      eps: [] float, priority floor epsilon (Eq. 9, 12), > 0.
+      prioritized: [] bool, sample by priority (else uniform, weights 1).
+      combined: [] bool, CER: the newest transition replaces the last element of every batch.
+      lifetime_pointer: [] bool, once full, write at the slot of lowest |td| (Section 3.4).
+    """
+
+    mu: jax.Array
+    alpha: jax.Array
+    eps: jax.Array
+    prioritized: jax.Array
+    combined: jax.Array
+    lifetime_pointer: jax.Array
+
+
+def make_hparams(
+    mu: ArrayLike = 1.0,
+    alpha: ArrayLike = 0.6,
+    eps: ArrayLike = 1e-6,
+    prioritized: ArrayLike = True,
+    combined: ArrayLike = False,
+    lifetime_pointer: ArrayLike = False,
+) -> ReplayHParams:
+    """Builds ``ReplayHParams`` with float32 / bool leaves (any leading batch shape)."""
+    return ReplayHParams(
+        mu=jnp.asarray(mu, jnp.float32),
+        alpha=jnp.asarray(alpha, jnp.float32),
+        eps=jnp.asarray(eps, jnp.float32),
+        prioritized=jnp.asarray(prioritized, bool),
+        combined=jnp.asarray(combined, bool),
+        lifetime_pointer=jnp.asarray(lifetime_pointer, bool),
+    )
+
+
+@struct.dataclass
+class ReplayState:
+    """A replay buffer of ``capacity`` slots. Scalars are [] arrays; N = capacity.
+
+    Slot i holds ``items`` [i], its priority p_i, its latest |delta_i| and its replay count
+    C(i). The three trees are flat arrays with ``layout`` (see ``sum_tree``); their leaves are
+    p_i^alpha (sum and min, identity on empty slots) and td_abs (argmin, +inf on empty slots).
+    """
+
+    items: Any  # pytree, every leaf [N, ...]
+    priority: jax.Array  # [N] float32, p_i before alpha (0 on empty slots)
+    td_abs: jax.Array  # [N] float32, latest |delta_i|
+    count: jax.Array  # [N] int32, replays C(i) since the slot was written
+    sum_tree: jax.Array  # [layout.size] float32, sums of p^alpha
+    min_tree: jax.Array  # [layout.size] float32, minima of p^alpha over filled slots
+    td_tree: jax.Array  # [layout.size] float32, minima of td_abs over filled slots
+    td_argmin: jax.Array  # [layout.size] int32, the slot of each td_tree minimum
+    max_priority: jax.Array  # [] float32, max_{i<t} p_i ever assigned, 1.0 at start
+    max_td_abs: jax.Array  # [] float32, max |delta| ever seen, 1.0 at start
+    pointer: jax.Array  # [] int32, lifetime pointer: filled slot of lowest td_abs
+    cursor: jax.Array  # [] int32, next cyclic write position
+    size: jax.Array  # [] int32, filled slots, <= N
+    newest: jax.Array  # [] int32, slot of the last added transition (CER)
+    layout: sum_tree.TreeLayout = struct.field(pytree_node=False)
+
+    @property
+    def capacity(self) -> int:
+        return self.layout.capacity
+
+
+class Sample(NamedTuple):
+    """A sampled batch.
+
+    Attributes:
+      indices: [B] int32 slots.
+      items: pytree of [B, ...] transitions.
+      probs: [B] float32 P(i) (Eq. 10), or 1/size when sampling uniformly.
+      weights: [B] float32 importance weights (Eq. 11) normalised by the buffer-wide maximum.
+    """
+
+    indices: jax.Array
+    items: Any
+    probs: jax.Array
+    weights: jax.Array
+
+
+def init(
+    capacity: int, example_item: Any, branching: int = sum_tree.DEFAULT_BRANCHING
+) -> ReplayState:
+    """An empty buffer.
+
+    Args:
+      capacity: number of slots N (a static Python int >= 1).
+      example_item: one transition (pytree of arrays); only its shapes and dtypes are used.
+      branching: children per tree node (static; 2 gives binary trees).
+
+    Returns:
+      ``ReplayState`` with zeroed storage and empty trees.
+    """
+    tree_layout = sum_tree.layout(capacity, branching)
+    items = jax.tree.map(
+        lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example_item
+    )
+    td_tree, td_argmin = sum_tree.init_argmin(tree_layout)
+    return ReplayState(
+        items=items,
+        priority=jnp.zeros((capacity,), jnp.float32),
+        td_abs=jnp.zeros((capacity,), jnp.float32),
+        count=jnp.zeros((capacity,), jnp.int32),
+        sum_tree=sum_tree.init(tree_layout, 0.0),
+        min_tree=sum_tree.init(tree_layout, jnp.inf),
+        td_tree=td_tree,
+        td_argmin=td_argmin,
+        max_priority=jnp.ones((), jnp.float32),
+        max_td_abs=jnp.ones((), jnp.float32),
+        pointer=jnp.zeros((), jnp.int32),
+        cursor=jnp.zeros((), jnp.int32),
+        size=jnp.zeros((), jnp.int32),
+        newest=jnp.zeros((), jnp.int32),
+        layout=tree_layout,
+    )
+
+
+def _write_slots(
+    state: ReplayState, index: jax.Array, priority: jax.Array, td_abs: jax.Array, alpha
+) -> ReplayState:
+    """Sets priority and td_abs at ``index`` [B] and refreshes the trees and the pointer."""
+    scaled = priority**alpha
+    tree_layout = state.layout
+    td_tree, td_argmin = sum_tree.update_argmin(
+        state.td_tree, state.td_argmin, tree_layout, index, td_abs
+    )
+    return state.replace(
+        priority=state.priority.at[index].set(priority),
+        td_abs=state.td_abs.at[index].set(td_abs),
+        sum_tree=sum_tree.update_sum(state.sum_tree, tree_layout, index, scaled),
+        min_tree=sum_tree.update_min(state.min_tree, tree_layout, index, scaled),
+        td_tree=td_tree,
+        td_argmin=td_argmin,
+        pointer=sum_tree.root(td_argmin),
+    )
+
+
+def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
+    """Stores one transition (Algorithm 1, lines 8-11).
+
+    The slot is the cyclic cursor, or the lifetime pointer once the buffer is full and
+    ``hp.lifetime_pointer`` is on. The slot gets the running maximum priority, count 0 and
+    td_abs = the running maximum |delta|, so the pointer does not evict it at once.
+
+    Args:
+      state: the buffer.
+      item: one transition, same structure as ``example_item`` in ``init``.
+      hp: replay hyperparameters (uses ``alpha`` and ``lifetime_pointer``).
+
+    Returns:
+      The new state.
+    """
+    full = state.size == state.capacity
+    at_pointer = full & hp.lifetime_pointer
+    slot = jnp.where(at_pointer, state.pointer, state.cursor).astype(jnp.int32)
+    items = jax.tree.map(lambda buf, x: buf.at[slot].set(x), state.items, item)
+    state = state.replace(
+        items=items,
+        count=state.count.at[slot].set(0),
+        cursor=jnp.where(at_pointer, state.cursor, (state.cursor + 1) % state.capacity),
+        size=jnp.minimum(state.size + 1, state.capacity),
+        newest=slot,
+    )
+    return _write_slots(
+        state, slot[None], state.max_priority[None], state.max_td_abs[None], hp.alpha
+    )
+
+
+def sample(
+    state: ReplayState, key: jax.Array, batch_size: int, hp: ReplayHParams, beta: ArrayLike
+) -> Sample:
+    """Draws a batch (Eq. 10-11): stratified by priority, or uniform over filled slots.
+
+    With ``hp.prioritized`` the B draws are stratified: draw j is uniform in the j-th of B equal
+    segments of the total mass. Weights are w_i = (N P(i))^-beta / max_k w_k with N the number
+    of filled slots; the maximum comes from the min-tree of p^alpha, so w_i = (p_min / p_i)^
+    (alpha beta) without any O(N) work. With ``hp.combined`` the newest slot replaces the last
+    draw (CER); its weight follows the same formula. The buffer must hold >= 1 transition.
+
+    Args:
+      state: the buffer.
+      key: PRNG key.
+      batch_size: B (static).
+      hp: replay hyperparameters.
+      beta: [] IS exponent, annealed by the caller from beta_0 to 1.
+
+    Returns:
+      ``Sample`` with [B] indices, probs, weights and the gathered items.
+    """
+    k_prio, k_unif = jax.random.split(key)
+    total = sum_tree.root(state.sum_tree)
+    segment = total / batch_size
+    offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
+    targets = (jnp.arange(batch_size, dtype=jnp.float32) + offsets) * segment
+    by_priority = sum_tree.find_prefix_sum(state.sum_tree, state.layout, targets)
+    uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
+    indices = jnp.where(hp.prioritized, by_priority, uniform).astype(jnp.int32)
+    indices = indices.at[-1].set(jnp.where(hp.combined, state.newest, indices[-1]))
+
+    scaled = sum_tree.leaves(state.sum_tree, state.layout)[indices]
+    size = jnp.maximum(state.size, 1).astype(jnp.float32)
+    probs = jnp.where(hp.prioritized, scaled / total, 1.0 / size)
+    min_scaled = sum_tree.root(state.min_tree)
+    weights = jnp.where(hp.prioritized, (min_scaled / scaled) ** beta, 1.0)
+    items = jax.tree.map(lambda buf: buf[indices], state.items)
+    return Sample(indices=indices, items=items, probs=probs, weights=weights)
+
+
+def _last_occurrence(indices: jax.Array) -> jax.Array:
+    """For each batch position, the position of the last occurrence of its index, [B]."""
+    same = indices[:, None] == indices[None, :]
+    batch = indices.shape[0]
+    return batch - 1 - jnp.argmax(same[:, ::-1], axis=1)
+
+
+def update(state: ReplayState, indices: jax.Array, td: jax.Array, hp: ReplayHParams) -> ReplayState:
+    """Updates replay counts and priorities after a learning step (Algorithm 1, lines 14-16).
+
+    ``count[j] += multiplicity of j in indices``, then p_j = mu^count[j] |delta_j| + eps
+    (Eq. 12; mu = 1 is Eq. 9) and td_abs[j] = |delta_j|; the running maxima and the lifetime
+    pointer are refreshed. Where an index repeats in the batch, its last delta is used.
+
+    Args:
+      state: the buffer.
+      indices: [B] int slots from ``sample``.
+      td: [B] TD errors delta (any sign).
+      hp: replay hyperparameters (uses ``mu``, ``eps``, ``alpha``).
+
+    Returns:
+      The new state.
+    """
+    indices = indices.astype(jnp.int32)
+    td_abs_batch = jnp.abs(td).astype(jnp.float32)
+    td_abs = td_abs_batch[_last_occurrence(indices)]
+    count = state.count.at[indices].add(1)
+    priority = hp.mu ** count[indices].astype(jnp.float32) * td_abs + hp.eps
+    state = state.replace(
+        count=count,
+        max_priority=jnp.maximum(state.max_priority, jnp.max(priority)),
+        max_td_abs=jnp.maximum(state.max_td_abs, jnp.max(td_abs_batch)),
+    )
+    return _write_slots(state, indices, priority, td_abs, hp.alpha)

@@ -1,0 +1,154 @@
+"""The K-ary sum / min / argmin trees against numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax.replay import sum_tree
+
+LAYOUTS = [(1, 2), (5, 2), (7, 3), (10, 32), (33, 4), (1000, 32), (1024, 2)]
+
+
+def assert_invariants(tree, tree_layout, reduce, exact):
+    """Every internal node equals the reduction of its K children; padding holds identity."""
+    tree = np.asarray(tree)
+    k = tree_layout.branching
+    identity = 0.0 if reduce is np.sum else np.inf
+    for level in range(tree_layout.depth):
+        start = tree_layout.offsets[level + 1]
+        children = tree[start : start + tree_layout.level_sizes[level + 1]].reshape(-1, k)
+        level_nodes = tree[tree_layout.offsets[level] :][: tree_layout.level_sizes[level]]
+        parents, padding = level_nodes[: len(children)], level_nodes[len(children) :]
+        assert np.all(padding == identity)
+        expected = reduce(children.astype(np.float64), axis=1)
+        if exact:
+            np.testing.assert_array_equal(parents, expected)
+        else:
+            np.testing.assert_allclose(parents, expected, rtol=1e-6, atol=1e-30)
+
+
+@pytest.mark.parametrize(("capacity", "branching"), LAYOUTS)
+def test_layout_covers_capacity(capacity, branching):
+    tree_layout = sum_tree.layout(capacity, branching)
+    assert tree_layout.level_sizes[0] == 1
+    assert tree_layout.level_sizes[-1] >= capacity
+    assert tree_layout.level_sizes[-1] - capacity < branching
+    assert tree_layout.size == tree_layout.offsets[-1] + tree_layout.level_sizes[-1]
+    for level in range(1, tree_layout.depth + 1):
+        # K stored children for each parent that covers a real leaf
+        assert tree_layout.level_sizes[level] % branching == 0
+        assert tree_layout.level_sizes[level] // branching <= tree_layout.level_sizes[level - 1]
+        assert (tree_layout.level_sizes[level] // branching - 1) * branching ** (
+            tree_layout.depth - level + 1
+        ) < capacity
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5])
+def test_layout_rejects_bad_capacity(bad):
+    with pytest.raises(ValueError, match="capacity"):
+        sum_tree.layout(bad)
+
+
+def test_layout_rejects_bad_branching():
+    with pytest.raises(ValueError, match="branching"):
+        sum_tree.layout(10, 1)
+
+
+@pytest.mark.parametrize(("capacity", "branching"), LAYOUTS)
+def test_batched_updates_match_numpy(capacity, branching):
+    tree_layout = sum_tree.layout(capacity, branching)
+    rng = np.random.default_rng(capacity * 31 + branching)
+    sums = sum_tree.init(tree_layout, 0.0)
+    mins = sum_tree.init(tree_layout, jnp.inf)
+    values, argmins = sum_tree.init_argmin(tree_layout)
+    leaves_ref = np.zeros(capacity)
+    mins_ref = np.full(capacity, np.inf)
+    update = jax.jit(
+        lambda s, m, v, a, i, x: (
+            sum_tree.update_sum(s, tree_layout, i, x),
+            sum_tree.update_min(m, tree_layout, i, x),
+            *sum_tree.update_argmin(v, a, tree_layout, i, x),
+        )
+    )
+    for _ in range(20):
+        index = rng.integers(0, capacity, size=8)  # duplicates are frequent
+        # duplicates must carry equal values: the value is a function of the index here
+        value = (rng.random(capacity).astype(np.float32) + 0.01)[index]
+        sums, mins, values, argmins = update(sums, mins, values, argmins, index, value)
+        leaves_ref[index] = value
+        mins_ref[index] = value
+        assert_invariants(sums, tree_layout, np.sum, exact=False)
+        assert_invariants(mins, tree_layout, np.min, exact=True)
+        assert_invariants(values, tree_layout, np.min, exact=True)
+        np.testing.assert_allclose(sum_tree.leaves(sums, tree_layout), leaves_ref, rtol=0)
+        np.testing.assert_allclose(float(sum_tree.root(sums)), leaves_ref.sum(), rtol=1e-6)
+        assert float(sum_tree.root(mins)) == mins_ref.min()
+        assert int(sum_tree.root(argmins)) == int(np.argmin(mins_ref))
+
+
+def test_argmin_breaks_ties_at_lowest_index():
+    tree_layout = sum_tree.layout(20, 4)
+    values, argmins = sum_tree.init_argmin(tree_layout)
+    values, argmins = sum_tree.update_argmin(
+        values, argmins, tree_layout, jnp.arange(20), jnp.full((20,), 3.0)
+    )
+    assert int(sum_tree.root(argmins)) == 0
+    values, argmins = sum_tree.update_argmin(
+        values, argmins, tree_layout, jnp.array([17, 6]), jnp.array([1.0, 1.0])
+    )
+    assert int(sum_tree.root(argmins)) == 6
+    assert float(sum_tree.root(values)) == 1.0
+
+
+def test_root_does_not_drift_after_a_million_updates():
+    """10^6 random float32 leaf writes; the root stays the float64 sum of the leaves."""
+    capacity, batch, n_batches = 10_000, 250, 4_000
+    tree_layout = sum_tree.layout(capacity)
+
+    def body(tree, key):
+        k_idx, k_val, k_scale = jax.random.split(key, 3)
+        index = jax.random.randint(k_idx, (batch,), 0, capacity)
+        # values over many orders of magnitude; duplicates get equal values via a per-slot table
+        table = jax.random.uniform(k_val, (capacity,)) * 10.0 ** jax.random.uniform(
+            k_scale, (capacity,), minval=-4.0, maxval=4.0
+        )
+        return sum_tree.update_sum(tree, tree_layout, index, table[index]), None
+
+    keys = jax.random.split(jax.random.PRNGKey(0), n_batches)
+    tree, _ = jax.jit(lambda t: jax.lax.scan(body, t, keys))(sum_tree.init(tree_layout, 0.0))
+    leaves = np.asarray(sum_tree.leaves(tree, tree_layout), np.float64)
+    np.testing.assert_allclose(float(sum_tree.root(tree)), leaves.sum(), rtol=1e-5)
+    assert_invariants(tree, tree_layout, np.sum, exact=False)
+
+
+@pytest.mark.parametrize(("capacity", "branching"), [(7, 2), (100, 32), (1000, 8)])
+def test_prefix_sum_matches_searchsorted(capacity, branching):
+    tree_layout = sum_tree.layout(capacity, branching)
+    rng = np.random.default_rng(7)
+    leaves = rng.random(capacity).astype(np.float32)
+    leaves[rng.random(capacity) < 0.3] = 0.0  # zero-mass slots must never be returned
+    leaves[0] = 0.0
+    tree = sum_tree.update_sum(
+        sum_tree.init(tree_layout, 0.0), tree_layout, jnp.arange(capacity), jnp.asarray(leaves)
+    )
+    cumulative = np.cumsum(leaves.astype(np.float64))
+    # targets away from the float32 boundaries, where rounding may decide either way
+    targets = rng.random(2000) * cumulative[-1]
+    gaps = np.abs(targets[:, None] - cumulative[None, :]).min(axis=1)
+    targets = targets[gaps > 1e-4 * cumulative[-1]]
+    found = np.asarray(
+        sum_tree.find_prefix_sum(tree, tree_layout, jnp.asarray(targets, jnp.float32))
+    )
+    expected = np.searchsorted(cumulative, targets, side="right")
+    np.testing.assert_array_equal(found, expected)
+    assert np.all(leaves[found] > 0)
+
+
+def test_prefix_sum_at_or_past_total_lands_on_last_positive_leaf():
+    tree_layout = sum_tree.layout(10, 4)
+    leaves = jnp.array([0.5, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    tree = sum_tree.update_sum(sum_tree.init(tree_layout, 0.0), tree_layout, jnp.arange(10), leaves)
+    total = float(sum_tree.root(tree))
+    found = sum_tree.find_prefix_sum(tree, tree_layout, jnp.array([total, total * 1.01, 0.0]))
+    np.testing.assert_array_equal(np.asarray(found), [4, 4, 0])
