@@ -7,4 +7,13 @@ see `fper_jax.agents.base` for the shared `Transition` and `AgentHParams`.
 from fper_jax.agents import ddpg, dueling_dqn, losses, networks, td3
 from fper_jax.agents.base import Agent, AgentHParams, Transition
 
-__all__ = ["Agent", "AgentHParams", "Transition", "ddpg", "dueling_dqn", "losses", "networks", "td3"]
+__all__ = [
+    "Agent",
+    "AgentHParams",
+    "Transition",
+    "ddpg",
+    "dueling_dqn",
+    "losses",
+    "networks",
+    "td3",
+]
