@@ -250,7 +250,13 @@ def _last_occurrence(indices: jax.Array) -> jax.Array:
     return batch - 1 - jnp.argmax(same[:, ::-1], axis=1)
 
 
-def update(state: ReplayState, indices: jax.Array, td: jax.Array, hp: ReplayHParams) -> ReplayState:
+def update(
+    state: ReplayState,
+    indices: jax.Array,
+    td: jax.Array,
+    hp: ReplayHParams,
+    apply: ArrayLike = True,
+) -> ReplayState:
     """Updates replay counts and priorities after a learning step (Algorithm 1, lines 14-16).
 
     ``count[j] += multiplicity of j in indices``, then p_j = mu^count[j] |delta_j| + eps
@@ -262,18 +268,23 @@ def update(state: ReplayState, indices: jax.Array, td: jax.Array, hp: ReplayHPar
       indices: [B] int slots from ``sample``.
       td: [B] TD errors delta (any sign).
       hp: replay hyperparameters (uses ``mu``, ``eps``, ``alpha``).
+      apply: [] bool; where False the state comes back unchanged, at O(B log N) cost (a
+        training loop's warm-up steps, without a ``lax.cond``).
 
     Returns:
       The new state.
     """
     indices = indices.astype(jnp.int32)
-    td_abs_batch = jnp.abs(td).astype(jnp.float32)
-    td_abs = td_abs_batch[_last_occurrence(indices)]
-    count = state.count.at[indices].add(1)
-    priority = hp.mu ** count[indices].astype(jnp.float32) * td_abs + hp.eps
+    apply = jnp.asarray(apply, bool)
+    td_abs_batch = jnp.where(apply, jnp.abs(td).astype(jnp.float32), 0.0)
+    count = state.count.at[indices].add(apply.astype(jnp.int32))
+    fresh_priority = hp.mu ** count[indices].astype(jnp.float32) * td_abs_batch + hp.eps
+    last = _last_occurrence(indices)
+    priority = jnp.where(apply, fresh_priority[last], state.priority[indices])
+    td_abs = jnp.where(apply, td_abs_batch[last], state.td_abs[indices])
     state = state.replace(
         count=count,
-        max_priority=jnp.maximum(state.max_priority, jnp.max(priority)),
+        max_priority=jnp.maximum(state.max_priority, jnp.where(apply, jnp.max(priority), 0.0)),
         max_td_abs=jnp.maximum(state.max_td_abs, jnp.max(td_abs_batch)),
     )
     return _write_slots(state, indices, priority, td_abs, hp.alpha)

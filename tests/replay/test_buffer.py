@@ -233,3 +233,15 @@ def test_jitted_step_does_not_recompile():
     state = step(state, jax.random.PRNGKey(1), replay.make_hparams(mu=0.5, combined=True))
     state = step(state, jax.random.PRNGKey(2), replay.make_hparams(lifetime_pointer=True))
     assert len(traces) == 1
+
+
+def test_update_not_applied_leaves_state_unchanged():
+    state, hp = filled_state(20, 12, alpha=0.6)
+    indices = jnp.array([3, 3, 7, 0])
+    td = jnp.array([5.0, 5.0, -0.01, 2.0])
+    same = replay.update(state, indices, td, hp.replace(mu=jnp.asarray(0.9)), apply=False)
+    for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    changed = replay.update(state, indices, td, hp, apply=True)
+    assert int(changed.count[3]) == int(state.count[3]) + 2
+    assert float(changed.td_abs[7]) == pytest.approx(0.01)
