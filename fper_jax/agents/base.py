@@ -89,8 +89,10 @@ class Agent:
       Python bool (True: ε-greedy / random-then-noisy; False: greedy / deterministic).
     - ``learn(agent_state, batch, weights, hp) -> (agent_state, td_error, metrics)``: ``batch``
       a `Transition` with a leading [B] axis, ``weights`` [B] importance weights; ``td_error``
-      [B] is the signed TD error δ of the updated critic's input batch (before the update), and
-      ``metrics`` a dict of float32 scalars with namespaced names (``loss/critic``, ``q/mean``).
+      [B] is the signed TD error δ of each sample, computed with the params before this update
+      (what the buffer's ``update`` takes), and ``metrics`` a dict of float32 scalars:
+      ``loss/critic``, ``q/mean`` (mean Q(s, a) of the batch), ``td/abs_mean``, and for DDPG /
+      TD3 ``loss/actor``.
     """
 
     init: Callable[..., Any]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fper_jax.agents import ddpg, td3
-from fper_jax.agents.base import AgentHParams, Transition
+from fper_jax.agents.base import Agent, AgentHParams, Transition
 
 OBS_DIM, ACTION_DIM, BATCH = 17, 6, 32
 LOW = np.array([-1.0, -1.0, -0.5, 0.0, -2.0, -1.0], np.float32)
@@ -14,10 +14,17 @@ HIGH = np.array([1.0, 1.0, 0.5, 1.0, 2.0, 3.0], np.float32)
 MODULES = {"ddpg": ddpg, "td3": td3}
 
 
+def jit_agent(agent: Agent) -> Agent:
+    """The same agent with its three functions jitted (one compile per shape, not per op)."""
+    act = jax.jit(agent.act, static_argnames="explore")
+    return Agent(init=jax.jit(agent.init), act=act, learn=jax.jit(agent.learn))
+
+
 def tree_equal(a, b) -> bool:
     return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
 
 
+@jax.jit
 def random_batch(key):
     k_obs, k_act, k_rew, k_term, k_next = jax.random.split(key, 5)
     return Transition(
@@ -30,7 +37,10 @@ def random_batch(key):
 
 
 def make(name, **kwargs):
-    return MODULES[name].make_agent((OBS_DIM,), ACTION_DIM, LOW, HIGH, hidden=(32, 32), **kwargs)
+    """A jitted agent with tiny 32 x 32 networks."""
+    return jit_agent(
+        MODULES[name].make_agent((OBS_DIM,), ACTION_DIM, LOW, HIGH, hidden=(32, 32), **kwargs)
+    )
 
 
 @pytest.mark.parametrize("name", ["ddpg", "td3"])
@@ -125,7 +135,9 @@ def test_vmap_over_runs_with_different_lr(name):
     hp = jax.vmap(lambda lr: AgentHParams.create(lr=lr))(learning_rates)
     keys = jax.random.split(jax.random.key(0), 3)
     states = jax.jit(jax.vmap(agent.init, in_axes=(0, None, 0)))(keys, jnp.zeros(OBS_DIM), hp)
-    batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), 3))
+    batches = jax.tree.map(
+        lambda *x: jnp.stack(x), *[random_batch(jax.random.key(i)) for i in range(3)]
+    )
     learn = jax.jit(jax.vmap(agent.learn))
     new_states, td_error, metrics = learn(states, batches, jnp.ones((3, BATCH)), hp)
     assert td_error.shape == (3, BATCH) and metrics["loss/actor"].shape == (3,)

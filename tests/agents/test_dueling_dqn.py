@@ -6,31 +6,40 @@ import numpy as np
 import pytest
 
 from fper_jax.agents import dueling_dqn
-from fper_jax.agents.base import AgentHParams, Transition
+from fper_jax.agents.base import Agent, AgentHParams, Transition
 
 OBS_SHAPE = (4,)
 NUM_ACTIONS = 3
 BATCH = 16
 
 
+def jit_agent(agent: Agent) -> Agent:
+    """The same agent with its three functions jitted (one compile per shape, not per op)."""
+    act = jax.jit(agent.act, static_argnames="explore")
+    return Agent(init=jax.jit(agent.init), act=act, learn=jax.jit(agent.learn))
+
+
 def tree_equal(a, b) -> bool:
     return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b)))
 
 
-def random_batch(key, batch=BATCH):
+@jax.jit
+def random_batch(key):
     k_obs, k_act, k_rew, k_term, k_next = jax.random.split(key, 5)
     return Transition(
-        obs=jax.random.normal(k_obs, (batch, *OBS_SHAPE)),
-        action=jax.random.randint(k_act, (batch,), 0, NUM_ACTIONS, jnp.int32),
-        reward=jax.random.normal(k_rew, (batch,)),
-        terminated=jax.random.bernoulli(k_term, 0.2, (batch,)),
-        next_obs=jax.random.normal(k_next, (batch, *OBS_SHAPE)),
+        obs=jax.random.normal(k_obs, (BATCH, *OBS_SHAPE)),
+        action=jax.random.randint(k_act, (BATCH,), 0, NUM_ACTIONS, jnp.int32),
+        reward=jax.random.normal(k_rew, (BATCH,)),
+        terminated=jax.random.bernoulli(k_term, 0.2, (BATCH,)),
+        next_obs=jax.random.normal(k_next, (BATCH, *OBS_SHAPE)),
     )
 
 
 @pytest.fixture(scope="module")
 def small_agent():
-    return dueling_dqn.make_agent(OBS_SHAPE, NUM_ACTIONS, torso=(32, 16), target_period=3)
+    return jit_agent(
+        dueling_dqn.make_agent(OBS_SHAPE, NUM_ACTIONS, torso=(32, 16), target_period=3)
+    )
 
 
 def test_epsilon_schedule_paper_values():
@@ -65,7 +74,9 @@ def test_greedy_act_is_argmax(small_agent):
 
 
 def test_learn_reduces_loss_on_fixed_batch():
-    agent = dueling_dqn.make_agent(OBS_SHAPE, NUM_ACTIONS, torso=(32, 16), target_period=10**6)
+    agent = jit_agent(
+        dueling_dqn.make_agent(OBS_SHAPE, NUM_ACTIONS, torso=(32, 16), target_period=10**6)
+    )
     hp = AgentHParams.create(lr=1e-3)
     state = agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
     batch, weights = random_batch(jax.random.key(1)), jnp.ones(BATCH)
@@ -138,7 +149,9 @@ def test_jit_vmap_over_runs_with_different_hparams_and_no_recompile(small_agent)
         return small_agent.learn(state, batch, weights, hp)
 
     learn = jax.jit(jax.vmap(counted_learn))
-    batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), 3))
+    batches = jax.tree.map(
+        lambda *x: jnp.stack(x), *[random_batch(jax.random.key(i)) for i in range(3)]
+    )
     weights = jnp.ones((3, BATCH))
     new_states, td_error, metrics = learn(states, batches, weights, hp)
     new_states, td_error, metrics = learn(new_states, batches, weights, hp)
