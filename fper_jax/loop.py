@@ -1,0 +1,286 @@
+"""The generic off-policy training loop, compiled end to end with ``lax.scan``.
+
+One step: act, step the env, add the transition, sample, learn, update priorities. Every
+``eval_every`` steps: the mean return of ``eval_episodes`` greedy episodes. A run is a pure
+function of (key, HParams), so ``jax.vmap`` over a stack of both runs a whole sweep of
+seeds × mu × variants in one program, and run i of a sweep equals the same run alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from fper_jax import envs, replay
+from fper_jax.agents import ddpg, dueling_dqn, td3
+from fper_jax.agents.base import Agent, Transition
+from fper_jax.config import VARIANTS, HParams, TrainConfig, make_run_hparams, stack
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes during one run."""
+
+    agent: Any  # the agent's state (params, targets, optimizer states, update counter)
+    replay: replay.ReplayState
+    env_state: Any  # the training env's state
+    obs: jax.Array  # [*obs_shape] float32, observation to act on
+    key: jax.Array  # PRNG key of the run
+    step: jax.Array  # [] int32, env steps taken
+    episode_return: jax.Array  # [] float32, return of the current training episode so far
+
+
+class Metrics(NamedTuple):
+    """One row per evaluation ([n_evals] leading axis from ``run``)."""
+
+    step: jax.Array  # [] int32, env steps at the evaluation
+    eval_return: jax.Array  # [] float32, mean return of the greedy evaluation episodes
+    train_return: (
+        jax.Array
+    )  # [] float32, mean return of training episodes ended since the last row (nan if none)
+    loss: jax.Array  # [] float32, mean critic loss of the block's updates (nan if none)
+    finite: jax.Array  # [] bool, loss and parameters are finite
+
+
+def make_agent(config: TrainConfig, spec: envs.EnvSpec) -> Agent:
+    """The agent ``config.agent`` for an env of ``spec``."""
+    if config.agent == "dueling_dqn":
+        if not spec.is_discrete:
+            raise ValueError(f"dueling_dqn needs a discrete env; {spec.name} is continuous")
+        return dueling_dqn.make_agent(
+            spec.obs_shape,
+            spec.num_actions,
+            torso=config.hidden,
+            target_period=config.target_period,
+            eps_decay_steps=config.eps_decay_steps,
+            optimizer=config.optimizer,
+            huber_delta=config.huber_delta,
+        )
+    if spec.is_discrete:
+        raise ValueError(f"{config.agent} needs a continuous env; {spec.name} is discrete")
+    common = dict(
+        obs_shape=spec.obs_shape,
+        action_dim=spec.action_shape[0],
+        action_low=spec.action_low,
+        action_high=spec.action_high,
+        hidden=config.hidden,
+        random_steps=config.random_steps,
+        optimizer=config.optimizer,
+        huber_delta=config.huber_delta,
+    )
+    if config.agent == "ddpg":
+        return ddpg.make_agent(**common)
+    return td3.make_agent(**common, policy_delay=config.policy_delay)
+
+
+def _example_transition(spec: envs.EnvSpec) -> Transition:
+    obs = jnp.zeros(spec.obs_shape, jnp.float32)
+    if spec.is_discrete:
+        action = jnp.zeros((), jnp.int32)
+    else:
+        action = jnp.zeros(spec.action_shape, jnp.float32)
+    return Transition(obs, action, jnp.zeros(()), jnp.zeros((), bool), obs)
+
+
+def make_train(
+    config: TrainConfig, env: envs.Env | None = None, eval_env: envs.Env | None = None
+) -> tuple[Callable, Callable]:
+    """Builds the pure ``init`` and ``run`` functions of one training run.
+
+    Args:
+      config: static setting (validated here, before anything is traced).
+      env: training env (default ``envs.make(config.env)``).
+      eval_env: evaluation env (default: a second ``envs.make(config.env)``, so a bridged
+        env gets its own host pool).
+
+    Returns:
+      ``init(key, hp) -> TrainState`` and ``run(train_state, hp, n_steps) -> (TrainState,
+      Metrics)``, where ``n_steps`` is static and a multiple of ``config.eval_every`` and
+      ``Metrics`` has one row per evaluation. Both are unbatched; ``jax.vmap`` them over runs.
+    """
+    config.validate()
+    env = envs.make(config.env) if env is None else env
+    eval_env = envs.make(config.env) if eval_env is None else eval_env
+    spec = env.spec
+    agent = make_agent(config, spec)
+    example = _example_transition(spec)
+
+    def init(key: jax.Array, hp: HParams) -> TrainState:
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        env_state, obs = env.reset(k_env)
+        return TrainState(
+            agent=agent.init(k_agent, obs, hp.agent),
+            replay=replay.init(config.capacity, example),
+            env_state=env_state,
+            obs=obs,
+            key=k_run,
+            step=jnp.zeros((), jnp.int32),
+            episode_return=jnp.zeros((), jnp.float32),
+        )
+
+    def learn_or_skip(learning, agent_state, batch, hp):
+        def skip(agent_state, batch, weights, hp):
+            metrics = jax.eval_shape(agent.learn, agent_state, batch, weights, hp)[2]
+            zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+            return agent_state, jnp.zeros_like(weights), zeros
+
+        return jax.lax.cond(
+            learning, agent.learn, skip, agent_state, batch.items, batch.weights, hp
+        )
+
+    def train_step(ts: TrainState, hp: HParams):
+        key, k_act, k_env, k_sample = jax.random.split(ts.key, 4)
+        action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
+        if not spec.is_discrete:
+            action = jnp.where(jnp.isfinite(action), action, 0.0)  # a diverged run's NaNs
+        env_state, timestep = env.step(ts.env_state, action, k_env)
+        transition = Transition(
+            ts.obs, action, timestep.reward, timestep.terminated, timestep.final_obs
+        )
+        buffer = replay.add(ts.replay, transition, hp.replay)
+        progress = jnp.minimum(ts.step.astype(jnp.float32) / config.total_steps, 1.0)
+        beta = hp.beta0 + (1.0 - hp.beta0) * progress
+        batch = replay.sample(buffer, k_sample, config.batch_size, hp.replay, beta)
+        learning = ts.step + 1 >= config.learning_starts
+        agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
+        buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
+        done = timestep.terminated | timestep.truncated
+        episode_return = ts.episode_return + timestep.reward
+        ts = ts.replace(
+            agent=agent_state,
+            replay=buffer,
+            env_state=env_state,
+            obs=timestep.obs,
+            key=key,
+            step=ts.step + 1,
+            episode_return=jnp.where(done, 0.0, episode_return),
+        )
+        return ts, (done, jnp.where(done, episode_return, 0.0), learning, info["loss/critic"])
+
+    def evaluate(agent_state, hp: HParams, key: jax.Array, step: jax.Array) -> jax.Array:
+        """Mean return of ``eval_episodes`` greedy episodes, each up to the env's limit."""
+        n = config.eval_episodes
+        k_reset, k_loop = jax.random.split(key)
+        env_states, obs = jax.vmap(eval_env.reset)(jax.random.split(k_reset, n))
+
+        def body(carry):
+            t, env_states, obs, done, returns, key = carry
+            key, k_act, k_step = jax.random.split(key, 3)
+            actions = agent.act(agent_state, obs, k_act, step, hp.agent, explore=False)
+            env_states, ts = jax.vmap(eval_env.step)(
+                env_states, actions, jax.random.split(k_step, n)
+            )
+            returns = returns + jnp.where(done, 0.0, ts.reward)
+            done = done | ts.terminated | ts.truncated
+            return t + 1, env_states, ts.obs, done, returns, key
+
+        def not_finished(carry):
+            t, _, _, done, _, _ = carry
+            return (t < spec.max_episode_steps) & ~jnp.all(done)
+
+        carry = (
+            jnp.zeros((), jnp.int32),
+            env_states,
+            obs,
+            jnp.zeros(n, bool),
+            jnp.zeros(n),
+            k_loop,
+        )
+        returns = jax.lax.while_loop(not_finished, body, carry)[4]
+        return jnp.mean(returns)
+
+    def block(ts: TrainState, hp: HParams):
+        ts, (done, ended_return, learning, loss) = jax.lax.scan(
+            lambda c, _: train_step(c, hp), ts, None, length=config.eval_every
+        )
+        key, k_eval = jax.random.split(ts.key)
+        ts = ts.replace(key=key)
+        n_ended = jnp.sum(done)
+        n_learning = jnp.sum(learning)
+        params_finite = jnp.all(
+            jnp.stack(
+                [
+                    jnp.all(jnp.isfinite(x))
+                    for x in jax.tree.leaves(ts.agent)
+                    if jnp.issubdtype(x.dtype, jnp.floating)
+                ]
+            )
+        )
+        mean_loss = jnp.where(
+            n_learning > 0,
+            jnp.sum(jnp.where(learning, loss, 0.0)) / jnp.maximum(n_learning, 1),
+            jnp.nan,
+        )
+        row = Metrics(
+            step=ts.step,
+            eval_return=evaluate(ts.agent, hp, k_eval, ts.step),
+            train_return=jnp.where(
+                n_ended > 0, jnp.sum(ended_return) / jnp.maximum(n_ended, 1), jnp.nan
+            ),
+            loss=mean_loss,
+            finite=params_finite & (jnp.isfinite(mean_loss) | (n_learning == 0)),
+        )
+        return ts, row
+
+    def run(ts: TrainState, hp: HParams, n_steps: int) -> tuple[TrainState, Metrics]:
+        if n_steps % config.eval_every:
+            raise ValueError(
+                f"n_steps={n_steps} must be a multiple of eval_every={config.eval_every}"
+            )
+        return jax.lax.scan(
+            lambda c, _: block(c, hp), ts, None, length=n_steps // config.eval_every
+        )
+
+    return init, run
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Which run of a sweep: replay variant, freshness factor and seed."""
+
+    variant: str
+    mu: float
+    seed: int
+
+
+def sweep_specs(
+    variants: Sequence[str], mus: Sequence[float], seeds: Sequence[int]
+) -> list[RunSpec]:
+    """The flat runs axis: variants × mu × seeds, in that order.
+
+    Variants that do not use mu (uniform, per, cer) appear once per seed with mu = 1.0, so a
+    grid over mu does not repeat identical runs.
+    """
+    specs = []
+    for variant in variants:
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+        variant_mus = mus if VARIANTS[variant]["fresh"] else (1.0,)
+        for mu in variant_mus:
+            specs.extend(RunSpec(variant, float(mu), int(seed)) for seed in seeds)
+    return specs
+
+
+def sweep_inputs(config: TrainConfig, specs: Sequence[RunSpec]) -> tuple[jax.Array, HParams]:
+    """Stacked [R] keys and HParams of a sweep; run i's key depends on its seed alone."""
+    keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in specs])
+    hps = stack([make_run_hparams(config, s.variant, s.mu) for s in specs])
+    return keys, hps
+
+
+def make_sweep(config: TrainConfig, **env_kwargs) -> tuple[Callable, Callable]:
+    """``jax.jit(jax.vmap(...))`` of ``init`` and ``run`` over a leading runs axis.
+
+    Returns:
+      ``init(keys [R], hps [R]) -> TrainState [R]`` and ``run(states [R], hps [R], n_steps)
+      -> (TrainState [R], Metrics [R, n_evals])`` (n_steps static).
+    """
+    init, run = make_train(config, **env_kwargs)
+    batched_init = jax.jit(jax.vmap(init))
+    batched_run = jax.jit(jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0)
+    return batched_init, batched_run
