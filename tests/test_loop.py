@@ -1,0 +1,118 @@
+"""The compiled training loop: reproducible seeds, sweeps equal to lone runs, real learning."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from fper_jax import loop, presets
+from fper_jax.config import make_run_hparams
+
+TINY = dataclasses.replace(
+    presets.CARTPOLE,
+    hidden=(32, 32),
+    total_steps=600,
+    eval_every=200,
+    eval_episodes=3,
+    capacity=300,
+    learning_starts=100,
+    target_period=50,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep():
+    """One compiled sweep: fper_lp seeds 0, 1, 0 and per seed 1 (runs axis of 4)."""
+    specs = [
+        loop.RunSpec("fper_lp", 0.9, 0),
+        loop.RunSpec("fper_lp", 0.9, 1),
+        loop.RunSpec("fper_lp", 0.9, 0),
+        loop.RunSpec("per", 1.0, 1),
+    ]
+    keys, hps = loop.sweep_inputs(TINY, specs)
+    init, run = loop.make_sweep(TINY)
+    states, metrics = run(init(keys, hps), hps, TINY.total_steps)
+    return specs, jax.device_get(states), jax.device_get(metrics)
+
+
+def leaves_equal(a, b):
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def run_slice(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def test_same_seed_same_run_and_different_seeds_differ(tiny_sweep):
+    _, states, metrics = tiny_sweep
+    assert leaves_equal(run_slice(states, 0), run_slice(states, 2))
+    assert leaves_equal(run_slice(metrics, 0), run_slice(metrics, 2))
+    first_layer = jax.tree.leaves(states.agent.params)[0]
+    assert not np.array_equal(first_layer[0], first_layer[1])
+    assert not np.array_equal(states.replay.items.obs[0], states.replay.items.obs[1])
+
+
+def test_run_in_sweep_equals_run_alone(tiny_sweep):
+    specs, states, metrics = tiny_sweep
+    init, run = loop.make_train(TINY)
+    hp = make_run_hparams(TINY, specs[1].variant, specs[1].mu)
+    state = jax.jit(init)(jax.random.PRNGKey(specs[1].seed), hp)
+    state, alone = jax.jit(run, static_argnums=2)(state, hp, TINY.total_steps)
+    alone = jax.device_get(alone)
+    np.testing.assert_allclose(alone.eval_return, metrics.eval_return[1], rtol=1e-5)
+    np.testing.assert_allclose(alone.loss, metrics.loss[1], rtol=1e-4)
+    np.testing.assert_array_equal(
+        np.asarray(state.replay.items.action), states.replay.items.action[1]
+    )
+
+
+def test_metrics_rows_and_learning_start(tiny_sweep):
+    _, states, metrics = tiny_sweep
+    np.testing.assert_array_equal(metrics.step[0], [200, 400, 600])
+    assert metrics.finite.all()
+    assert np.isfinite(metrics.loss).all()
+    assert np.all(states.step == TINY.total_steps)
+    # updates happen from learning_starts on: the replay counts add up to B per update
+    updates = TINY.total_steps - TINY.learning_starts + 1
+    assert int(states.replay.count[3].sum()) <= updates * TINY.batch_size
+    assert int(states.agent.update_count[3]) == updates
+    # the pointer variant kept replacing low-|td| slots, PER wrote cyclically
+    assert int(states.replay.cursor[3]) == TINY.total_steps % TINY.capacity
+    assert int(states.replay.cursor[0]) == 0
+
+
+def test_terminal_transitions_are_stored_with_their_final_obs(tiny_sweep):
+    _, states, _ = tiny_sweep
+    items = states.replay.items
+    terminated = items.terminated[0]
+    assert terminated.any()
+    # a terminal next_obs is outside CartPole's bounds (|x| > 2.4 or |theta| > 12 degrees)
+    final = items.next_obs[0][terminated]
+    assert np.all((np.abs(final[:, 0]) > 2.4) | (np.abs(final[:, 2]) > 12 * 2 * np.pi / 360))
+    # and every non-terminal transition chains: next_obs is within bounds
+    inside = items.next_obs[0][~terminated]
+    assert np.all((np.abs(inside[:, 0]) <= 2.4) & (np.abs(inside[:, 2]) <= 12 * 2 * np.pi / 360))
+
+
+def test_bad_config_is_rejected_before_tracing():
+    with pytest.raises(ValueError, match="batch_size"):
+        loop.make_train(dataclasses.replace(TINY, batch_size=1000))
+    with pytest.raises(ValueError, match="multiple of eval_every"):
+        loop.make_train(dataclasses.replace(TINY, total_steps=650))
+    with pytest.raises(ValueError, match="unknown variant"):
+        loop.sweep_specs(["fperr"], [0.9], [0])
+
+
+def test_sweep_specs_do_not_repeat_mu_free_variants():
+    specs = loop.sweep_specs(["per", "fper"], [0.8, 0.9], [0, 1])
+    assert [(s.variant, s.mu) for s in specs[:2]] == [("per", 1.0)] * 2
+    assert [(s.variant, s.mu, s.seed) for s in specs[2:]] == [
+        ("fper", 0.8, 0),
+        ("fper", 0.8, 1),
+        ("fper", 0.9, 0),
+        ("fper", 0.9, 1),
+    ]
