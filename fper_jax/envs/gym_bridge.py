@@ -122,13 +122,25 @@ class _HostPool:
         generation = np.full(batch_shape, self.generation, np.int32)
         return obs.reshape(*batch_shape, *self.spec.obs_shape), slots, generation
 
-    def step(self, slots, generation, ticks, actions):
-        slots, generation, ticks, actions = (
-            np.asarray(array) for array in (slots, generation, ticks, actions)
-        )
-        batch_shape = slots.shape
-        slots, ticks = slots.reshape(-1), ticks.reshape(-1)
-        actions = actions.reshape(slots.size, *self.spec.action_shape)
+    def step(self, state_ints, continuous_actions=None):
+        """Steps every run of the batch once.
+
+        Args:
+          state_ints: [*B, 3] int32 (slot, generation, tick), or [*B, 4] with the discrete
+            action appended.
+          continuous_actions: [*B, action_dim] float32 for continuous envs, else None.
+        Returns:
+          obs_pair [*B, 2, *obs_shape] float32 (obs, final_obs), reward [*B] float32,
+          flags [*B, 3] int32 (terminated, truncated, tick after this step).
+        """
+        state_ints = np.asarray(state_ints)  # the callback receives jax Arrays
+        batch_shape = state_ints.shape[:-1]
+        state_ints = state_ints.reshape(-1, state_ints.shape[-1])
+        slots, generation, ticks = state_ints[:, 0], state_ints[:, 1], state_ints[:, 2]
+        if continuous_actions is None:
+            actions = state_ints[:, 3]
+        else:
+            actions = np.asarray(continuous_actions).reshape(slots.size, *self.spec.action_shape)
         if np.any(generation != self.generation) or np.any(ticks != self.ticks[slots]):
             raise RuntimeError(
                 f"{self.spec.name}: stepped with a stale env state (pool generation "
@@ -136,31 +148,28 @@ class _HostPool:
                 "live batch of env states per Env and make a separate Env for evaluation"
             )
         num_rows = slots.size
-        obs = np.empty((num_rows, *self.spec.obs_shape), np.float32)
-        final_obs = np.empty_like(obs)
+        obs_pair = np.empty((num_rows, 2, *self.spec.obs_shape), np.float32)
         reward = np.empty(num_rows, np.float32)
-        terminated = np.empty(num_rows, np.bool_)
-        truncated = np.empty(num_rows, np.bool_)
+        flags = np.zeros((num_rows, 3), np.int32)
         envs = self.envs
         for row in range(num_rows):
             env = envs[slots[row]]
             step_obs, step_reward, step_terminated, step_truncated, _ = env.step(actions[row])
-            final_obs[row] = step_obs
+            obs_pair[row, 1] = step_obs
             reward[row] = step_reward
-            terminated[row] = step_terminated
-            truncated[row] = step_truncated and not step_terminated
-            if step_terminated or step_truncated:
+            if step_terminated:
+                flags[row, 0] = 1
                 step_obs = env.reset()[0]
-            obs[row] = step_obs
+            elif step_truncated:
+                flags[row, 1] = 1
+                step_obs = env.reset()[0]
+            obs_pair[row, 0] = step_obs
         self.ticks[slots] += 1
-        shape = lambda array: array.reshape(*batch_shape, *array.shape[1:])
+        flags[:, 2] = ticks + 1
         return (
-            shape(obs),
-            shape(reward),
-            shape(terminated),
-            shape(truncated),
-            shape(final_obs),
-            shape(ticks + 1),
+            obs_pair.reshape(*batch_shape, *obs_pair.shape[1:]),
+            reward.reshape(batch_shape),
+            flags.reshape(*batch_shape, 3),
         )
 
 
@@ -191,7 +200,6 @@ def make_gym_env(
     pool = _HostPool(env_id, make_kwargs, first_env, spec)
     obs_struct = jax.ShapeDtypeStruct(spec.obs_shape, jnp.float32)
     int_struct = jax.ShapeDtypeStruct((), jnp.int32)
-    action_dtype = jnp.int32 if spec.is_discrete else jnp.float32
 
     def reset(key: jax.Array) -> tuple[GymBridgeState, jax.Array]:
         obs, slot, generation = jax.pure_callback(
@@ -206,23 +214,31 @@ def make_gym_env(
         state: GymBridgeState, action: jax.Array, key: jax.Array
     ) -> tuple[GymBridgeState, TimeStep]:
         del key  # host envs draw their next start states from their own seeded generators
-        obs, reward, terminated, truncated, final_obs, tick = jax.pure_callback(
+        # Inputs are packed into as few arrays as possible: pure_callback copies each input to
+        # a fresh CPU jax Array, about 20 us apiece on a 2-core CPU.
+        state_ints = jnp.stack([state.slot, state.generation, state.tick])
+        if spec.is_discrete:
+            callback_args = (jnp.append(state_ints, jnp.asarray(action, jnp.int32)),)
+        else:
+            callback_args = (state_ints, jnp.asarray(action, jnp.float32))
+        obs_pair, reward, flags = jax.pure_callback(
             pool.step,
             (
-                obs_struct,
+                jax.ShapeDtypeStruct((2, *spec.obs_shape), jnp.float32),
                 jax.ShapeDtypeStruct((), jnp.float32),
-                jax.ShapeDtypeStruct((), jnp.bool_),
-                jax.ShapeDtypeStruct((), jnp.bool_),
-                obs_struct,
-                int_struct,
+                jax.ShapeDtypeStruct((3,), jnp.int32),
             ),
-            state.slot,
-            state.generation,
-            state.tick,
-            jnp.asarray(action, action_dtype),
+            *callback_args,
             vmap_method="broadcast_all",
         )
-        next_state = GymBridgeState(state.slot, state.generation, tick)
-        return next_state, TimeStep(obs, reward, terminated, truncated, final_obs)
+        next_state = GymBridgeState(state.slot, state.generation, flags[2])
+        timestep = TimeStep(
+            obs=obs_pair[0],
+            reward=reward,
+            terminated=flags[0].astype(jnp.bool_),
+            truncated=flags[1].astype(jnp.bool_),
+            final_obs=obs_pair[1],
+        )
+        return next_state, timestep
 
     return Env(spec=spec, reset=reset, step=step)

@@ -99,9 +99,9 @@ def test_one_host_call_per_step_for_the_whole_batch(monkeypatch):
     calls = []
     original_step = gym_bridge._HostPool.step
 
-    def counting_step(pool, slots, *args):
-        calls.append(np.shape(slots))
-        return original_step(pool, slots, *args)
+    def counting_step(pool, state_ints, *args):
+        calls.append(np.shape(state_ints)[:-1])
+        return original_step(pool, state_ints, *args)
 
     monkeypatch.setattr(gym_bridge._HostPool, "step", counting_step)
     env = envs.make("gym:CartPole-v1")
