@@ -1,0 +1,545 @@
+"""Benchmark of one DQN replay step: add 1 transition, sample B, update B priorities.
+
+Buffers compared, each on a pre-filled buffer of N slots (prefill time not counted):
+
+* ``fper_jax``: FPER + lifetime pointer (``make_hparams(mu=0.9, lifetime_pointer=True)``) inside
+  a jitted ``lax.scan``; optionally for several tree branchings K (``--branching``).
+* ``fper_jax xR``: the same step ``vmap``-ed over R independent runs (``--runs``); steps/s is the
+  aggregate over the R runs.
+* ``flashbax``: flashbax 0.1.3 ``make_prioritised_flat_buffer`` (add / sample / set_priorities)
+  inside a jitted ``lax.scan``, with ``device`` set to the JAX backend in use.
+* ``cpprb``: cpprb 11.0 ``PrioritizedReplayBuffer`` in a Python loop (add, sample,
+  update_priorities).
+
+The transition is a CartPole DQN one: obs f32[4], action i32, reward f32, terminated bool,
+next_obs f32[4]. The TD error fed back is a cheap function of the sampled items, times the IS
+weights, so nothing in the step is dead code. Prefills are built directly (vectorised), with the
+same random priorities for all three buffers.
+
+Every JAX program is compiled and run once before timing. A timing is ``k`` back-to-back calls of
+a scan of ``--chunk`` steps (the buffer state is donated, so it never leaves the device), ended by
+``block_until_ready``; ``k`` is picked so one timing lasts >= ``--seconds``; the best of
+``--repeats`` timings is reported.
+
+Usage::
+
+    python experiments/benchmarks/replay.py                   # full default run
+    python experiments/benchmarks/replay.py --quick           # small, for a 2-core CPU
+    python experiments/benchmarks/replay.py --branching 2,8,32,128 --substeps
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+try:
+    from fper_jax import replay
+except ModuleNotFoundError:  # run as a plain script: make the repository root importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    from fper_jax import replay
+from fper_jax.replay import sum_tree
+
+ALPHA = 0.6
+BETA = 0.4
+EPS = 1e-6
+MU = 0.9
+GAMMA = 0.99
+
+
+# ----------------------------------------------------------------------------- transitions
+
+
+def example_transition() -> dict[str, jax.Array]:
+    """One CartPole DQN transition (shapes and dtypes only)."""
+    return {
+        "obs": jnp.zeros((4,), jnp.float32),
+        "action": jnp.zeros((), jnp.int32),
+        "reward": jnp.zeros((), jnp.float32),
+        "terminated": jnp.zeros((), bool),
+        "next_obs": jnp.zeros((4,), jnp.float32),
+    }
+
+
+def step_transition(t: jax.Array) -> dict[str, jax.Array]:
+    """A cheap, step-dependent transition, so each add writes fresh values."""
+    tf = t.astype(jnp.float32)
+    obs = jnp.sin(0.01 * tf + jnp.arange(4, dtype=jnp.float32))
+    return {
+        "obs": obs,
+        "action": (t % 2).astype(jnp.int32),
+        "reward": jnp.ones((), jnp.float32),
+        "terminated": t % 200 == 199,
+        "next_obs": obs + 0.01,
+    }
+
+
+def random_transitions(key: jax.Array, n: int) -> dict[str, jax.Array]:
+    """``n`` random transitions, every leaf [n, ...]."""
+    k_obs, k_act, k_rew, k_term, k_next = jax.random.split(key, 5)
+    return {
+        "obs": jax.random.normal(k_obs, (n, 4), jnp.float32),
+        "action": jax.random.randint(k_act, (n,), 0, 2, jnp.int32),
+        "reward": jax.random.uniform(k_rew, (n,), jnp.float32),
+        "terminated": jax.random.bernoulli(k_term, 0.05, (n,)),
+        "next_obs": jax.random.normal(k_next, (n, 4), jnp.float32),
+    }
+
+
+def td_error(items: dict[str, Any], xp: Any = jnp) -> Any:
+    """A stand-in TD error, [B]: r + gamma (1 - d) sum(s') - sum(s) / 2 (jnp or numpy)."""
+    reward = xp.reshape(items["reward"], (-1,))
+    not_done = 1.0 - xp.reshape(items["terminated"], (-1,)).astype(xp.float32)
+    return reward + GAMMA * not_done * items["next_obs"].sum(-1) - 0.5 * items["obs"].sum(-1)
+
+
+def prefill_data(n: int, seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Host copies of the prefill: transitions, |td| and FPER priorities mu^1 |td| + eps."""
+    items = jax.device_get(jax.jit(random_transitions, static_argnums=1)(
+        jax.random.PRNGKey(seed), n))
+    td_abs = np.abs(np.asarray(td_error(items, np))).astype(np.float32)
+    priority = (MU * td_abs + EPS).astype(np.float32)
+    return items, td_abs, priority
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def _block(tree: Any) -> None:
+    jax.tree.map(lambda x: x.block_until_ready(), tree)
+
+
+def time_calls(run: Callable[[Any], Any], carry: Any, steps_per_call: int, seconds: float,
+               repeats: int) -> tuple[float, Any]:
+    """Best steps/s of ``k`` back-to-back ``carry = run(carry)`` calls (after one warm-up)."""
+    t0 = time.perf_counter()
+    carry = run(carry)  # compile + first run
+    _block(carry)
+    t1 = time.perf_counter()
+    carry = run(carry)
+    _block(carry)
+    t_call = max(time.perf_counter() - t1, 1e-6)
+    del t0
+    calls = max(1, math.ceil(seconds / t_call))
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            carry = run(carry)
+        _block(carry)
+        best = min(best, time.perf_counter() - start)
+    return calls * steps_per_call / best, carry
+
+
+# ----------------------------------------------------------------------------- fper_jax
+
+
+def fper_hparams() -> replay.ReplayHParams:
+    return replay.make_hparams(mu=MU, alpha=ALPHA, eps=EPS, lifetime_pointer=True)
+
+
+def fper_build(items: Any, td_abs: jax.Array, priority: jax.Array, capacity: int,
+               branching: int, chunk: int = 4096) -> replay.ReplayState:
+    """A full buffer, as if ``capacity`` adds each had one TD update; trees via ``sum_tree``.
+
+    Traceable (jit / vmap it); the trees are written ``chunk`` leaves at a time.
+    """
+    state = replay.init(capacity, example_transition(), branching)
+    lay = state.layout
+    scaled = priority**ALPHA
+    chunk = min(chunk, capacity)
+    n_chunks = -(-capacity // chunk)
+    # pad with the last leaf: duplicates carry equal values, as the tree functions require
+    index = jnp.minimum(jnp.arange(n_chunks * chunk, dtype=jnp.int32), capacity - 1)
+
+    def write(trees, idx):
+        sums, mins, tds, args = trees
+        sums = sum_tree.update_sum(sums, lay, idx, scaled[idx])
+        mins = sum_tree.update_min(mins, lay, idx, scaled[idx])
+        tds, args = sum_tree.update_argmin(tds, args, lay, idx, td_abs[idx])
+        return (sums, mins, tds, args), None
+
+    trees = (state.sum_tree, state.min_tree, state.td_tree, state.td_argmin)
+    (sums, mins, tds, args), _ = jax.lax.scan(write, trees, index.reshape(n_chunks, chunk))
+    return state.replace(
+        items=items,
+        priority=priority,
+        td_abs=td_abs,
+        count=jnp.ones((capacity,), jnp.int32),
+        sum_tree=sums,
+        min_tree=mins,
+        td_tree=tds,
+        td_argmin=args,
+        max_priority=jnp.maximum(1.0, jnp.max(priority)),
+        max_td_abs=jnp.maximum(1.0, jnp.max(td_abs)),
+        pointer=sum_tree.root(args),
+        cursor=jnp.zeros((), jnp.int32),
+        size=jnp.asarray(capacity, jnp.int32),
+        newest=jnp.asarray(capacity - 1, jnp.int32),
+    )
+
+
+def fper_step(state: replay.ReplayState, key: jax.Array, t: jax.Array, batch: int,
+              hp: replay.ReplayHParams) -> tuple[replay.ReplayState, jax.Array]:
+    """add 1, sample ``batch``, update ``batch``; returns the new state and sum(td)."""
+    state = replay.add(state, step_transition(t), hp)
+    sample = replay.sample(state, key, batch, hp, BETA)
+    td = td_error(sample.items) * sample.weights
+    state = replay.update(state, sample.indices, td, hp)
+    return state, jnp.sum(td)
+
+
+def make_fper_run(batch: int, chunk: int, runs: int | None) -> Callable[[Any], Any]:
+    """Jitted ``carry -> carry`` doing ``chunk`` steps (vmapped over ``runs`` if not None)."""
+    hp = fper_hparams()
+
+    def run(carry):
+        def body(c, _):
+            state, key, t, acc = c
+            key, k_sample = jax.random.split(key)
+            state, td_sum = fper_step(state, k_sample, t, batch, hp)
+            return (state, key, t + 1, acc + td_sum), None
+
+        carry, _ = jax.lax.scan(body, carry, None, length=chunk)
+        return carry
+
+    if runs is not None:
+        run = jax.vmap(run)
+    return jax.jit(run, donate_argnums=0)
+
+
+def bench_fper(capacity: int, batch: int, branching: int, args: argparse.Namespace,
+               runs: int | None = None) -> float:
+    items, td_abs, priority = prefill_data(capacity)
+    if runs is None:
+        build = jax.jit(fper_build, static_argnums=(3, 4))
+        state = build(items, td_abs, priority, capacity, branching)
+        carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
+    else:
+        # every run gets its own permutation of the same prefill, and its own key
+        perms = jax.vmap(lambda k: jax.random.permutation(k, capacity))(
+            jax.random.split(jax.random.PRNGKey(2), runs))
+
+        def build_one(perm):
+            return fper_build(jax.tree.map(lambda x: jnp.asarray(x)[perm], items),
+                              jnp.asarray(td_abs)[perm], jnp.asarray(priority)[perm],
+                              capacity, branching)
+
+        state = jax.jit(jax.vmap(build_one))(perms)
+        carry = (state, jax.random.split(jax.random.PRNGKey(1), runs),
+                 jnp.zeros((runs,), jnp.int32), jnp.zeros((runs,)))
+    _block(carry)
+    run = make_fper_run(batch, args.chunk, runs)
+    rate, _ = time_calls(run, carry, args.chunk * (runs or 1), args.seconds, args.repeats)
+    return rate
+
+
+def bench_fper_substeps(capacity: int, batch: int, branching: int,
+                        args: argparse.Namespace) -> dict[str, float]:
+    """Steps/s of add only, sample only and update only (random indices) at one setting."""
+    hp = fper_hparams()
+    items, td_abs, priority = prefill_data(capacity)
+    build = jax.jit(fper_build, static_argnums=(3, 4))
+    chunk = args.chunk
+
+    def add_body(c, _):
+        state, key, t, acc = c
+        return (replay.add(state, step_transition(t), hp), key, t + 1, acc), None
+
+    def sample_body(c, _):
+        state, key, t, acc = c
+        key, k = jax.random.split(key)
+        s = replay.sample(state, k, batch, hp, BETA)
+        return (state, key, t + 1, acc + jnp.sum(td_error(s.items) * s.weights)), None
+
+    def update_body(c, _):
+        state, key, t, acc = c
+        key, k = jax.random.split(key)
+        idx = jax.random.randint(k, (batch,), 0, capacity)
+        td = jnp.sin(idx.astype(jnp.float32) + acc)
+        return (replay.update(state, idx, td, hp), key, t + 1, acc + 1e-3), None
+
+    out = {}
+    for name, body in (("add", add_body), ("sample", sample_body), ("update", update_body)):
+        state = build(items, td_abs, priority, capacity, branching)
+        carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
+        run = jax.jit(lambda c, body=body: jax.lax.scan(body, c, None, length=chunk)[0],
+                      donate_argnums=0)
+        out[name], _ = time_calls(run, carry, chunk, args.seconds, args.repeats)
+    return out
+
+
+# ----------------------------------------------------------------------------- flashbax
+
+
+def flashbax_buffer(capacity: int, batch: int):
+    import flashbax as fbx
+
+    device = jax.default_backend()
+    device = device if device in ("cpu", "gpu", "tpu") else "cpu"
+    return fbx.make_prioritised_flat_buffer(
+        max_length=capacity, min_length=1, sample_batch_size=batch,
+        priority_exponent=ALPHA, device=device)
+
+
+def flashbax_build(buffer, items: dict[str, np.ndarray], priority: np.ndarray):
+    """A full flashbax state after ``capacity`` adds, built directly (O(N), no adds).
+
+    After exactly N single adds the cursor is back at 0 and the item starting at slot N - 1 (it
+    would wrap onto the oldest slot 0) is invalid, with priority 0; every other item i holds
+    p_i^alpha. ``check_flashbax_build`` verifies this layout against real adds.
+    """
+    capacity = priority.shape[0]
+    state = buffer.init(jax.tree.map(lambda x: x[0], items))
+    tree = state.sum_tree_state
+    depth = tree.tree_depth
+    level = np.zeros(2**depth, np.float64)
+    level[:capacity] = priority.astype(np.float64) ** ALPHA
+    level[capacity - 1] = 0.0
+    levels = [level]
+    while levels[-1].shape[0] > 1:
+        levels.append(levels[-1].reshape(-1, 2).sum(-1))
+    nodes = np.concatenate(levels[::-1]).astype(np.asarray(tree.nodes).dtype)
+    assert nodes.shape == tree.nodes.shape, (nodes.shape, tree.nodes.shape)
+    tree = tree.replace(nodes=jnp.asarray(nodes),
+                        max_recorded_priority=jnp.asarray(max(1.0, float(priority.max())),
+                                                          tree.max_recorded_priority.dtype))
+    experience = jax.tree.map(lambda buf, x: jnp.asarray(x, buf.dtype)[None], state.experience,
+                              items)
+    return state.replace(
+        experience=experience,
+        sum_tree_state=tree,
+        current_index=jnp.zeros_like(state.current_index),
+        is_full=jnp.ones_like(state.is_full),
+        running_index=jnp.asarray(capacity, state.running_index.dtype),
+    )
+
+
+def check_flashbax_build(capacity: int = 40) -> None:
+    """The direct flashbax prefill equals ``capacity`` real adds (all priorities = 1)."""
+    buffer = flashbax_buffer(capacity, 4)
+    items = jax.device_get(random_transitions(jax.random.PRNGKey(3), capacity))
+    state = buffer.init(jax.tree.map(lambda x: x[0], items))
+
+    def add(s, x):
+        return buffer.add(s, x), None
+
+    real, _ = jax.jit(lambda s, xs: jax.lax.scan(add, s, xs))(state, items)
+    direct = flashbax_build(buffer, items, np.ones(capacity, np.float32))
+    for a, b in zip(jax.tree.leaves(real), jax.tree.leaves(direct), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+
+
+def make_flashbax_run(buffer, chunk: int, capacity: int) -> Callable[[Any], Any]:
+    def run(carry):
+        def body(c, _):
+            state, key, t, acc = c
+            key, k_sample = jax.random.split(key)
+            state = buffer.add(state, step_transition(t))
+            sample = buffer.sample(state, k_sample)
+            weights = (capacity * sample.probabilities) ** -BETA
+            weights = weights / jnp.max(weights)
+            td = td_error(sample.experience.first) * weights
+            state = buffer.set_priorities(state, sample.indices, jnp.abs(td) + EPS)
+            return (state, key, t + 1, acc + jnp.sum(td)), None
+
+        carry, _ = jax.lax.scan(body, carry, None, length=chunk)
+        return carry
+
+    return jax.jit(run, donate_argnums=0)
+
+
+def bench_flashbax(capacity: int, batch: int, args: argparse.Namespace) -> float | str:
+    start = time.perf_counter()
+    items, _, priority = prefill_data(capacity)
+    buffer = flashbax_buffer(capacity, batch)
+    state = flashbax_build(buffer, items, priority)
+    _block(state)
+    prefill_s = time.perf_counter() - start
+    if prefill_s > args.peer_cap:
+        return f"skipped (prefill > {args.peer_cap:.0f} s)"
+    carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
+    run = make_flashbax_run(buffer, args.chunk, capacity)
+    rate, _ = time_calls(run, carry, args.chunk, args.seconds, args.repeats)
+    return rate
+
+
+# ----------------------------------------------------------------------------- cpprb
+
+
+def bench_cpprb(capacity: int, batch: int, args: argparse.Namespace) -> float:
+    import cpprb
+
+    items, _, priority = prefill_data(capacity)
+    rb = cpprb.PrioritizedReplayBuffer(
+        capacity,
+        {"obs": {"shape": 4, "dtype": np.float32}, "act": {"dtype": np.int32},
+         "rew": {"dtype": np.float32}, "next_obs": {"shape": 4, "dtype": np.float32},
+         "done": {"dtype": np.bool_}},
+        alpha=ALPHA, eps=EPS)
+    rb.add(obs=items["obs"], act=items["action"], rew=items["reward"],
+           next_obs=items["next_obs"], done=items["terminated"], priorities=priority)
+    fresh = jax.device_get(jax.vmap(step_transition)(jnp.arange(1024)))
+    stream = [{k: fresh[name][i] for k, name in
+               (("obs", "obs"), ("act", "action"), ("rew", "reward"),
+                ("next_obs", "next_obs"), ("done", "terminated"))} for i in range(1024)]
+
+    def steps(n: int) -> float:
+        acc = 0.0
+        for i in range(n):
+            rb.add(**stream[i % 1024])
+            s = rb.sample(batch, beta=BETA)
+            td = td_error({"obs": s["obs"], "reward": s["rew"], "terminated": s["done"],
+                           "next_obs": s["next_obs"]}, np) * s["weights"]
+            rb.update_priorities(s["indexes"], np.abs(td) + EPS)
+            acc += float(td[0])
+        return acc
+
+    steps(200)  # warm-up
+    t0 = time.perf_counter()
+    steps(200)
+    per_step = max((time.perf_counter() - t0) / 200, 1e-7)
+    n = max(200, math.ceil(args.seconds / per_step))
+    best = math.inf
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        steps(n)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _fmt_rate(x: float | str) -> str:
+    return x if isinstance(x, str) else f"{x:,.0f}"
+
+
+def _fmt_ratio(x: float | str, ref: float | str | None) -> str:
+    if isinstance(x, str) or ref is None or isinstance(ref, str):
+        return "–"
+    return f"{x / ref:.2f}x"
+
+
+def header() -> str:
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", str(dev))
+    lines = [
+        "# Replay step benchmark: add 1, sample B, update B",
+        "",
+        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"- device: {jax.default_backend()} / {kind} (x{jax.device_count()}); host "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        f"- jax {jax.__version__}, jaxlib {getattr(jax.lib, '__version__', '?')}, "
+        f"python {platform.python_version()}, fper_jax from {os.path.dirname(replay.__file__)}",
+        f"- command: {' '.join(sys.argv)}",
+    ]
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", default="1e3,1e4,1e5,1e6", help="buffer capacities N")
+    p.add_argument("--batches", default="32,256", help="batch sizes B")
+    p.add_argument("--peers", default="flashbax,cpprb", help="comma list, '' for none")
+    p.add_argument("--branching", default=str(sum_tree.DEFAULT_BRANCHING),
+                   help="fper_jax tree branchings K, e.g. 2,8,32,128")
+    p.add_argument("--runs", type=int, default=None,
+                   help="R for the vmapped fper_jax row (default 1024 on GPU/TPU, 64 on CPU; "
+                        "0 to skip)")
+    p.add_argument("--runs-at", default="1e4x32", help="NxB settings for the vmapped row")
+    p.add_argument("--seconds", type=float, default=0.5, help="min length of one timing")
+    p.add_argument("--repeats", type=int, default=3, help="timings per setting; best reported")
+    p.add_argument("--chunk", type=int, default=128, help="steps per jitted scan call")
+    p.add_argument("--peer-cap", type=float, default=60.0,
+                   help="skip flashbax where its prefill takes longer (s)")
+    p.add_argument("--substeps", action="store_true",
+                   help="also time fper_jax add / sample / update alone for each K")
+    p.add_argument("--quick", action="store_true",
+                   help="short timings and small R (a smoke run on a small CPU)")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.seconds, args.repeats, args.chunk = 0.1, 1, 32
+        if args.runs is None:
+            args.runs = 8
+    if args.runs is None:
+        args.runs = 64 if jax.default_backend() == "cpu" else 1024
+    return args
+
+
+def _ints(text: str) -> list[int]:
+    return [int(float(x)) for x in text.split(",") if x.strip()]
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    sizes, batches, ks = _ints(args.sizes), _ints(args.batches), _ints(args.branching)
+    peers = [x.strip() for x in args.peers.split(",") if x.strip()]
+    runs_at = [tuple(_ints(s.replace("x", ","))) for s in args.runs_at.split(",") if s]
+    print(header(), flush=True)
+    print(flush=True)
+    if "flashbax" in peers:
+        check_flashbax_build()
+
+    rows: list[tuple[str, int, int, float | str]] = []
+
+    def log(name, n, b, rate):
+        rows.append((name, n, b, rate))
+        print(f"  {name:>18} N={n:>8,} B={b:>4}: {_fmt_rate(rate)} steps/s", flush=True)
+
+    for n in sizes:
+        for b in batches:
+            if "cpprb" in peers:
+                log("cpprb", n, b, bench_cpprb(n, b, args))
+            if "flashbax" in peers:
+                log("flashbax", n, b, bench_flashbax(n, b, args))
+            for k in ks:
+                log(f"fper_jax K={k}", n, b, bench_fper(n, b, k, args))
+            if args.runs and (n, b) in runs_at:
+                k = sum_tree.DEFAULT_BRANCHING if sum_tree.DEFAULT_BRANCHING in ks else ks[0]
+                log(f"fper_jax K={k} x{args.runs}", n, b,
+                    bench_fper(n, b, k, args, runs=args.runs))
+
+    print()
+    print("| buffer | N | B | steps/s | vs cpprb | vs flashbax |")
+    print("|---|---:|---:|---:|---:|---:|")
+    refs = {(name, n, b): r for name, n, b, r in rows}
+    for name, n, b, rate in rows:
+        print(f"| {name} | {n:,} | {b} | {_fmt_rate(rate)} | "
+              f"{_fmt_ratio(rate, refs.get(('cpprb', n, b)))} | "
+              f"{_fmt_ratio(rate, refs.get(('flashbax', n, b)))} |")
+    print("\nfper_jax xR rows are aggregate steps/s over R vmapped runs.")
+
+    fper = [r for r in rows if r[0].startswith("fper_jax") and " x" not in r[0]]
+    if fper and len(sizes) > 1:
+        print("\nScaling, steps/s at the smallest N over steps/s at the largest N:")
+        for name in dict.fromkeys(r[0] for r in fper):
+            for b in batches:
+                got = {n: r for nm, n, bb, r in fper if nm == name and bb == b}
+                lo, hi = min(got), max(got)
+                print(f"  {name} B={b}: N={lo:,} -> N={hi:,}: {got[lo] / got[hi]:.2f}x slower")
+
+    if args.substeps:
+        print("\n| K | N | B | add only | sample only | update only | (steps/s) |")
+        print("|---:|---:|---:|---:|---:|---:|---|")
+        for k in ks:
+            for n in sizes:
+                for b in batches:
+                    sub = bench_fper_substeps(n, b, k, args)
+                    print(f"| {k} | {n:,} | {b} | {sub['add']:,.0f} | {sub['sample']:,.0f} | "
+                          f"{sub['update']:,.0f} | |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
