@@ -1,0 +1,255 @@
+"""The command-line trainer: ``python -m fper_jax.train env=cartpole key=value ...``.
+
+The whole grid (variant × mu × seeds) is one vmapped program (`fper_jax.loop.make_sweep`),
+called in chunks of ``checkpoint_every`` env steps; between chunks the host shows progress,
+saves an orbax checkpoint of the full sweep state and rewrites ``metrics.csv`` and
+``summary.json``. ``resume=<run folder>`` continues from the last checkpoint and gives the same
+metrics as an uninterrupted run. See `fper_jax.cli_config` for the keys (``--help``).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fper_jax import results
+from fper_jax.cli_config import CONFIG_FILE, Plan, UsageError, help_text, resolve
+from fper_jax.config import HParams, TrainConfig
+
+CHECKPOINT_DIR = "checkpoints"
+METRICS_FILE = "metrics.csv"
+SUMMARY_FILE = "summary.json"
+CURVES_FILE = "curves.png"
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_sweep(config: TrainConfig) -> tuple[Callable, Callable]:
+    from fper_jax import loop
+
+    return loop.make_sweep(config)
+
+
+def build_sweep(plan: Plan) -> tuple[Callable, Callable]:
+    """The jitted ``(init, run)`` of ``plan``'s sweep; host-side setup only, nothing compiles.
+
+    Pure-JAX envs share one compiled sweep per `TrainConfig` within a process; a bridged env
+    gets fresh host pools each time. Raises `UsageError` where the setting cannot be built
+    (e.g. an agent that does not fit the env's action space).
+    """
+    from fper_jax import loop
+
+    try:
+        if plan.bridged:
+            return loop.make_sweep(plan.config)
+        return _cached_sweep(plan.config)
+    except ValueError as e:
+        raise UsageError(str(e).splitlines()[0]) from None
+
+
+def _checkpoint_manager(out: Path):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=2, create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager((out / CHECKPOINT_DIR).absolute(), options=options)
+
+
+def _empty_metrics(n_runs: int, n_evals: int) -> dict[str, np.ndarray]:
+    shape = (n_runs, n_evals)
+    return {
+        "step": np.zeros(shape, np.int32),
+        "eval_return": np.zeros(shape, np.float32),
+        "train_return": np.zeros(shape, np.float32),
+        "loss": np.zeros(shape, np.float32),
+        "finite": np.zeros(shape, bool),
+    }
+
+
+class _MetricsView:
+    """Attribute access to a dict of metric arrays, as `results.runs_from_metrics` expects."""
+
+    def __init__(self, arrays: dict[str, np.ndarray]):
+        self.__dict__.update(arrays)
+
+
+def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> dict[str, Any]:
+    runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
+    summary = results.summarize(plan.config.env, plan.config.threshold, runs)
+    results.write_metrics_csv(plan.out / METRICS_FILE, runs)
+    results.write_summary(plan.out / SUMMARY_FILE, summary)
+    if curves:
+        from fper_jax import plots
+
+        title = f"{plan.config.env}: {plan.config.agent}, {len(plan.specs)} runs"
+        plots.save_curves(plan.out / CURVES_FILE, runs, plan.config.threshold, title)
+    return summary
+
+
+def _latest_returns(plan: Plan, metrics: dict[str, np.ndarray]) -> str:
+    if metrics["eval_return"].shape[1] == 0:
+        return "compiling..."
+    runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
+    parts = []
+    for label, group in results.group_runs(runs).items():
+        parts.append(f"{label} {np.mean([run.eval_return[-1] for run in group]):.1f}")
+    return "eval: " + "  ".join(parts)
+
+
+def execute(
+    plan: Plan,
+    sweep: tuple[Callable, Callable] | None = None,
+    transform_hparams: Callable[[HParams], HParams] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Runs (or resumes) ``plan`` and writes its run folder; returns the summary dict.
+
+    Args:
+      plan: from `fper_jax.cli_config.resolve`.
+      sweep: ``(init, run)`` from `build_sweep` (built here if None).
+      transform_hparams: maps the stacked [R] HParams before the run (a test hook, e.g. to
+        make one run diverge); not recorded in config.yaml, so do not resume such a run.
+      progress: show a rich progress bar on stderr.
+    """
+    import jax
+    import orbax.checkpoint as ocp
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from fper_jax import loop
+
+    config, chunk = plan.config, plan.chunk_steps
+    init, run = build_sweep(plan) if sweep is None else sweep
+    keys, hps = loop.sweep_inputs(config, plan.specs)
+    if transform_hparams is not None:
+        hps = transform_hparams(hps)
+    n_runs = len(plan.specs)
+
+    plan.out.mkdir(parents=True, exist_ok=plan.resume)
+    config_path = plan.out / CONFIG_FILE
+    if not plan.resume:
+        from omegaconf import OmegaConf
+
+        config_path.write_text(OmegaConf.to_yaml(OmegaConf.create(dict(plan.settings))))
+    manager = None if plan.bridged else _checkpoint_manager(plan.out)
+    done = (manager.latest_step() or 0) if manager is not None and plan.resume else 0
+    if done:
+        if done % chunk or done > config.total_steps:
+            raise RuntimeError(f"checkpoint at step {done} does not fit chunks of {chunk}")
+        target = {
+            "state": jax.tree.map(
+                lambda x: np.zeros(x.shape, x.dtype), jax.eval_shape(init, keys, hps)
+            ),
+            "metrics": _empty_metrics(n_runs, done // config.eval_every),
+        }
+        restored = manager.restore(done, args=ocp.args.StandardRestore(target))
+        state, metrics = restored["state"], restored["metrics"]
+        _write_outputs(plan, metrics, curves=False)
+    else:
+        state = init(keys, hps)
+        metrics = _empty_metrics(n_runs, 0)
+
+    console = Console(stderr=True)
+    bar = Progress(
+        TextColumn("{task.completed:>7,.0f}/{task.total:,.0f} steps"),
+        BarColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        TextColumn("{task.description}"),
+        console=console,
+        disable=not progress,
+        transient=False,
+    )
+    with bar:
+        task = bar.add_task(
+            _latest_returns(plan, metrics), total=config.total_steps, completed=done, rate=""
+        )
+        while done < config.total_steps:
+            start = time.perf_counter()
+            state, chunk_metrics = run(state, hps, chunk)
+            chunk_metrics = jax.device_get(chunk_metrics)._asdict()
+            seconds = time.perf_counter() - start
+            metrics = {
+                k: np.concatenate([metrics[k], np.asarray(chunk_metrics[k])], axis=1)
+                for k in metrics
+            }
+            done += chunk
+            if manager is not None:
+                host_state = jax.tree.map(np.array, jax.device_get(state))
+                manager.save(
+                    done, args=ocp.args.StandardSave({"state": host_state, "metrics": metrics})
+                )
+            _write_outputs(plan, metrics, curves=False)
+            rate = f"{chunk * n_runs / seconds:,.0f} env steps/s ({n_runs} runs)"
+            bar.update(task, completed=done, rate=rate, description=_latest_returns(plan, metrics))
+    if manager is not None:
+        manager.close()
+    return _write_outputs(plan, metrics, curves=True)
+
+
+def _fmt(value: float | None, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def print_table(summary: dict[str, Any], plan: Plan) -> None:
+    """The per-variant results table on stdout."""
+    from rich.console import Console
+    from rich.table import Table
+
+    config = plan.config
+    table = Table(
+        title=(
+            f"{config.env}: {config.total_steps:,} steps per run, threshold {config.threshold:g}"
+        )
+    )
+    for column in ("variant", "mu", "runs", "final return", "median steps to thr.", "reached"):
+        table.add_column(column, justify="left" if column == "variant" else "right")
+    table.add_column("diverged", justify="right")
+    for label, v in summary["variants"].items():
+        mean, std = v["mean_final_return"], v["std_final_return"]
+        final = "-" if mean is None else f"{mean:.1f} ± {std:.1f}"
+        median = v["median_steps_to_threshold"]
+        table.add_row(
+            label,
+            f"{v['mu']:g}",
+            str(v["n"]),
+            final,
+            "-" if median is None else f"{median:,.0f}",
+            f"{v['n_reached']}/{v['n']}",
+            str(v["n_diverged"]),
+        )
+    console = Console()
+    console.print(table)
+    console.print(f"run folder: {plan.out}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help", "help") for a in argv):
+        env = next((a.split("=", 1)[1] for a in argv if a.startswith("env=")), "cartpole")
+        print(help_text(env))
+        return 0
+    try:
+        plan = resolve(argv)
+        sweep = build_sweep(plan)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        summary = execute(plan, sweep)
+    except KeyboardInterrupt:
+        print(f"interrupted; continue with: resume={plan.out}", file=sys.stderr)
+        return 130
+    print_table(summary, plan)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
