@@ -17,12 +17,17 @@ observation is exact). `reset` and `step` are pure JAX functions whose only real
   generation and a per-slot step counter on every step, so a stale or replayed env state fails
   loudly instead of silently stepping the wrong env.
 * Ordering: each step's callback takes the previous callback's outputs (`slot`, `generation`,
-  `tick`) as inputs, so XLA cannot reorder, merge or drop the calls of one env while its state
-  is used; inside `lax.scan` every iteration calls the host once. No `ordered` effect is needed.
+  `tick`) as inputs, so XLA can neither reorder nor merge the calls of one env, and a call is
+  kept whenever its outputs are used (the loop carries the env state and obs); inside
+  `lax.scan` every iteration calls the host once. No `ordered` effect is needed.
 * One pool per `make_gym_env` call: make one `Env` for training and another for evaluation, and
   keep at most one live batch of env states per `Env`.
 * After an episode ends the host env is reset without a seed, continuing its own generator, as
   a plain gymnasium env would be; the `key` given to `step` is not used.
+* Cost per step: one callback (~50-300 us of fixed JAX overhead on a loaded 2-core CPU, paid
+  once for the whole batch; see experiments/benchmarks/envs.py) plus a Python loop of
+  `env.step` over the runs. Inside a `lax.cond` whose predicate is batched by vmap, both
+  branches run, so keep evaluation under an unbatched predicate (e.g. a step count).
 """
 
 from __future__ import annotations

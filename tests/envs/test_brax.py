@@ -15,10 +15,16 @@ NUM_STEPS = 100
 @pytest.fixture(autouse=True)
 def _fast_compile():
     # MJX compiles for ~25 s per env on a 2-core CPU; lower XLA optimisation halves that.
-    previous = jax.config.read("jax_disable_most_optimizations")
+    try:
+        previous = jax.config.read("jax_disable_most_optimizations")
+    except (AttributeError, KeyError):  # the flag may go in later jax versions
+        yield
+        return
     jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", previous)
 
 
 @pytest.mark.parametrize(
