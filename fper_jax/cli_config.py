@@ -27,7 +27,7 @@ PAPER_SEEDS = 5  # the paper reports five seeds (Section 5)
 BUDGETS = ("auto", "quick", "paper")
 # Budgets that fit a laptop CPU: about a minute for `python -m fper_jax.train env=cartpole`.
 QUICK_BUDGETS: dict[str, dict[str, Any]] = {
-    "cartpole": dict(total_steps=10_000, seeds=2, variant=["per", "fper_lp"]),
+    "cartpole": dict(total_steps=20_000, seeds=2, variant=["per", "fper_lp"]),
 }
 
 
@@ -394,27 +394,25 @@ def help_text(env: str = "cartpole") -> str:
         defaults = preset_defaults(env)
     except UsageError:
         env, defaults = "cartpole", preset_defaults("cartpole")
-    if env in QUICK_BUDGETS:
-        quick = {**defaults, **QUICK_BUDGETS[env]}
-    else:
-        quick = defaults
+    quick = {**defaults, **QUICK_BUDGETS.get(env, {})}
     lines = [
         "usage: python -m fper_jax.train [key=value ...]",
         "",
         "Trains a sweep (variant x mu x seeds, one vmapped program) on a preset and writes a",
         "run folder: config.yaml, metrics.csv, summary.json, curves.png, checkpoints/.",
         "A list value (variant=[per,fper] mu=[0.8,0.9]) forms a grid.",
-        f"Defaults shown for env={env}"
-        + (
-            f" (budget=auto: quick budget {QUICK_BUDGETS[env]} unless total_steps is given;"
-            f" budget=paper: total_steps={defaults['total_steps']} seeds={PAPER_SEEDS}"
-            " and the paper's variants)"
-            if env in QUICK_BUDGETS
-            else ""
-        )
-        + ":",
-        "",
+        f"Defaults shown for env={env}.",
     ]
+    if env in QUICK_BUDGETS:
+        budget = " ".join(
+            f"{k}={v}".replace(" ", "").replace("'", "") for k, v in QUICK_BUDGETS[env].items()
+        )
+        lines += [
+            f"budget=auto on {env} without total_steps is budget=quick: {budget} (shown);",
+            f"budget=paper: total_steps={defaults['total_steps']} seeds={PAPER_SEEDS} "
+            f"variant=[{','.join(defaults['variant'])}].",
+        ]
+    lines.append("")
     width = max(len(k) for k in KEYS)
     for key in KEYS:
         default = quick[key]
