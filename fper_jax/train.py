@@ -240,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan = resolve(argv)
         sweep = build_sweep(plan)
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
         return 2
     try:
         summary = execute(plan, sweep)
