@@ -15,8 +15,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh
 
-from fper_jax import envs, replay
+from fper_jax import envs, replay, sharding
 from fper_jax.agents import ddpg, dueling_dqn, td3
 from fper_jax.agents.base import Agent, Transition
 from fper_jax.config import VARIANTS, HParams, TrainConfig, make_run_hparams, stack
@@ -273,14 +274,29 @@ def sweep_inputs(config: TrainConfig, specs: Sequence[RunSpec]) -> tuple[jax.Arr
     return keys, hps
 
 
-def make_sweep(config: TrainConfig, **env_kwargs) -> tuple[Callable, Callable]:
+def make_sweep(
+    config: TrainConfig, mesh: Mesh | None = None, **env_kwargs
+) -> tuple[Callable, Callable]:
     """``jax.jit(jax.vmap(...))`` of ``init`` and ``run`` over a leading runs axis.
+
+    Args:
+      config: the static setting.
+      mesh: optional 1-D ``"runs"`` mesh (``sharding.runs_mesh``): inputs and outputs are then
+        sharded over its devices along the runs axis, whose length must be a multiple of the
+        mesh size (``sharding.pad_runs``). Nothing is gathered between chunks.
+      **env_kwargs: ``env`` / ``eval_env`` for ``make_train``.
 
     Returns:
       ``init(keys [R], hps [R]) -> TrainState [R]`` and ``run(states [R], hps [R], n_steps)
-      -> (TrainState [R], Metrics [R, n_evals])`` (n_steps static).
+      -> (TrainState [R], Metrics [R, n_evals])`` (n_steps static; states are donated).
     """
     init, run = make_train(config, **env_kwargs)
-    batched_init = jax.jit(jax.vmap(init))
-    batched_run = jax.jit(jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0)
+    shardings = {}
+    if mesh is not None:
+        runs = sharding.runs_sharding(mesh)
+        shardings = dict(in_shardings=(runs, runs), out_shardings=runs)
+    batched_init = jax.jit(jax.vmap(init), **shardings)
+    batched_run = jax.jit(
+        jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0, **shardings
+    )
     return batched_init, batched_run

@@ -107,7 +107,16 @@ def root(tree: jax.Array) -> jax.Array:
     return tree[0]
 
 
+def _at_least_two_rows(index, value):
+    """A one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
+    array at every level; a duplicated row (equal values, so harmless) keeps it in place."""
+    if index.shape[0] == 1:
+        return jnp.concatenate([index, index]), jnp.concatenate([value, value])
+    return index, value
+
+
 def _update(tree, tree_layout, index, value, reduce_children):
+    index, value = _at_least_two_rows(index, value)
     tree = tree.at[tree_layout.leaf_offset + index].set(value)
     node = index
     for level in range(tree_layout.depth - 1, -1, -1):
@@ -166,6 +175,7 @@ def update_argmin(
     Returns:
       (values, argmins) with every touched ancestor recomputed from its children.
     """
+    index, value = _at_least_two_rows(index, value)
     values = values.at[tree_layout.leaf_offset + index].set(value)
     argmins = argmins.at[tree_layout.leaf_offset + index].set(index.astype(jnp.int32))
     node = index
