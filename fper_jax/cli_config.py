@@ -88,7 +88,7 @@ HELP: dict[str, str] = {
     "out": "run folder (default runs/<env>-<YYYYmmdd-HHMMSS>); must not exist",
     "resume": "run folder to continue from its last checkpoint (takes no other key)",
     "checkpoint_every": "env steps per chunk and checkpoint (0: about a tenth of the run)",
-    "devices": "devices to shard the sweep over (0: all); validated only for now",
+    "devices": "local devices to shard the runs axis over (0: all); bridged envs use one",
     "agent": "dueling_dqn, ddpg or td3",
     "total_steps": "env steps per run (a multiple of eval_every)",
     "eval_every": "env steps between evaluations",

@@ -134,7 +134,7 @@ def make_train(
             learning, agent.learn, skip, agent_state, batch.items, batch.weights, hp
         )
 
-    def train_step(ts: TrainState, hp: HParams):
+    def train_step(ts: TrainState, hp: HParams, clock: jax.Array):
         key, k_act, k_env, k_sample = jax.random.split(ts.key, 4)
         action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
         if not spec.is_discrete:
@@ -147,7 +147,7 @@ def make_train(
         progress = jnp.minimum(ts.step.astype(jnp.float32) / config.total_steps, 1.0)
         beta = hp.beta0 + (1.0 - hp.beta0) * progress
         batch = replay.sample(buffer, k_sample, config.batch_size, hp.replay, beta)
-        learning = ts.step + 1 >= config.learning_starts
+        learning = clock + 1 >= config.learning_starts
         agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
         buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
         done = timestep.terminated | timestep.truncated
@@ -195,9 +195,14 @@ def make_train(
         returns = jax.lax.while_loop(not_finished, body, carry)[4]
         return jnp.mean(returns)
 
-    def block(ts: TrainState, hp: HParams):
-        ts, (done, ended_return, learning, loss) = jax.lax.scan(
-            lambda c, _: train_step(c, hp), ts, None, length=config.eval_every
+    def block(ts: TrainState, hp: HParams, clock: jax.Array):
+        def step(carry, _):
+            ts, clock = carry
+            ts, out = train_step(ts, hp, clock)
+            return (ts, clock + 1), out
+
+        (ts, clock), (done, ended_return, learning, loss) = jax.lax.scan(
+            step, (ts, clock), None, length=config.eval_every
         )
         key, k_eval = jax.random.split(ts.key)
         ts = ts.replace(key=key)
@@ -226,16 +231,29 @@ def make_train(
             loss=mean_loss,
             finite=params_finite & (jnp.isfinite(mean_loss) | (n_learning == 0)),
         )
-        return ts, row
+        return (ts, clock), row
 
-    def run(ts: TrainState, hp: HParams, n_steps: int) -> tuple[TrainState, Metrics]:
+    def run(
+        ts: TrainState, hp: HParams, n_steps: int, clock: jax.Array | None = None
+    ) -> tuple[TrainState, Metrics]:
+        """``clock``: the env step that decides when learning starts, default ``ts.step``.
+
+        A sweep passes one unbatched clock for all its runs (they step in lockstep), so under
+        ``vmap`` the learn-or-skip ``lax.cond`` stays a branch instead of becoming a select
+        that computes the update and copies the agent state at every warm-up step.
+        """
         if n_steps % config.eval_every:
             raise ValueError(
                 f"n_steps={n_steps} must be a multiple of eval_every={config.eval_every}"
             )
-        return jax.lax.scan(
-            lambda c, _: block(c, hp), ts, None, length=n_steps // config.eval_every
+        clock = ts.step if clock is None else clock
+        (ts, _), rows = jax.lax.scan(
+            lambda carry, _: block(carry[0], hp, carry[1]),
+            (ts, clock),
+            None,
+            length=n_steps // config.eval_every,
         )
+        return ts, rows
 
     return init, run
 
@@ -295,8 +313,11 @@ def make_sweep(
     if mesh is not None:
         runs = sharding.runs_sharding(mesh)
         shardings = dict(in_shardings=(runs, runs), out_shardings=runs)
+
+    def sweep_run(states: TrainState, hps: HParams, n_steps: int):
+        clock = states.step[0]  # runs of a sweep step in lockstep
+        return jax.vmap(lambda ts, hp: run(ts, hp, n_steps, clock))(states, hps)
+
     batched_init = jax.jit(jax.vmap(init), **shardings)
-    batched_run = jax.jit(
-        jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0, **shardings
-    )
+    batched_run = jax.jit(sweep_run, static_argnums=2, donate_argnums=0, **shardings)
     return batched_init, batched_run

@@ -29,10 +29,15 @@ CURVES_FILE = "curves.png"
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_sweep(config: TrainConfig) -> tuple[Callable, Callable]:
-    from fper_jax import loop
+def _cached_sweep(config: TrainConfig, devices: int) -> tuple[Callable, Callable]:
+    from fper_jax import loop, sharding
 
-    return loop.make_sweep(config)
+    return loop.make_sweep(config, mesh=sharding.runs_mesh(devices))
+
+
+def _devices(plan: Plan) -> int:
+    """Devices the sweep is sharded over: a bridged env steps one host pool, so one device."""
+    return 1 if plan.bridged else int(plan.settings.get("devices", 0))
 
 
 def build_sweep(plan: Plan) -> tuple[Callable, Callable]:
@@ -42,12 +47,12 @@ def build_sweep(plan: Plan) -> tuple[Callable, Callable]:
     gets fresh host pools each time. Raises `UsageError` where the setting cannot be built
     (e.g. an agent that does not fit the env's action space).
     """
-    from fper_jax import loop
+    from fper_jax import loop, sharding
 
     try:
         if plan.bridged:
-            return loop.make_sweep(plan.config)
-        return _cached_sweep(plan.config)
+            return loop.make_sweep(plan.config, mesh=sharding.runs_mesh(1))
+        return _cached_sweep(plan.config, _devices(plan))
     except ValueError as e:
         raise UsageError(str(e).splitlines()[0]) from None
 
@@ -80,8 +85,12 @@ class _MetricsView:
 
 
 def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> dict[str, Any]:
+    import jax
+
     runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
     summary = results.summarize(plan.config.env, plan.config.threshold, runs)
+    if jax.process_index() != 0:  # on several hosts, process 0 writes the run folder
+        return summary
     results.write_metrics_csv(plan.out / METRICS_FILE, runs)
     results.write_summary(plan.out / SUMMARY_FILE, summary)
     if curves:
@@ -122,7 +131,7 @@ def execute(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from fper_jax import loop
+    from fper_jax import loop, sharding
 
     config, chunk = plan.config, plan.chunk_steps
     init, run = build_sweep(plan) if sweep is None else sweep
@@ -130,6 +139,9 @@ def execute(
     if transform_hparams is not None:
         hps = transform_hparams(hps)
     n_runs = len(plan.specs)
+    mesh = sharding.runs_mesh(_devices(plan))
+    n_padded = sharding.padded_size(n_runs, mesh)
+    keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
 
     plan.out.mkdir(parents=True, exist_ok=plan.resume)
     config_path = plan.out / CONFIG_FILE
@@ -137,7 +149,10 @@ def execute(
         from omegaconf import OmegaConf
 
         config_path.write_text(OmegaConf.to_yaml(OmegaConf.create(dict(plan.settings))))
-    manager = None if plan.bridged else _checkpoint_manager(plan.out)
+    # several hosts: every process holds every run after `sharding.gather`; checkpoints are
+    # written by single-host runs only (orbax would need every process to take part)
+    single_host = jax.process_count() == 1
+    manager = _checkpoint_manager(plan.out) if single_host and not plan.bridged else None
     done = (manager.latest_step() or 0) if manager is not None and plan.resume else 0
     if done:
         if done % chunk or done > config.total_steps:
@@ -149,7 +164,8 @@ def execute(
             "metrics": _empty_metrics(n_runs, done // config.eval_every),
         }
         restored = manager.restore(done, args=ocp.args.StandardRestore(target))
-        state, metrics = restored["state"], restored["metrics"]
+        state = sharding.put_runs(restored["state"], mesh)
+        metrics = {k: np.asarray(v)[:n_runs] for k, v in restored["metrics"].items()}
         _write_outputs(plan, metrics, curves=False)
     else:
         state = init(keys, hps)
@@ -173,7 +189,7 @@ def execute(
         while done < config.total_steps:
             start = time.perf_counter()
             state, chunk_metrics = run(state, hps, chunk)
-            chunk_metrics = jax.device_get(chunk_metrics)._asdict()
+            chunk_metrics = sharding.gather(chunk_metrics, n_runs)._asdict()
             seconds = time.perf_counter() - start
             metrics = {
                 k: np.concatenate([metrics[k], np.asarray(chunk_metrics[k])], axis=1)
@@ -181,7 +197,7 @@ def execute(
             }
             done += chunk
             if manager is not None:
-                host_state = jax.tree.map(np.array, jax.device_get(state))
+                host_state = sharding.gather(state, n_padded)
                 manager.save(
                     done, args=ocp.args.StandardSave({"state": host_state, "metrics": metrics})
                 )
