@@ -106,8 +106,9 @@ def td_error(items: dict[str, Any], xp: Any = jnp) -> Any:
 
 def prefill_data(n: int, seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Host copies of the prefill: transitions, |td| and FPER priorities mu^1 |td| + eps."""
-    items = jax.device_get(jax.jit(random_transitions, static_argnums=1)(
-        jax.random.PRNGKey(seed), n))
+    items = jax.device_get(
+        jax.jit(random_transitions, static_argnums=1)(jax.random.PRNGKey(seed), n)
+    )
     td_abs = np.abs(np.asarray(td_error(items, np))).astype(np.float32)
     priority = (MU * td_abs + EPS).astype(np.float32)
     return items, td_abs, priority
@@ -120,8 +121,9 @@ def _block(tree: Any) -> None:
     jax.tree.map(lambda x: x.block_until_ready(), tree)
 
 
-def time_calls(run: Callable[[Any], Any], carry: Any, steps_per_call: int, seconds: float,
-               repeats: int) -> tuple[float, Any]:
+def time_calls(
+    run: Callable[[Any], Any], carry: Any, steps_per_call: int, seconds: float, repeats: int
+) -> tuple[float, Any]:
     """Best steps/s of ``k`` back-to-back ``carry = run(carry)`` calls (after one warm-up)."""
     t0 = time.perf_counter()
     carry = run(carry)  # compile + first run
@@ -149,8 +151,14 @@ def fper_hparams() -> replay.ReplayHParams:
     return replay.make_hparams(mu=MU, alpha=ALPHA, eps=EPS, lifetime_pointer=True)
 
 
-def fper_build(items: Any, td_abs: jax.Array, priority: jax.Array, capacity: int,
-               branching: int, chunk: int = 4096) -> replay.ReplayState:
+def fper_build(
+    items: Any,
+    td_abs: jax.Array,
+    priority: jax.Array,
+    capacity: int,
+    branching: int,
+    chunk: int = 4096,
+) -> replay.ReplayState:
     """A full buffer, as if ``capacity`` adds each had one TD update; trees via ``sum_tree``.
 
     Traceable (jit / vmap it); the trees are written ``chunk`` leaves at a time.
@@ -190,8 +198,9 @@ def fper_build(items: Any, td_abs: jax.Array, priority: jax.Array, capacity: int
     )
 
 
-def fper_step(state: replay.ReplayState, key: jax.Array, t: jax.Array, batch: int,
-              hp: replay.ReplayHParams) -> tuple[replay.ReplayState, jax.Array]:
+def fper_step(
+    state: replay.ReplayState, key: jax.Array, t: jax.Array, batch: int, hp: replay.ReplayHParams
+) -> tuple[replay.ReplayState, jax.Array]:
     """add 1, sample ``batch``, update ``batch``; returns the new state and sum(td)."""
     state = replay.add(state, step_transition(t), hp)
     sample = replay.sample(state, key, batch, hp, BETA)
@@ -219,8 +228,9 @@ def make_fper_run(batch: int, chunk: int, runs: int | None) -> Callable[[Any], A
     return jax.jit(run, donate_argnums=0)
 
 
-def bench_fper(capacity: int, batch: int, branching: int, args: argparse.Namespace,
-               runs: int | None = None) -> float:
+def bench_fper(
+    capacity: int, batch: int, branching: int, args: argparse.Namespace, runs: int | None = None
+) -> float:
     items, td_abs, priority = prefill_data(capacity)
     if runs is None:
         build = jax.jit(fper_build, static_argnums=(3, 4))
@@ -229,24 +239,34 @@ def bench_fper(capacity: int, batch: int, branching: int, args: argparse.Namespa
     else:
         # every run gets its own permutation of the same prefill, and its own key
         perms = jax.vmap(lambda k: jax.random.permutation(k, capacity))(
-            jax.random.split(jax.random.PRNGKey(2), runs))
+            jax.random.split(jax.random.PRNGKey(2), runs)
+        )
 
         def build_one(perm):
-            return fper_build(jax.tree.map(lambda x: jnp.asarray(x)[perm], items),
-                              jnp.asarray(td_abs)[perm], jnp.asarray(priority)[perm],
-                              capacity, branching)
+            return fper_build(
+                jax.tree.map(lambda x: jnp.asarray(x)[perm], items),
+                jnp.asarray(td_abs)[perm],
+                jnp.asarray(priority)[perm],
+                capacity,
+                branching,
+            )
 
         state = jax.jit(jax.vmap(build_one))(perms)
-        carry = (state, jax.random.split(jax.random.PRNGKey(1), runs),
-                 jnp.zeros((runs,), jnp.int32), jnp.zeros((runs,)))
+        carry = (
+            state,
+            jax.random.split(jax.random.PRNGKey(1), runs),
+            jnp.zeros((runs,), jnp.int32),
+            jnp.zeros((runs,)),
+        )
     _block(carry)
     run = make_fper_run(batch, args.chunk, runs)
     rate, _ = time_calls(run, carry, args.chunk * (runs or 1), args.seconds, args.repeats)
     return rate
 
 
-def bench_fper_substeps(capacity: int, batch: int, branching: int,
-                        args: argparse.Namespace) -> dict[str, float]:
+def bench_fper_substeps(
+    capacity: int, batch: int, branching: int, args: argparse.Namespace
+) -> dict[str, float]:
     """Steps/s of add only, sample only and update only (random indices) at one setting."""
     hp = fper_hparams()
     items, td_abs, priority = prefill_data(capacity)
@@ -274,8 +294,9 @@ def bench_fper_substeps(capacity: int, batch: int, branching: int,
     for name, body in (("add", add_body), ("sample", sample_body), ("update", update_body)):
         state = build(items, td_abs, priority, capacity, branching)
         carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
-        run = jax.jit(lambda c, body=body: jax.lax.scan(body, c, None, length=chunk)[0],
-                      donate_argnums=0)
+        run = jax.jit(
+            lambda c, body=body: jax.lax.scan(body, c, None, length=chunk)[0], donate_argnums=0
+        )
         out[name], _ = time_calls(run, carry, chunk, args.seconds, args.repeats)
     return out
 
@@ -289,8 +310,12 @@ def flashbax_buffer(capacity: int, batch: int):
     device = jax.default_backend()
     device = device if device in ("cpu", "gpu", "tpu") else "cpu"
     return fbx.make_prioritised_flat_buffer(
-        max_length=capacity, min_length=1, sample_batch_size=batch,
-        priority_exponent=ALPHA, device=device)
+        max_length=capacity,
+        min_length=1,
+        sample_batch_size=batch,
+        priority_exponent=ALPHA,
+        device=device,
+    )
 
 
 def flashbax_build(buffer, items: dict[str, np.ndarray], priority: np.ndarray):
@@ -312,11 +337,15 @@ def flashbax_build(buffer, items: dict[str, np.ndarray], priority: np.ndarray):
         levels.append(levels[-1].reshape(-1, 2).sum(-1))
     nodes = np.concatenate(levels[::-1]).astype(np.asarray(tree.nodes).dtype)
     assert nodes.shape == tree.nodes.shape, (nodes.shape, tree.nodes.shape)
-    tree = tree.replace(nodes=jnp.asarray(nodes),
-                        max_recorded_priority=jnp.asarray(max(1.0, float(priority.max())),
-                                                          tree.max_recorded_priority.dtype))
-    experience = jax.tree.map(lambda buf, x: jnp.asarray(x, buf.dtype)[None], state.experience,
-                              items)
+    tree = tree.replace(
+        nodes=jnp.asarray(nodes),
+        max_recorded_priority=jnp.asarray(
+            max(1.0, float(priority.max())), tree.max_recorded_priority.dtype
+        ),
+    )
+    experience = jax.tree.map(
+        lambda buf, x: jnp.asarray(x, buf.dtype)[None], state.experience, items
+    )
     return state.replace(
         experience=experience,
         sum_tree_state=tree,
@@ -384,24 +413,56 @@ def bench_cpprb(capacity: int, batch: int, args: argparse.Namespace) -> float:
     items, _, priority = prefill_data(capacity)
     rb = cpprb.PrioritizedReplayBuffer(
         capacity,
-        {"obs": {"shape": 4, "dtype": np.float32}, "act": {"dtype": np.int32},
-         "rew": {"dtype": np.float32}, "next_obs": {"shape": 4, "dtype": np.float32},
-         "done": {"dtype": np.bool_}},
-        alpha=ALPHA, eps=EPS)
-    rb.add(obs=items["obs"], act=items["action"], rew=items["reward"],
-           next_obs=items["next_obs"], done=items["terminated"], priorities=priority)
+        {
+            "obs": {"shape": 4, "dtype": np.float32},
+            "act": {"dtype": np.int32},
+            "rew": {"dtype": np.float32},
+            "next_obs": {"shape": 4, "dtype": np.float32},
+            "done": {"dtype": np.bool_},
+        },
+        alpha=ALPHA,
+        eps=EPS,
+    )
+    rb.add(
+        obs=items["obs"],
+        act=items["action"],
+        rew=items["reward"],
+        next_obs=items["next_obs"],
+        done=items["terminated"],
+        priorities=priority,
+    )
     fresh = jax.device_get(jax.vmap(step_transition)(jnp.arange(1024)))
-    stream = [{k: fresh[name][i] for k, name in
-               (("obs", "obs"), ("act", "action"), ("rew", "reward"),
-                ("next_obs", "next_obs"), ("done", "terminated"))} for i in range(1024)]
+    stream = [
+        {
+            k: fresh[name][i]
+            for k, name in (
+                ("obs", "obs"),
+                ("act", "action"),
+                ("rew", "reward"),
+                ("next_obs", "next_obs"),
+                ("done", "terminated"),
+            )
+        }
+        for i in range(1024)
+    ]
 
     def steps(n: int) -> float:
         acc = 0.0
         for i in range(n):
             rb.add(**stream[i % 1024])
             s = rb.sample(batch, beta=BETA)
-            td = td_error({"obs": s["obs"], "reward": s["rew"], "terminated": s["done"],
-                           "next_obs": s["next_obs"]}, np) * s["weights"]
+            td = (
+                td_error(
+                    {
+                        "obs": s["obs"],
+                        "reward": s["rew"],
+                        "terminated": s["done"],
+                        "next_obs": s["next_obs"],
+                    },
+                    np,
+                )
+                * s["weights"]
+            )
             rb.update_priorities(s["indexes"], np.abs(td) + EPS)
             acc += float(td[0])
         return acc
@@ -453,21 +514,37 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sizes", default="1e3,1e4,1e5,1e6", help="buffer capacities N")
     p.add_argument("--batches", default="32,256", help="batch sizes B")
     p.add_argument("--peers", default="flashbax,cpprb", help="comma list, '' for none")
-    p.add_argument("--branching", default=str(sum_tree.DEFAULT_BRANCHING),
-                   help="fper_jax tree branchings K, e.g. 2,8,32,128")
-    p.add_argument("--runs", type=int, default=None,
-                   help="R for the vmapped fper_jax row (default 1024 on GPU/TPU, 64 on CPU; "
-                        "0 to skip)")
+    p.add_argument(
+        "--branching",
+        default=str(sum_tree.DEFAULT_BRANCHING),
+        help="fper_jax tree branchings K, e.g. 2,8,32,128",
+    )
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="R for the vmapped fper_jax row (default 1024 on GPU/TPU, 64 on CPU; 0 to skip)",
+    )
     p.add_argument("--runs-at", default="1e4x32", help="NxB settings for the vmapped row")
     p.add_argument("--seconds", type=float, default=0.5, help="min length of one timing")
     p.add_argument("--repeats", type=int, default=3, help="timings per setting; best reported")
     p.add_argument("--chunk", type=int, default=128, help="steps per jitted scan call")
-    p.add_argument("--peer-cap", type=float, default=60.0,
-                   help="skip flashbax where its prefill takes longer (s)")
-    p.add_argument("--substeps", action="store_true",
-                   help="also time fper_jax add / sample / update alone for each K")
-    p.add_argument("--quick", action="store_true",
-                   help="short timings and small R (a smoke run on a small CPU)")
+    p.add_argument(
+        "--peer-cap",
+        type=float,
+        default=60.0,
+        help="skip flashbax where its prefill takes longer (s)",
+    )
+    p.add_argument(
+        "--substeps",
+        action="store_true",
+        help="also time fper_jax add / sample / update alone for each K",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="short timings and small R (a smoke run on a small CPU)",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.seconds, args.repeats, args.chunk = 0.1, 1, 32
@@ -508,17 +585,18 @@ def main(argv: list[str] | None = None) -> None:
                 log(f"fper_jax K={k}", n, b, bench_fper(n, b, k, args))
             if args.runs and (n, b) in runs_at:
                 k = sum_tree.DEFAULT_BRANCHING if sum_tree.DEFAULT_BRANCHING in ks else ks[0]
-                log(f"fper_jax K={k} x{args.runs}", n, b,
-                    bench_fper(n, b, k, args, runs=args.runs))
+                log(f"fper_jax K={k} x{args.runs}", n, b, bench_fper(n, b, k, args, runs=args.runs))
 
     print()
     print("| buffer | N | B | steps/s | vs cpprb | vs flashbax |")
     print("|---|---:|---:|---:|---:|---:|")
     refs = {(name, n, b): r for name, n, b, r in rows}
     for name, n, b, rate in rows:
-        print(f"| {name} | {n:,} | {b} | {_fmt_rate(rate)} | "
-              f"{_fmt_ratio(rate, refs.get(('cpprb', n, b)))} | "
-              f"{_fmt_ratio(rate, refs.get(('flashbax', n, b)))} |")
+        print(
+            f"| {name} | {n:,} | {b} | {_fmt_rate(rate)} | "
+            f"{_fmt_ratio(rate, refs.get(('cpprb', n, b)))} | "
+            f"{_fmt_ratio(rate, refs.get(('flashbax', n, b)))} |"
+        )
     print("\nfper_jax xR rows are aggregate steps/s over R vmapped runs.")
 
     fper = [r for r in rows if r[0].startswith("fper_jax") and " x" not in r[0]]
@@ -537,8 +615,11 @@ def main(argv: list[str] | None = None) -> None:
             for n in sizes:
                 for b in batches:
                     sub = bench_fper_substeps(n, b, k, args)
-                    print(f"| {k} | {n:,} | {b} | {sub['add']:,.0f} | {sub['sample']:,.0f} | "
-                          f"{sub['update']:,.0f} | |", flush=True)
+                    print(
+                        f"| {k} | {n:,} | {b} | {sub['add']:,.0f} | {sub['sample']:,.0f} | "
+                        f"{sub['update']:,.0f} | |",
+                        flush=True,
+                    )
 
 
 if __name__ == "__main__":
