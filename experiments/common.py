@@ -1,0 +1,384 @@
+"""Shared driver of the paper-reproduction scripts in this folder (tables and figures).
+
+Each script names its *settings* (one env each: one vmapped sweep of variants × mu × seeds
+through the CLI, `fper_jax.train.main`) and calls `run_experiment`. Per setting the sweep is
+written to ``<out>/<setting>/run/`` (a CLI run folder); an existing, unfinished folder is
+resumed (``resume=``), a finished one is left alone, so the same command can be repeated across
+time-limited jobs until everything is done. Bridged gymnasium envs cannot resume: they run in
+seed groups, ``<out>/<setting>/run_seeds<a>-<b>/``, each short enough for one job; a group
+folder left unfinished by a killed job is moved aside (``.incomplete-<n>``) and rerun.
+
+Afterwards the script pools each setting's run folders into ``<out>/stats.json``
+(`stats.folder_stats` plus wall-clock time and devices of every command, from
+``<out>/<setting>/timing.json``) and draws ``<out>/<name>.png`` in the paper's style.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import stats as st
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PAPER_SEEDS_HERE = 20  # seeds per cell in these scripts (the paper used five)
+DISPLAY = {
+    "per": "PER",
+    "cer": "CER",
+    "fper": "FPER",
+    "fper_lp": "FPER + lifetime pointer",
+    "uniform": "uniform",
+}
+TIMING_FILE = "timing.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One env of an experiment: one CLI sweep.
+
+    key: sub-folder name under the experiment's folder.
+    cli: CLI overrides other than seed, seeds, total_steps, out (e.g. ``env=cartpole``).
+    title: panel title, e.g. "CartPole-v1 (native JAX)".
+    total_steps: the paper's budget for this env.
+    bridged: a gymnasium env stepped on the host (no resume: run in seed groups).
+    """
+
+    key: str
+    cli: tuple[str, ...]
+    title: str
+    total_steps: int
+    bridged: bool = False
+
+
+def label_of(cell_label: str) -> str:
+    """Display name of a cell label, e.g. "fper_lp(mu=0.9)" -> "FPER + lifetime pointer (μ=0.9)"."""
+    variant, _, rest = cell_label.partition("(")
+    name = DISPLAY.get(variant, variant)
+    return f"{name} (μ={rest.removeprefix('mu=').rstrip(')')})" if rest else name
+
+
+def parse_args(
+    description: str, argv: Sequence[str] | None, settings: Sequence[Setting], name: str
+) -> argparse.Namespace:
+    """The common flags of every experiment script."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--seeds", type=int, default=PAPER_SEEDS_HERE, help="seeds per cell")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument(
+        "--total-steps", type=int, default=None, help="env steps per run (default: the paper's)"
+    )
+    p.add_argument("--out", default=str(RESULTS / name), help="experiment folder")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="only continue existing run folders (fail where there is none); without it an "
+        "existing folder is resumed and a missing one started",
+    )
+    p.add_argument(
+        "--only",
+        choices=[s.key for s in settings],
+        action="append",
+        help="run only this setting (repeatable); statistics still cover all that exist",
+    )
+    p.add_argument(
+        "--group-size",
+        type=int,
+        default=5,
+        help="bridged envs: seeds per run folder (each must finish within one job)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra CLI override, e.g. --set hidden=[32,32] (repeatable)",
+    )
+    p.add_argument("--stats-only", action="store_true", help="no training; statistics only")
+    p.add_argument("--resamples", type=int, default=st.N_RESAMPLES, help="bootstrap resamples")
+    return p.parse_args(argv)
+
+
+def read_steps_done(folder: Path) -> int:
+    """Env steps every run of a run folder has completed (0 without metrics.csv)."""
+    path = folder / "metrics.csv"
+    if not path.is_file():
+        return 0
+    from fper_jax.results import read_metrics_csv
+
+    runs = read_metrics_csv(path)
+    return min((int(r.step[-1]) for r in runs if len(r.step)), default=0) if runs else 0
+
+
+def saved_total_steps(folder: Path) -> int | None:
+    """``total_steps`` from a run folder's config.yaml, or None without one."""
+    path = folder / "config.yaml"
+    if not path.is_file():
+        return None
+    from omegaconf import OmegaConf
+
+    return int(OmegaConf.load(path)["total_steps"])
+
+
+def is_complete(folder: Path) -> bool:
+    """Whether a run folder has finished its budget (summary and every evaluation written)."""
+    total = saved_total_steps(folder)
+    return (
+        total is not None
+        and (folder / "summary.json").is_file()
+        and (read_steps_done(folder) >= total)
+    )
+
+
+def seed_groups(first: int, n: int, size: int) -> list[tuple[int, int]]:
+    """(first seed, count) of consecutive groups of at most ``size`` covering n seeds."""
+    return [(s, min(size, first + n - s)) for s in range(first, first + n, size)]
+
+
+def run_folders(setting_dir: Path) -> list[Path]:
+    """The run folders of a setting that have a summary.json (``run`` or ``run_seeds*``)."""
+    if not setting_dir.is_dir():
+        return []
+    return sorted(
+        p
+        for p in setting_dir.iterdir()
+        if p.is_dir() and p.name.startswith("run") and "." not in p.name
+        if (p / "summary.json").is_file()
+    )
+
+
+def device_description() -> list[str]:
+    """``jax.devices()`` as strings, e.g. ["cuda:0 NVIDIA H100 80GB HBM3"]."""
+    import jax
+
+    return [f"{d} {getattr(d, 'device_kind', '')}".strip() for d in jax.devices()]
+
+
+def append_timing(setting_dir: Path, record: dict[str, Any]) -> None:
+    """Adds one command's record to ``<setting_dir>/timing.json``."""
+    path = setting_dir / TIMING_FILE
+    records = json.loads(path.read_text()) if path.is_file() else []
+    records.append(record)
+    setting_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(records, indent=2) + "\n")
+
+
+def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[str]) -> int:
+    """Runs the CLI in-process and records wall time, devices and steps before/after."""
+    import jax
+
+    from fper_jax import train
+
+    before = read_steps_done(folder)
+    print(f"$ python -m fper_jax.train {' '.join(argv)}", flush=True)
+    start = time.perf_counter()
+    rc = train.main(argv)
+    wall = time.perf_counter() - start
+    append_timing(
+        setting_dir,
+        {
+            "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "script": " ".join(script_argv),
+            "cli": "python -m fper_jax.train " + " ".join(argv),
+            "folder": folder.name,
+            "rc": rc,
+            "wall_s": round(wall, 1),
+            "steps_before": before,
+            "steps_after": read_steps_done(folder),
+            "devices": device_description(),
+            "host": platform.node(),
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+        },
+    )
+    return rc
+
+
+def train_setting(
+    setting: Setting, args: argparse.Namespace, out: Path, script_argv: list[str]
+) -> int:
+    """Runs (or resumes, or skips when finished) one setting's sweep(s); returns an exit code."""
+    setting_dir = out / setting.key
+    total = args.total_steps or setting.total_steps
+    base = [*setting.cli, f"total_steps={total}", *args.overrides]
+    if not setting.bridged:
+        jobs = [(setting_dir / "run", args.seed, args.seeds)]
+    else:
+        jobs = [
+            (setting_dir / f"run_seeds{s}-{s + n - 1}", s, n)
+            for s, n in seed_groups(args.seed, args.seeds, args.group_size)
+        ]
+    for folder, first, n in jobs:
+        if folder.exists() and is_complete(folder):
+            print(f"{folder}: finished, skipped")
+            continue
+        if folder.exists() and (folder / "config.yaml").is_file():
+            if setting.bridged:
+                k = 1
+                while folder.with_name(f"{folder.name}.incomplete-{k}").exists():
+                    k += 1
+                aside = folder.with_name(f"{folder.name}.incomplete-{k}")
+                print(f"{folder}: unfinished bridged run cannot resume; moved to {aside.name}")
+                shutil.move(str(folder), str(aside))
+            else:
+                saved = saved_total_steps(folder)
+                if saved != total:
+                    print(f"{folder}: resuming with its saved total_steps={saved} (not {total})")
+                rc = _train(folder, [f"resume={folder}"], setting_dir, script_argv)
+                if rc:
+                    return rc
+                continue
+        if args.resume:
+            print(f"error: --resume but {folder} has no run to continue", file=sys.stderr)
+            return 2
+        argv = [*base, f"seed={first}", f"seeds={n}", f"out={folder}"]
+        rc = _train(folder, argv, setting_dir, script_argv)
+        if rc:
+            return rc
+    return 0
+
+
+def timing_summary(setting_dir: Path) -> dict[str, Any]:
+    """Commands, total wall time and devices from a setting's timing.json."""
+    path = setting_dir / TIMING_FILE
+    records = json.loads(path.read_text()) if path.is_file() else []
+    return {
+        "wall_s_total": round(sum(r["wall_s"] for r in records), 1),
+        "devices": sorted({", ".join(r["devices"]) for r in records}),
+        "commands": [
+            {k: r[k] for k in ("date", "script", "cli", "wall_s", "steps_before", "steps_after")}
+            for r in records
+        ],
+    }
+
+
+def experiment_stats(
+    name: str,
+    settings: Sequence[Setting],
+    out: Path,
+    pairs: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None,
+    resamples: int = st.N_RESAMPLES,
+) -> dict[str, Any]:
+    """Statistics of every setting that has run folders; ``{"experiment", "settings"}``."""
+    result: dict[str, Any] = {"experiment": name, "settings": {}}
+    for setting in settings:
+        folders = run_folders(out / setting.key)
+        if not folders:
+            continue
+        chosen = None
+        if pairs is not None:
+            chosen = pairs(st.folder_stats(folders, pairs=[], n_resamples=10)["cells"])
+        s = st.folder_stats(folders, pairs=chosen, n_resamples=resamples)
+        s["title"] = setting.title
+        s["timing"] = timing_summary(out / setting.key)
+        result["settings"][setting.key] = s
+    return result
+
+
+def curves_axes(ax, runs, threshold: float, title: str) -> None:
+    """One panel: mean ± std (shaded) of the eval return per cell, threshold dashed."""
+    from fper_jax.plots import group_curve
+    from fper_jax.results import group_runs
+
+    for label, group in group_runs(runs).items():
+        steps, mean, std = group_curve(group)
+        (line,) = ax.plot(steps, mean, label=f"{label_of(label)} (n={len(group)})", lw=1.5)
+        ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax.axhline(threshold, color="grey", ls="--", lw=1, label=f"threshold {threshold:g}")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("average evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+
+
+def load_runs(setting_dir: Path) -> list:
+    """Pooled `RunCurve`s of a setting's run folders."""
+    from fper_jax.results import read_metrics_csv
+
+    runs = []
+    for folder in run_folders(setting_dir):
+        runs.extend(read_metrics_csv(folder / "metrics.csv"))
+    return runs
+
+
+def curves_figure(settings: Sequence[Setting], out: Path, stats: dict[str, Any], path: Path):
+    """The paper's style: one panel per setting ((a), (b), ...), mean ± std over seeds."""
+    from matplotlib.figure import Figure
+
+    present = [s for s in settings if s.key in stats["settings"]]
+    if not present:
+        return None
+    fig = Figure(figsize=(6.0 * len(present), 4.5), layout="constrained")
+    axes = fig.subplots(1, len(present), squeeze=False)[0]
+    for i, (ax, setting) in enumerate(zip(axes, present, strict=True)):
+        threshold = stats["settings"][setting.key]["threshold"]
+        title = f"({chr(97 + i)}) {setting.title}" if len(present) > 1 else setting.title
+        curves_axes(ax, load_runs(out / setting.key), threshold, title)
+    fig.savefig(path, dpi=130)
+    return path
+
+
+def print_tables(stats: dict[str, Any]) -> None:
+    """Each setting's cells and comparison sentences, plus wall time and devices."""
+    for s in stats["settings"].values():
+        print()
+        print(st.format_table(s))
+        t = s["timing"]
+        print(f"  wall time {t['wall_s_total']:.0f} s on {'; '.join(t['devices']) or '?'}")
+
+
+def run_experiment(
+    name: str,
+    description: str,
+    settings: Sequence[Setting],
+    argv: Sequence[str] | None = None,
+    pairs: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None,
+    figure: Callable[[Sequence[Setting], Path, dict[str, Any], Path], Any] = curves_figure,
+) -> int:
+    """Trains (resuming where possible), then writes ``stats.json`` and ``<name>.png``.
+
+    Args:
+      name: experiment name (default folder ``experiments/results/<name>``).
+      description: the script's one-line description (for --help).
+      settings: its sweeps.
+      argv: flags (default ``sys.argv[1:]``), see `parse_args`.
+      pairs: maps a setting's cells to the (a, b) labels to compare; default: FPER vs
+        PER and CER (`stats.default_pairs`).
+      figure: draws the figure from (settings, out, stats, path).
+    """
+    script_argv = [Path(sys.argv[0]).name, *(sys.argv[1:] if argv is None else argv)]
+    args = parse_args(description, argv, settings, name)
+    out = Path(args.out)
+    if not args.stats_only:
+        for setting in settings:
+            if args.only and setting.key not in args.only:
+                continue
+            rc = train_setting(setting, args, out, script_argv)
+            if rc:
+                return rc
+    result = experiment_stats(name, settings, out, pairs, args.resamples)
+    if not result["settings"]:
+        print(f"no run folders under {out} yet")
+        return 0
+    st.write_json(out / "stats.json", result)
+    png = figure(settings, out, result, out / f"{name}.png")
+    print_tables(result)
+    print(f"\nwrote {out / 'stats.json'}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def finite_or_nan(value: Any) -> float:
+    """A stats.json number ("inf" strings included) as float, None as nan."""
+    value = st.from_json_number(value)
+    return np.nan if value is None else float(value)

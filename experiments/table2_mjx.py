@@ -1,0 +1,45 @@
+"""Table 2 / Figure 6 (MJX): DDPG with PER vs FPER on brax/MJX halfcheetah and ant.
+
+The paper's settings (`fper_jax.presets.HALFCHEETAH` / `ANT`: 150k env steps, 10k random
+steps, mu 0.98 / 0.95, no lifetime pointer, threshold 500), 20 seeds per cell: two sweeps (one
+per env) of 40 runs each, each one vmapped program that checkpoints every chunk, so repeating
+the command continues where a killed job stopped (``--only ant`` runs one env). Writes
+``experiments/results/table2_mjx/{halfcheetah,ant}/run/``, ``stats.json``, ``table2_mjx.png``.
+
+Brax's MJX halfcheetah/ant (episode limit 1000) stand in for the paper's MuJoCo
+HalfCheetah-v1 / Ant-v1: dynamics, observations and rewards differ, so returns are not
+directly comparable with the paper's.
+
+    python experiments/table2_mjx.py --only halfcheetah
+    python experiments/table2_mjx.py --seeds 2 --total-steps 2000 --out /tmp/t2m
+"""
+
+from __future__ import annotations
+
+import sys
+
+from common import Setting, run_experiment
+
+SETTINGS = (
+    Setting(
+        key="halfcheetah",
+        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]"),
+        title="halfcheetah (brax MJX, DDPG)",
+        total_steps=150_000,
+    ),
+    Setting(
+        key="ant",
+        cli=("env=ant", "variant=[per,fper]", "mu=[0.95]"),
+        title="ant (brax MJX, DDPG)",
+        total_steps=150_000,
+    ),
+)
+
+
+def main(argv=None) -> int:
+    """Runs (or resumes) both sweeps, then statistics and the two-panel figure."""
+    return run_experiment("table2_mjx", __doc__.splitlines()[0], SETTINGS, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
