@@ -360,22 +360,24 @@ def run_experiment(
     script_argv = [Path(sys.argv[0]).name, *(sys.argv[1:] if argv is None else argv)]
     args = parse_args(description, argv, settings, name)
     out = Path(args.out)
+    failed = 0
     if not args.stats_only:
         for setting in settings:
             if args.only and setting.key not in args.only:
                 continue
             rc = train_setting(setting, args, out, script_argv)
-            if rc:
-                return rc
+            if rc:  # go on with the other settings; statistics cover what exists
+                print(f"{setting.key}: exit status {rc}", file=sys.stderr)
+                failed = failed or rc
     result = experiment_stats(name, settings, out, pairs, args.resamples)
     if not result["settings"]:
         print(f"no run folders under {out} yet")
-        return 0
+        return failed
     st.write_json(out / "stats.json", result)
     png = figure(settings, out, result, out / f"{name}.png")
     print_tables(result)
     print(f"\nwrote {out / 'stats.json'}" + (f" and {png}" if png else ""))
-    return 0
+    return failed
 
 
 def finite_or_nan(value: Any) -> float:

@@ -20,16 +20,20 @@ import sys
 
 from common import Setting, run_experiment
 
+# A checkpoint every evaluation (5k steps: ~1 min halfcheetah, ~3.5 min ant on an H100) so a
+# job killed at its time limit loses little; the CLI's default (a tenth of the run, 15k steps)
+# would be ~10 min per chunk on ant, longer than a job.
+CHUNK = "checkpoint_every=5000"
 SETTINGS = (
     Setting(
         key="halfcheetah",
-        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]"),
+        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]", CHUNK),
         title="halfcheetah (brax MJX, DDPG)",
         total_steps=150_000,
     ),
     Setting(
         key="ant",
-        cli=("env=ant", "variant=[per,fper]", "mu=[0.95]"),
+        cli=("env=ant", "variant=[per,fper]", "mu=[0.95]", CHUNK),
         title="ant (brax MJX, DDPG)",
         total_steps=150_000,
     ),
