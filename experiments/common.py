@@ -23,6 +23,7 @@ import platform
 import shutil
 import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -173,6 +174,14 @@ def append_timing(setting_dir: Path, record: dict[str, Any]) -> None:
     path.write_text(json.dumps(records, indent=2) + "\n")
 
 
+def replace_last_timing(setting_dir: Path, record: dict[str, Any]) -> None:
+    """Replaces the last record of ``<setting_dir>/timing.json`` (the one `_train` started)."""
+    path = setting_dir / TIMING_FILE
+    records = json.loads(path.read_text())
+    records[-1] = record
+    path.write_text(json.dumps(records, indent=2) + "\n")
+
+
 def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[str]) -> int:
     """Runs the CLI in-process and records wall time, devices and steps before/after."""
     import jax
@@ -181,10 +190,16 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
 
     before = read_steps_done(folder)
     print(f"$ python -m fper_jax.train {' '.join(argv)}", flush=True)
+    # recorded first with wall_s None, so a job killed mid-run still leaves its command
+    append_timing(setting_dir, {"cli": "python -m fper_jax.train " + " ".join(argv), "rc": None})
     start = time.perf_counter()
-    rc = train.main(argv)
+    try:
+        rc = train.main(argv)
+    except Exception:  # a library error: report it, let the other settings go on
+        traceback.print_exc()
+        rc = 1
     wall = time.perf_counter() - start
-    append_timing(
+    replace_last_timing(
         setting_dir,
         {
             "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -252,8 +267,11 @@ def timing_summary(setting_dir: Path) -> dict[str, Any]:
     """Commands, total wall time and devices from a setting's timing.json."""
     path = setting_dir / TIMING_FILE
     records = json.loads(path.read_text()) if path.is_file() else []
+    killed = [r for r in records if r.get("wall_s") is None]
+    records = [r for r in records if r.get("wall_s") is not None]
     return {
         "wall_s_total": round(sum(r["wall_s"] for r in records), 1),
+        "killed_commands": len(killed),  # jobs killed mid-run: their time is not counted
         "devices": sorted({", ".join(r["devices"]) for r in records}),
         "commands": [
             {k: r[k] for k in ("date", "script", "cli", "wall_s", "steps_before", "steps_after")}
