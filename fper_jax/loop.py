@@ -182,6 +182,8 @@ def make_train(
 
         def not_finished(carry):
             t, _, _, done, _, _ = carry
+            if eval_env.host_stepped:  # under vmap a done-dependent stop would freeze some rows
+                return t < spec.max_episode_steps
             return (t < spec.max_episode_steps) & ~jnp.all(done)
 
         carry = (

@@ -66,6 +66,27 @@ def _checkpoint_manager(out: Path):
     return ocp.CheckpointManager((out / CHECKPOINT_DIR).absolute(), options=options)
 
 
+def _storable(state: Any) -> dict[str, np.ndarray]:
+    """The state's leaves by position, without zero-size ones (orbax refuses them; brax's
+    pipeline state has some)."""
+    import jax
+
+    leaves = jax.tree.leaves(state)
+    return {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves) if np.size(leaf)}
+
+
+def _unstorable(stored: dict[str, np.ndarray], shapes: Any) -> Any:
+    """Inverse of `_storable`: rebuilds the state, zero-size leaves from ``shapes``."""
+    import jax
+
+    leaves, treedef = jax.tree.flatten(shapes)
+    rebuilt = [
+        stored.get(f"leaf_{i:05d}", np.zeros(leaf.shape, leaf.dtype))
+        for i, leaf in enumerate(leaves)
+    ]
+    return jax.tree.unflatten(treedef, rebuilt)
+
+
 def _empty_metrics(n_runs: int, n_evals: int) -> dict[str, np.ndarray]:
     shape = (n_runs, n_evals)
     return {
@@ -157,14 +178,13 @@ def execute(
     if done:
         if done % chunk or done > config.total_steps:
             raise RuntimeError(f"checkpoint at step {done} does not fit chunks of {chunk}")
+        shapes = jax.eval_shape(init, keys, hps)
         target = {
-            "state": jax.tree.map(
-                lambda x: np.zeros(x.shape, x.dtype), jax.eval_shape(init, keys, hps)
-            ),
+            "state": _storable(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)),
             "metrics": _empty_metrics(n_runs, done // config.eval_every),
         }
         restored = manager.restore(done, args=ocp.args.StandardRestore(target))
-        state = sharding.put_runs(restored["state"], mesh)
+        state = sharding.put_runs(_unstorable(restored["state"], shapes), mesh)
         metrics = {k: np.asarray(v)[:n_runs] for k, v in restored["metrics"].items()}
         _write_outputs(plan, metrics, curves=False)
     else:
@@ -199,7 +219,10 @@ def execute(
             if manager is not None:
                 host_state = sharding.gather(state, n_padded)
                 manager.save(
-                    done, args=ocp.args.StandardSave({"state": host_state, "metrics": metrics})
+                    done,
+                    args=ocp.args.StandardSave(
+                        {"state": _storable(host_state), "metrics": metrics}
+                    ),
                 )
             _write_outputs(plan, metrics, curves=False)
             rate = f"{chunk * n_runs / seconds:,.0f} env steps/s ({n_runs} runs)"

@@ -118,3 +118,23 @@ def test_sweep_specs_do_not_repeat_mu_free_variants():
         ("fper", 0.9, 0),
         ("fper", 0.9, 1),
     ]
+
+
+def test_bridged_env_sweep_evaluates_runs_whose_episodes_end_apart():
+    """Bridged envs step every row each call, so evaluation cannot stop rows early."""
+    config = dataclasses.replace(
+        presets.LUNARLANDER,
+        hidden=(32, 32),
+        total_steps=200,
+        eval_every=100,
+        eval_episodes=2,
+        capacity=200,
+        learning_starts=50,
+    )
+    specs = loop.sweep_specs(["per", "fper_lp"], [0.9], range(2))
+    keys, hps = loop.sweep_inputs(config, specs)
+    init, run = loop.make_sweep(config)
+    _, metrics = run(init(keys, hps), hps, config.total_steps)
+    eval_return = np.asarray(metrics.eval_return)
+    assert eval_return.shape == (4, 2) and np.isfinite(eval_return).all()
+    assert len(np.unique(eval_return)) > 1

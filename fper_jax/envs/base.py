@@ -50,8 +50,12 @@ class Env:
     `step` resets by itself when the episode ends (terminated or truncated): the returned
     `TimeStep.obs` is then the new episode's first observation and `final_obs` the last one of
     the old episode. Discrete actions are int32 scalars, continuous ones float32 `[action_dim]`.
+
+    `host_stepped` envs (the gymnasium bridge) step host-side envs in lockstep: every row of a
+    batch must be stepped at every call, so callers use fixed-length loops over them.
     """
 
     spec: EnvSpec
     reset: Callable
     step: Callable
+    host_stepped: bool = False

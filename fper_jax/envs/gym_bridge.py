@@ -246,4 +246,4 @@ def make_gym_env(
         )
         return next_state, timestep
 
-    return Env(spec=spec, reset=reset, step=step)
+    return Env(spec=spec, reset=reset, step=step, host_stepped=True)
