@@ -171,27 +171,19 @@ def fper_build(
     # pad with the last leaf: duplicates carry equal values, as the tree functions require
     index = jnp.minimum(jnp.arange(n_chunks * chunk, dtype=jnp.int32), capacity - 1)
 
-    def write(trees, idx):
-        sums, mins, tds, args = trees
-        sums = sum_tree.update_sum(sums, lay, idx, scaled[idx])
-        mins = sum_tree.update_min(mins, lay, idx, scaled[idx])
-        tds, args = sum_tree.update_argmin(tds, args, lay, idx, td_abs[idx])
-        return (sums, mins, tds, args), None
+    def write(tree, idx):
+        return sum_tree.update(tree, lay, idx, scaled[idx], td_abs[idx]), None
 
-    trees = (state.sum_tree, state.min_tree, state.td_tree, state.td_argmin)
-    (sums, mins, tds, args), _ = jax.lax.scan(write, trees, index.reshape(n_chunks, chunk))
+    tree, _ = jax.lax.scan(write, state.tree, index.reshape(n_chunks, chunk))
     return state.replace(
         items=items,
         priority=priority,
         td_abs=td_abs,
         count=jnp.ones((capacity,), jnp.int32),
-        sum_tree=sums,
-        min_tree=mins,
-        td_tree=tds,
-        td_argmin=args,
+        tree=tree,
         max_priority=jnp.maximum(1.0, jnp.max(priority)),
         max_td_abs=jnp.maximum(1.0, jnp.max(td_abs)),
-        pointer=sum_tree.root(args),
+        pointer=sum_tree.pointer(tree),
         cursor=jnp.zeros((), jnp.int32),
         size=jnp.asarray(capacity, jnp.int32),
         newest=jnp.asarray(capacity - 1, jnp.int32),

@@ -72,9 +72,7 @@ def make_brax_env(
         truncated = (episode_step >= max_episode_steps) & ~terminated
         done = terminated | truncated
         fresh = brax_env.reset(key)
-        next_brax_state = jax.tree.map(
-            lambda new, old: jnp.where(done, new, old), fresh, stepped
-        )
+        next_brax_state = jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, stepped)
         next_state = BraxEnvState(
             next_brax_state, jnp.where(done, 0, episode_step).astype(jnp.int32)
         )

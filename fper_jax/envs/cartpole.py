@@ -59,9 +59,7 @@ def physics_step(physics: jax.Array, action: jax.Array) -> jax.Array:
     ).astype(jnp.float32)
 
 
-def step(
-    state: CartPoleState, action: jax.Array, key: jax.Array
-) -> tuple[CartPoleState, TimeStep]:
+def step(state: CartPoleState, action: jax.Array, key: jax.Array) -> tuple[CartPoleState, TimeStep]:
     """One step with auto-reset.
 
     Args:

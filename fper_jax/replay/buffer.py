@@ -74,18 +74,15 @@ class ReplayState:
     """A replay buffer of ``capacity`` slots. Scalars are [] arrays; N = capacity.
 
     Slot i holds ``items`` [i], its priority p_i, its latest |delta_i| and its replay count
-    C(i). The three trees are flat arrays with ``layout`` (see ``sum_tree``); their leaves are
-    p_i^alpha (sum and min, identity on empty slots) and td_abs (argmin, +inf on empty slots).
+    C(i). ``tree`` (see ``sum_tree``) reduces, per node, the sum and min of p^alpha and the min
+    of td_abs with its slot over filled slots.
     """
 
     items: Any  # pytree, every leaf [N, ...]
     priority: jax.Array  # [N] float32, p_i before alpha (0 on empty slots)
     td_abs: jax.Array  # [N] float32, latest |delta_i|
     count: jax.Array  # [N] int32, replays C(i) since the slot was written
-    sum_tree: jax.Array  # [layout.size] float32, sums of p^alpha
-    min_tree: jax.Array  # [layout.size] float32, minima of p^alpha over filled slots
-    td_tree: jax.Array  # [layout.size] float32, minima of td_abs over filled slots
-    td_argmin: jax.Array  # [layout.size] int32, the slot of each td_tree minimum
+    tree: jax.Array  # [layout.size, 4] float32: sum p^alpha, min p^alpha, min td_abs, its slot
     max_priority: jax.Array  # [] float32, max_{i<t} p_i ever assigned, 1.0 at start
     max_td_abs: jax.Array  # [] float32, max |delta| ever seen, 1.0 at start
     pointer: jax.Array  # [] int32, lifetime pointer: filled slot of lowest td_abs
@@ -132,16 +129,12 @@ def init(
     items = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example_item
     )
-    td_tree, td_argmin = sum_tree.init_argmin(tree_layout)
     return ReplayState(
         items=items,
         priority=jnp.zeros((capacity,), jnp.float32),
         td_abs=jnp.zeros((capacity,), jnp.float32),
         count=jnp.zeros((capacity,), jnp.int32),
-        sum_tree=sum_tree.init(tree_layout, 0.0),
-        min_tree=sum_tree.init(tree_layout, jnp.inf),
-        td_tree=td_tree,
-        td_argmin=td_argmin,
+        tree=sum_tree.init(tree_layout),
         max_priority=jnp.ones((), jnp.float32),
         max_td_abs=jnp.ones((), jnp.float32),
         pointer=jnp.zeros((), jnp.int32),
@@ -155,20 +148,13 @@ def init(
 def _write_slots(
     state: ReplayState, index: jax.Array, priority: jax.Array, td_abs: jax.Array, alpha
 ) -> ReplayState:
-    """Sets priority and td_abs at ``index`` [B] and refreshes the trees and the pointer."""
-    scaled = priority**alpha
-    tree_layout = state.layout
-    td_tree, td_argmin = sum_tree.update_argmin(
-        state.td_tree, state.td_argmin, tree_layout, index, td_abs
-    )
+    """Sets priority and td_abs at ``index`` [B] and refreshes the tree and the pointer."""
+    tree = sum_tree.update(state.tree, state.layout, index, priority**alpha, td_abs)
     return state.replace(
         priority=state.priority.at[index].set(priority),
         td_abs=state.td_abs.at[index].set(td_abs),
-        sum_tree=sum_tree.update_sum(state.sum_tree, tree_layout, index, scaled),
-        min_tree=sum_tree.update_min(state.min_tree, tree_layout, index, scaled),
-        td_tree=td_tree,
-        td_argmin=td_argmin,
-        pointer=sum_tree.root(td_argmin),
+        tree=tree,
+        pointer=sum_tree.pointer(tree),
     )
 
 
@@ -225,19 +211,19 @@ def sample(
       ``Sample`` with [B] indices, probs, weights and the gathered items.
     """
     k_prio, k_unif = jax.random.split(key)
-    total = sum_tree.root(state.sum_tree)
+    total = sum_tree.root(state.tree)[sum_tree.SUM]
     segment = total / batch_size
     offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
     targets = (jnp.arange(batch_size, dtype=jnp.float32) + offsets) * segment
-    by_priority = sum_tree.find_prefix_sum(state.sum_tree, state.layout, targets)
+    by_priority = sum_tree.find_prefix_sum(state.tree, state.layout, targets)
     uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
     indices = jnp.where(hp.prioritized, by_priority, uniform).astype(jnp.int32)
     indices = indices.at[-1].set(jnp.where(hp.combined, state.newest, indices[-1]))
 
-    scaled = sum_tree.leaves(state.sum_tree, state.layout)[indices]
+    scaled = state.tree[state.layout.leaf_offset + indices, sum_tree.SUM]
     size = jnp.maximum(state.size, 1).astype(jnp.float32)
     probs = jnp.where(hp.prioritized, scaled / total, 1.0 / size)
-    min_scaled = sum_tree.root(state.min_tree)
+    min_scaled = sum_tree.root(state.tree)[sum_tree.MIN]
     weights = jnp.where(hp.prioritized, (min_scaled / scaled) ** beta, 1.0)
     items = jax.tree.map(lambda buf: buf[indices], state.items)
     return Sample(indices=indices, items=items, probs=probs, weights=weights)

@@ -1,18 +1,26 @@
-"""Flat-array K-ary segment trees: sum of p^alpha, min of p^alpha, argmin of |td|.
+"""One flat-array K-ary segment tree for prioritized replay, with four channels per node.
 
-A tree over ``capacity`` leaves is one flat array holding its levels top to bottom. Level 0 is
-the root; the nodes of level ``l + 1`` are the children of level ``l``, ``branching`` per parent,
-so node ``j`` of level ``l`` owns children ``j * K .. j * K + K - 1`` of level ``l + 1``. Slots
-past ``capacity`` hold the reduction's identity (0 for sums, +inf for minima) and never change.
+Every node holds, over the leaves below it:
 
-Every write recomputes each touched ancestor from its ``K`` children, level by level, so a node
+| channel     | reduction | leaf value (filled slot) | leaf value (empty slot) |
+|-------------|-----------|--------------------------|-------------------------|
+| `SUM`       | sum       | p_i^alpha                | 0                       |
+| `MIN`       | min       | p_i^alpha                | +inf                    |
+| `TD_MIN`    | min       | td_abs_i                 | +inf                    |
+| `TD_ARGMIN` | its slot  | i                        | 0                       |
+
+so the root gives the sampling mass (Eq. 10), the largest IS weight's denominator (Eq. 11)
+and the lifetime pointer (Section 3.4) at once. The tree is one [size, 4] float32 array (slots
+are exact in float32 up to 2^24). Its levels are stored top to bottom: level 0 is the root,
+and node ``j`` of level ``l`` owns children ``j * K .. j * K + K - 1`` of level ``l + 1``.
+Slots past ``capacity`` hold the identities and never change.
+
+A write recomputes each touched ancestor from its ``K`` children, level by level, so a node
 always equals the reduction of its children: duplicates in a batch write identical values and
-float32 sums never drift (flashbax #51, #52). With the static depth unrolled in Python and
-``jnp.where`` for every choice, one call is ``depth`` gathers and scatters of ``B`` rows and no
-control flow, which is what a scanned GPU step wants (see PERF_FACTS.md): O(B K log_K N).
-
-A wide tree (K = 32 by default) is three levels deep at N = 1e4 and four at N = 1e6, instead of
-14 and 20 for a binary one. ``branching=2`` gives the classic binary sum-tree.
+float32 sums never drift (flashbax #51, #52). With the static depth unrolled in Python, the
+four channels moved together and ``jnp.where`` for every choice, one call is ``depth`` gathers
+and scatters of ``B`` rows and no control flow — what a scanned GPU step wants (PERF_FACTS.md):
+O(B K log_K N). The wide default (K = 32) is three levels deep at N = 1e4 and four at 1e6.
 """
 
 from __future__ import annotations
@@ -24,6 +32,9 @@ import jax
 import jax.numpy as jnp
 
 DEFAULT_BRANCHING = 32
+SUM, MIN, TD_MIN, TD_ARGMIN = range(4)
+IDENTITY = (0.0, math.inf, math.inf, 0.0)
+MAX_CAPACITY = 2**24  # slots are stored as float32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +60,7 @@ class TreeLayout:
 
     @property
     def size(self) -> int:
-        """Length of the flat array."""
+        """Number of nodes (rows) of the flat array."""
         return self.offsets[-1] + self.level_sizes[-1]
 
     @property
@@ -61,17 +72,20 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
     """Computes the static layout of a tree over ``capacity`` leaves.
 
     Args:
-      capacity: number of leaves, any integer >= 1 (not only powers of ``branching``).
+      capacity: number of leaves, any integer in [1, 2^24] (not only powers of ``branching``).
       branching: children per node, >= 2.
 
     Returns:
-      The ``TreeLayout``; level ``l`` stores ``K`` slots for each node of level ``l - 1``.
+      The ``TreeLayout``; level ``l`` stores ``K`` slots for each node of level ``l - 1`` that
+      covers a real leaf.
     """
-    if not isinstance(capacity, int) or capacity < 1:
+    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
         raise ValueError(f"capacity must be a positive int, got {capacity!r}")
-    if not isinstance(branching, int) or branching < 2:
+    if capacity > MAX_CAPACITY:
+        raise ValueError(f"capacity must be <= 2^24 = {MAX_CAPACITY}, got {capacity}")
+    if isinstance(branching, bool) or not isinstance(branching, int) or branching < 2:
         raise ValueError(f"branching must be an int >= 2, got {branching!r}")
-    depth = max(1, math.ceil(math.log(capacity, branching) - 1e-9))
+    depth = 1
     while branching**depth < capacity:
         depth += 1
     # nodes[l]: how many nodes of level l cover a real leaf.
@@ -81,13 +95,9 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
     return TreeLayout(capacity, branching, level_sizes, offsets)
 
 
-def init(tree_layout: TreeLayout, identity: float, dtype=jnp.float32) -> jax.Array:
-    """An empty tree: every node holds ``identity`` (0.0 for a sum-tree, inf for a min-tree).
-
-    Returns:
-      [tree_layout.size] array.
-    """
-    return jnp.full((tree_layout.size,), identity, dtype)
+def init(tree_layout: TreeLayout) -> jax.Array:
+    """An empty tree: every node holds the identities. Returns [size, 4] float32."""
+    return jnp.broadcast_to(jnp.asarray(IDENTITY, jnp.float32), (tree_layout.size, 4))
 
 
 def _children(tree_layout: TreeLayout, level: int, node: jax.Array) -> jax.Array:
@@ -97,124 +107,94 @@ def _children(tree_layout: TreeLayout, level: int, node: jax.Array) -> jax.Array
 
 
 def leaves(tree: jax.Array, tree_layout: TreeLayout) -> jax.Array:
-    """The N real leaves, [capacity]."""
+    """The N real leaves, [capacity, 4]."""
     start = tree_layout.leaf_offset
     return tree[start : start + tree_layout.capacity]
 
 
 def root(tree: jax.Array) -> jax.Array:
-    """The reduction over all leaves, a scalar."""
+    """The reductions over all leaves, [4]: total mass, min p^alpha, min |td|, its slot."""
     return tree[0]
 
 
-def _at_least_two_rows(index, value):
-    """A one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
-    array at every level; a duplicated row (equal values, so harmless) keeps it in place."""
-    if index.shape[0] == 1:
-        return jnp.concatenate([index, index]), jnp.concatenate([value, value])
-    return index, value
+def pointer(tree: jax.Array) -> jax.Array:
+    """The slot of the lowest |td| over filled slots (lowest slot among ties), [] int32."""
+    return tree[0, TD_ARGMIN].astype(jnp.int32)
 
 
-def _update(tree, tree_layout, index, value, reduce_children):
-    index, value = _at_least_two_rows(index, value)
-    tree = tree.at[tree_layout.leaf_offset + index].set(value)
-    node = index
-    for level in range(tree_layout.depth - 1, -1, -1):
-        node = node // tree_layout.branching
-        reduced = reduce_children(tree[_children(tree_layout, level, node)])
-        tree = tree.at[tree_layout.offsets[level] + node].set(reduced)
-    return tree
+def _reduce_children(children: jax.Array) -> jax.Array:
+    """[B, K, 4] children -> [B, 4] parents."""
+    best = jnp.argmin(children[:, :, TD_MIN], axis=-1)
+    best_row = jnp.take_along_axis(children, best[:, None, None], axis=1)[:, 0]
+    return jnp.stack(
+        [
+            jnp.sum(children[:, :, SUM], axis=-1),
+            jnp.min(children[:, :, MIN], axis=-1),
+            best_row[:, TD_MIN],
+            best_row[:, TD_ARGMIN],
+        ],
+        axis=-1,
+    )
 
 
-def update_sum(
-    tree: jax.Array, tree_layout: TreeLayout, index: jax.Array, value: jax.Array
-) -> jax.Array:
-    """Writes ``value`` at leaves ``index`` and recomputes every touched ancestor as a sum.
-
-    Args:
-      tree: [tree_layout.size] float array.
-      tree_layout: its static layout.
-      index: [B] int leaf indices in [0, capacity); duplicates must carry equal values.
-      value: [B] new leaf values (>= 0).
-
-    Returns:
-      The new tree; each touched internal node is the float sum of its children.
-    """
-    return _update(tree, tree_layout, index, value, lambda c: jnp.sum(c, axis=-1))
-
-
-def update_min(
-    tree: jax.Array, tree_layout: TreeLayout, index: jax.Array, value: jax.Array
-) -> jax.Array:
-    """As ``update_sum``, with each touched ancestor the minimum of its children."""
-    return _update(tree, tree_layout, index, value, lambda c: jnp.min(c, axis=-1))
-
-
-def init_argmin(tree_layout: TreeLayout) -> tuple[jax.Array, jax.Array]:
-    """An empty argmin tree: (values [size] all +inf, leaf index [size] int32 all 0)."""
-    return init(tree_layout, jnp.inf), jnp.zeros((tree_layout.size,), jnp.int32)
-
-
-def update_argmin(
-    values: jax.Array,
-    argmins: jax.Array,
+def update(
+    tree: jax.Array,
     tree_layout: TreeLayout,
     index: jax.Array,
-    value: jax.Array,
-) -> tuple[jax.Array, jax.Array]:
-    """Writes ``value`` at leaves ``index`` of a min-tree that also tracks where the min is.
+    scaled: jax.Array,
+    td_abs: jax.Array,
+) -> jax.Array:
+    """Writes leaves ``index`` and recomputes every touched ancestor from its children.
 
     Args:
-      values: [size] float, each node the minimum over its subtree's leaves.
-      argmins: [size] int32, each node the leaf index holding that minimum (the lowest index
-        among ties).
-      tree_layout: static layout.
-      index: [B] leaf indices; duplicates must carry equal values.
-      value: [B] new leaf values.
+      tree: [size, 4] float32.
+      tree_layout: its static layout.
+      index: [B] int slots in [0, capacity); duplicates must carry equal values.
+      scaled: [B] p^alpha (> 0) of those slots.
+      td_abs: [B] |td| of those slots.
 
     Returns:
-      (values, argmins) with every touched ancestor recomputed from its children.
+      The new tree.
     """
-    index, value = _at_least_two_rows(index, value)
-    values = values.at[tree_layout.leaf_offset + index].set(value)
-    argmins = argmins.at[tree_layout.leaf_offset + index].set(index.astype(jnp.int32))
+    if index.shape[0] == 1:
+        # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
+        # array at every level; a duplicated row (equal values, so harmless) keeps it in place
+        index, scaled, td_abs = (jnp.concatenate([x, x]) for x in (index, scaled, td_abs))
+    index = index.astype(jnp.int32)
+    rows = jnp.stack([scaled, scaled, td_abs, index.astype(jnp.float32)], axis=-1)
+    tree = tree.at[tree_layout.leaf_offset + index].set(rows.astype(tree.dtype))
     node = index
     for level in range(tree_layout.depth - 1, -1, -1):
         node = node // tree_layout.branching
-        children = _children(tree_layout, level, node)
-        child_values = values[children]
-        best = jnp.argmin(child_values, axis=-1)
-        best_pos = jnp.take_along_axis(children, best[:, None], axis=-1)[:, 0]
-        parent = tree_layout.offsets[level] + node
-        values = values.at[parent].set(values[best_pos])
-        argmins = argmins.at[parent].set(argmins[best_pos])
-    return values, argmins
+        parents = _reduce_children(tree[_children(tree_layout, level, node)])
+        tree = tree.at[tree_layout.offsets[level] + node].set(parents)
+    return tree
 
 
 def find_prefix_sum(tree: jax.Array, tree_layout: TreeLayout, target: jax.Array) -> jax.Array:
     """Batched prefix-sum descent: for each target u, the leaf i with S(i-1) <= u < S(i).
 
-    S(i) is the inclusive prefix sum of the leaves. Each draw only enters children of positive
-    mass, so a target at or past the total (float rounding) still lands on the last leaf of
-    positive mass, never on an empty or zero leaf; for u uniform in [0, total) the leaf is i with
-    probability leaf_i / total.
+    S(i) is the inclusive prefix sum of the ``SUM`` leaves. Each draw only enters children of
+    positive mass, so a target at or past the total (float rounding) still lands on the last
+    leaf of positive mass, never on an empty or zero leaf; for u uniform in [0, total) the leaf
+    is i with probability leaf_i / total.
 
     Args:
-      tree: [size] sum-tree with a positive root.
+      tree: [size, 4] with a positive total.
       tree_layout: static layout.
-      target: [B] float targets in [0, root).
+      target: [B] float targets in [0, total).
 
     Returns:
       [B] int32 leaf indices.
     """
     node = jnp.zeros(target.shape, jnp.int32)
     remaining = target
+    k = tree_layout.branching
     for level in range(tree_layout.depth):
-        child_mass = tree[_children(tree_layout, level, node)]
+        child_mass = tree[_children(tree_layout, level, node), SUM]
         inclusive = jnp.cumsum(child_mass, axis=-1)
         # first child whose inclusive prefix exceeds the target, but never one of zero mass
         below = jnp.sum(inclusive <= remaining[:, None], axis=-1)
-        k = tree_layout.branching
         last_positive = k - 1 - jnp.argmax((child_mass > 0)[:, ::-1], axis=-1)
         child = jnp.minimum(below, last_positive)
         exclusive = jnp.take_along_axis(inclusive - child_mass, child[:, None], axis=-1)[:, 0]

@@ -6,26 +6,29 @@ import numpy as np
 import pytest
 
 from fper_jax.replay import sum_tree
+from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN
 
 LAYOUTS = [(1, 2), (5, 2), (7, 3), (10, 32), (33, 4), (1000, 32), (1024, 2)]
 
 
-def assert_invariants(tree, tree_layout, reduce, exact):
-    """Every internal node equals the reduction of its K children; padding holds identity."""
-    tree = np.asarray(tree)
+def assert_invariants(tree, tree_layout):
+    """Every internal node is the reduction of its K children in every channel; padding holds
+    the identities."""
+    tree = np.asarray(tree, np.float64)
     k = tree_layout.branching
-    identity = 0.0 if reduce is np.sum else np.inf
+    identity = np.asarray(sum_tree.IDENTITY)
     for level in range(tree_layout.depth):
         start = tree_layout.offsets[level + 1]
-        children = tree[start : start + tree_layout.level_sizes[level + 1]].reshape(-1, k)
+        children = tree[start : start + tree_layout.level_sizes[level + 1]].reshape(-1, k, 4)
         level_nodes = tree[tree_layout.offsets[level] :][: tree_layout.level_sizes[level]]
         parents, padding = level_nodes[: len(children)], level_nodes[len(children) :]
         assert np.all(padding == identity)
-        expected = reduce(children.astype(np.float64), axis=1)
-        if exact:
-            np.testing.assert_array_equal(parents, expected)
-        else:
-            np.testing.assert_allclose(parents, expected, rtol=1e-6, atol=1e-30)
+        np.testing.assert_allclose(parents[:, SUM], children[:, :, SUM].sum(1), rtol=1e-6)
+        np.testing.assert_array_equal(parents[:, MIN], children[:, :, MIN].min(1))
+        best = np.argmin(children[:, :, TD_MIN], axis=1)
+        rows = np.arange(len(children))
+        np.testing.assert_array_equal(parents[:, TD_MIN], children[rows, best, TD_MIN])
+        np.testing.assert_array_equal(parents[:, TD_ARGMIN], children[rows, best, TD_ARGMIN])
 
 
 @pytest.mark.parametrize(("capacity", "branching"), LAYOUTS)
@@ -59,46 +62,37 @@ def test_layout_rejects_bad_branching():
 def test_batched_updates_match_numpy(capacity, branching):
     tree_layout = sum_tree.layout(capacity, branching)
     rng = np.random.default_rng(capacity * 31 + branching)
-    sums = sum_tree.init(tree_layout, 0.0)
-    mins = sum_tree.init(tree_layout, jnp.inf)
-    values, argmins = sum_tree.init_argmin(tree_layout)
-    leaves_ref = np.zeros(capacity)
-    mins_ref = np.full(capacity, np.inf)
-    update = jax.jit(
-        lambda s, m, v, a, i, x: (
-            sum_tree.update_sum(s, tree_layout, i, x),
-            sum_tree.update_min(m, tree_layout, i, x),
-            *sum_tree.update_argmin(v, a, tree_layout, i, x),
-        )
-    )
+    tree = sum_tree.init(tree_layout)
+    scaled_ref = np.zeros(capacity)
+    td_ref = np.full(capacity, np.inf)
+    update = jax.jit(lambda t, i, p, d: sum_tree.update(t, tree_layout, i, p, d))
     for _ in range(20):
         index = rng.integers(0, capacity, size=8)  # duplicates are frequent
-        # duplicates must carry equal values: the value is a function of the index here
-        value = (rng.random(capacity).astype(np.float32) + 0.01)[index]
-        sums, mins, values, argmins = update(sums, mins, values, argmins, index, value)
-        leaves_ref[index] = value
-        mins_ref[index] = value
-        assert_invariants(sums, tree_layout, np.sum, exact=False)
-        assert_invariants(mins, tree_layout, np.min, exact=True)
-        assert_invariants(values, tree_layout, np.min, exact=True)
-        np.testing.assert_allclose(sum_tree.leaves(sums, tree_layout), leaves_ref, rtol=0)
-        np.testing.assert_allclose(float(sum_tree.root(sums)), leaves_ref.sum(), rtol=1e-6)
-        assert float(sum_tree.root(mins)) == mins_ref.min()
-        assert int(sum_tree.root(argmins)) == int(np.argmin(mins_ref))
+        # duplicates must carry equal values: the values are a function of the index here
+        scaled = (rng.random(capacity).astype(np.float32) + 0.01)[index]
+        td_abs = rng.choice([0.5, 1.0, 2.0], capacity).astype(np.float32)[index]  # many ties
+        tree = update(tree, index, scaled, td_abs)
+        scaled_ref[index] = scaled
+        td_ref[index] = td_abs
+        assert_invariants(tree, tree_layout)
+        got = np.asarray(sum_tree.leaves(tree, tree_layout))
+        np.testing.assert_array_equal(got[:, SUM], scaled_ref.astype(np.float32))
+        top = np.asarray(sum_tree.root(tree))
+        np.testing.assert_allclose(top[SUM], scaled_ref.sum(), rtol=1e-6)
+        filled = scaled_ref > 0
+        assert top[MIN] == np.float32(scaled_ref[filled].min())
+        assert top[TD_MIN] == td_ref.min()
+        assert int(sum_tree.pointer(tree)) == int(np.argmin(td_ref))  # lowest slot among ties
 
 
-def test_argmin_breaks_ties_at_lowest_index():
+def test_pointer_breaks_ties_at_lowest_index():
     tree_layout = sum_tree.layout(20, 4)
-    values, argmins = sum_tree.init_argmin(tree_layout)
-    values, argmins = sum_tree.update_argmin(
-        values, argmins, tree_layout, jnp.arange(20), jnp.full((20,), 3.0)
-    )
-    assert int(sum_tree.root(argmins)) == 0
-    values, argmins = sum_tree.update_argmin(
-        values, argmins, tree_layout, jnp.array([17, 6]), jnp.array([1.0, 1.0])
-    )
-    assert int(sum_tree.root(argmins)) == 6
-    assert float(sum_tree.root(values)) == 1.0
+    ones = jnp.ones(20)
+    tree = sum_tree.update(sum_tree.init(tree_layout), tree_layout, jnp.arange(20), ones, ones * 3)
+    assert int(sum_tree.pointer(tree)) == 0
+    tree = sum_tree.update(tree, tree_layout, jnp.array([17, 6]), jnp.ones(2), jnp.ones(2))
+    assert int(sum_tree.pointer(tree)) == 6
+    assert float(sum_tree.root(tree)[TD_MIN]) == 1.0
 
 
 def test_root_does_not_drift_after_a_million_updates():
@@ -113,13 +107,19 @@ def test_root_does_not_drift_after_a_million_updates():
         table = jax.random.uniform(k_val, (capacity,)) * 10.0 ** jax.random.uniform(
             k_scale, (capacity,), minval=-4.0, maxval=4.0
         )
-        return sum_tree.update_sum(tree, tree_layout, index, table[index]), None
+        return sum_tree.update(tree, tree_layout, index, table[index], table[index]), None
 
     keys = jax.random.split(jax.random.PRNGKey(0), n_batches)
-    tree, _ = jax.jit(lambda t: jax.lax.scan(body, t, keys))(sum_tree.init(tree_layout, 0.0))
-    leaves = np.asarray(sum_tree.leaves(tree, tree_layout), np.float64)
-    np.testing.assert_allclose(float(sum_tree.root(tree)), leaves.sum(), rtol=1e-5)
-    assert_invariants(tree, tree_layout, np.sum, exact=False)
+    tree, _ = jax.jit(lambda t: jax.lax.scan(body, t, keys))(sum_tree.init(tree_layout))
+    leaves = np.asarray(sum_tree.leaves(tree, tree_layout)[:, SUM], np.float64)
+    np.testing.assert_allclose(float(sum_tree.root(tree)[SUM]), leaves.sum(), rtol=1e-5)
+    assert_invariants(tree, tree_layout)
+
+
+def filled_tree(tree_layout, scaled):
+    index = jnp.arange(tree_layout.capacity)
+    values = jnp.asarray(scaled, jnp.float32)
+    return sum_tree.update(sum_tree.init(tree_layout), tree_layout, index, values, values)
 
 
 @pytest.mark.parametrize(("capacity", "branching"), [(7, 2), (100, 32), (1000, 8)])
@@ -129,9 +129,7 @@ def test_prefix_sum_matches_searchsorted(capacity, branching):
     leaves = rng.random(capacity).astype(np.float32)
     leaves[rng.random(capacity) < 0.3] = 0.0  # zero-mass slots must never be returned
     leaves[0] = 0.0
-    tree = sum_tree.update_sum(
-        sum_tree.init(tree_layout, 0.0), tree_layout, jnp.arange(capacity), jnp.asarray(leaves)
-    )
+    tree = filled_tree(tree_layout, leaves)
     cumulative = np.cumsum(leaves.astype(np.float64))
     # targets away from the float32 boundaries, where rounding may decide either way
     targets = rng.random(2000) * cumulative[-1]
@@ -148,7 +146,7 @@ def test_prefix_sum_matches_searchsorted(capacity, branching):
 def test_prefix_sum_at_or_past_total_lands_on_last_positive_leaf():
     tree_layout = sum_tree.layout(10, 4)
     leaves = jnp.array([0.5, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    tree = sum_tree.update_sum(sum_tree.init(tree_layout, 0.0), tree_layout, jnp.arange(10), leaves)
-    total = float(sum_tree.root(tree))
+    tree = filled_tree(tree_layout, leaves)
+    total = float(sum_tree.root(tree)[SUM])
     found = sum_tree.find_prefix_sum(tree, tree_layout, jnp.array([total, total * 1.01, 0.0]))
     np.testing.assert_array_equal(np.asarray(found), [4, 4, 0])
