@@ -7,24 +7,11 @@ import pytest
 from fper_jax import envs
 from fper_jax.envs.brax import make_brax_env
 
+pytestmark = pytest.mark.usefixtures("fast_compile")
+
 NUM_RUNS = 2
 LIMIT = 40
 NUM_STEPS = 100
-
-
-@pytest.fixture(autouse=True)
-def _fast_compile():
-    # MJX compiles for ~25 s per env on a 2-core CPU; lower XLA optimisation halves that.
-    try:
-        previous = jax.config.read("jax_disable_most_optimizations")
-    except (AttributeError, KeyError):  # the flag may go in later jax versions
-        yield
-        return
-    jax.config.update("jax_disable_most_optimizations", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_disable_most_optimizations", previous)
 
 
 @pytest.mark.parametrize(
