@@ -157,11 +157,18 @@ def provenance(name: str, key: str, s: dict[str, Any]) -> list[str]:
         + ("" if s["complete"] else " (INCOMPLETE)")
         + f"; evaluation every {s['eval_every']:,} steps.",
         f"Made by: {'; '.join(f'`python experiments/{c}`' for c in scripts) or '?'} "
-        f"({len(t.get('commands', []))} command(s); CLI: {'; '.join(f'`{c}`' for c in cli)}).",
+        f"({len(t.get('commands', []))} command(s); CLI: "
+        f"{'; '.join(f'`{_relative(c)}`' for c in cli)}).",
         f"Machine: {'; '.join(t.get('devices', [])) or '?'}; wall-clock "
         f"{t.get('wall_s_total', 0) / 60:.1f} min in all (compilation included).",
     ]
     return lines
+
+
+def _relative(command: str) -> str:
+    """A command line with this checkout's absolute path removed (it differs per machine)."""
+    root = str(Path(__file__).resolve().parents[1]) + "/"
+    return command.replace(root, "")
 
 
 def table_block(name: str, stats: dict[str, Any] | None) -> list[str]:
