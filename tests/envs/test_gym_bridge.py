@@ -128,9 +128,7 @@ def test_stepping_a_stale_state_fails():
     stale_state, _ = jax.vmap(env.reset)(keys)
     jax.vmap(env.reset)(keys)
     with pytest.raises(Exception, match="stale env state"):
-        jax.block_until_ready(
-            jax.vmap(env.step)(stale_state, jnp.zeros(2, jnp.int32), keys)
-        )
+        jax.block_until_ready(jax.vmap(env.step)(stale_state, jnp.zeros(2, jnp.int32), keys))
 
 
 def test_each_make_has_its_own_pool():
