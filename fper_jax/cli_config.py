@@ -11,6 +11,7 @@ import dataclasses
 import datetime
 import math
 import re
+import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,47 +36,48 @@ class UsageError(ValueError):
     """Bad command-line input: a one-line message for the user, exit status 2."""
 
 
-@dataclasses.dataclass
-class CliConfig:
-    """Every command-line key. Defaults here are CartPole's; the chosen preset's replace them."""
+def _train_fields() -> list[tuple[str, Any, dataclasses.Field]]:
+    """`TrainConfig`'s fields as command-line keys (tuples become lists for OmegaConf)."""
+    hints = typing.get_type_hints(TrainConfig)
+    fields = []
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("env", "mu"):  # the CLI's own env and mu (a grid) come first
+            continue
+        kind, default = hints[f.name], f.default
+        if typing.get_origin(kind) is tuple:
+            kind, default = list[typing.get_args(kind)[0]], list(default)
+        value = (
+            dataclasses.field(default_factory=lambda d=default: list(d))
+            if isinstance(default, list)
+            else dataclasses.field(default=default)
+        )
+        fields.append((f.name, kind, value))
+    return fields
 
-    env: str = "cartpole"
-    variant: list[str] = dataclasses.field(default_factory=lambda: ["per", "cer", "fper_lp"])
-    mu: list[float] = dataclasses.field(default_factory=lambda: [0.9])
-    seed: int = 0
-    seeds: int = PAPER_SEEDS
-    budget: str = "auto"
-    out: str | None = None
-    resume: str | None = None
-    checkpoint_every: int = 0
-    devices: int = 0
-    agent: str = "dueling_dqn"
-    total_steps: int = 50_000
-    eval_every: int = 1_000
-    eval_episodes: int = 10
-    batch_size: int = 32
-    capacity: int = 10_000
-    learning_starts: int = 1_000
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [512, 128])
-    target_period: int = 500
-    eps_decay_steps: int = 20_000
-    random_steps: int = 10_000
-    policy_delay: int = 2
-    optimizer: str = "rmsprop"
-    huber_delta: float | None = None
-    threshold: float = 300.0
-    lr: float = 5e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    eps_start: float = 1.0
-    eps_end: float = 0.1
-    noise: float = 0.1
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    double: bool = False
-    alpha: float = 0.6
-    beta0: float = 0.4
-    priority_eps: float = 1e-6
+
+CliConfig = dataclasses.make_dataclass(
+    "CliConfig",
+    [
+        ("env", str, dataclasses.field(default="cartpole")),
+        (
+            "variant",
+            list[str],
+            dataclasses.field(default_factory=lambda: ["per", "cer", "fper_lp"]),
+        ),
+        ("mu", list[float], dataclasses.field(default_factory=lambda: [0.9])),
+        ("seed", int, dataclasses.field(default=0)),
+        ("seeds", int, dataclasses.field(default=PAPER_SEEDS)),
+        ("budget", str, dataclasses.field(default="auto")),
+        ("out", str | None, dataclasses.field(default=None)),
+        ("resume", str | None, dataclasses.field(default=None)),
+        ("checkpoint_every", int, dataclasses.field(default=0)),
+        ("devices", int, dataclasses.field(default=0)),
+        *_train_fields(),
+    ],
+)
+CliConfig.__doc__ = """Every command-line key: the CLI's own, then every `TrainConfig` field (so
+a new training setting is a key at once). Defaults are CartPole's; the chosen preset's replace
+them."""
 
 
 HELP: dict[str, str] = {
@@ -118,6 +120,7 @@ HELP: dict[str, str] = {
     "priority_eps": "priority epsilon added to |td|",
 }
 KEYS = tuple(f.name for f in dataclasses.fields(CliConfig))
+assert set(HELP) == set(KEYS), f"keys without help: {set(KEYS) ^ set(HELP)}"
 LIST_KEYS = ("variant", "mu", "hidden")
 _TYPE_NAMES = {
     "variant": "a variant name or a list [a,b]",
