@@ -147,15 +147,22 @@ def seed_groups(first: int, n: int, size: int) -> list[tuple[int, int]]:
 
 
 def run_folders(setting_dir: Path) -> list[Path]:
-    """The run folders of a setting that have a summary.json (``run`` or ``run_seeds*``)."""
+    """The run folders of a setting that have a summary.json (``run`` or ``run_seeds*``).
+
+    Where some have finished their budget, only those: a seed group still running (or killed)
+    would otherwise enter the statistics as runs censored at its last evaluation. A lone
+    unfinished folder is kept, and its statistics say how far it got.
+    """
     if not setting_dir.is_dir():
         return []
-    return sorted(
+    folders = sorted(
         p
         for p in setting_dir.iterdir()
         if p.is_dir() and p.name.startswith("run") and "." not in p.name
         if (p / "summary.json").is_file()
     )
+    complete = [p for p in folders if is_complete(p)]
+    return complete or folders
 
 
 def device_description() -> list[str]:
