@@ -135,6 +135,18 @@ def with_learning_rate(opt_state: Any, lr: jax.Array) -> Any:
     return opt_state._replace(hyperparams=hyperparams)
 
 
+def optimizer_step(
+    tx: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any, lr: jax.Array
+) -> tuple[Any, Any]:
+    """One update of ``params`` by ``grads`` with the learning rate ``lr`` in force.
+
+    Returns:
+      (new params, new optimizer state).
+    """
+    updates, opt_state = tx.update(grads, with_learning_rate(opt_state, lr), params)
+    return optax.apply_updates(params, updates), opt_state
+
+
 def check_obs_shape(obs_shape: Sequence[int]) -> tuple[int, ...]:
     """Validate an observation shape in plain Python; return it as a tuple."""
     try:

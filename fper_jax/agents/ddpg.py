@@ -17,7 +17,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 
 from fper_jax.agents.base import (
@@ -30,8 +29,8 @@ from fper_jax.agents.base import (
     check_obs_shape,
     check_positive_int,
     make_optimizer,
+    optimizer_step,
     soft_update,
-    with_learning_rate,
 )
 from fper_jax.agents.losses import (
     ddpg_actor_objective,
@@ -191,18 +190,16 @@ def make_agent(
         (critic_loss, (td_error, q_tm1)), critic_grads = jax.value_and_grad(
             critic_loss_fn, has_aux=True
         )(state.critic_params, state, batch, weights, hp)
-        critic_updates, critic_opt_state = tx.update(
-            critic_grads, with_learning_rate(state.critic_opt_state, hp.lr), state.critic_params
+        critic_params, critic_opt_state = optimizer_step(
+            tx, critic_grads, state.critic_opt_state, state.critic_params, hp.lr
         )
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
 
         actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(
             state.actor_params, critic_params, batch.obs
         )
-        actor_updates, actor_opt_state = tx.update(
-            actor_grads, with_learning_rate(state.actor_opt_state, hp.lr), state.actor_params
+        actor_params, actor_opt_state = optimizer_step(
+            tx, actor_grads, state.actor_opt_state, state.actor_params, hp.lr
         )
-        actor_params = optax.apply_updates(state.actor_params, actor_updates)
 
         new_state = DDPGState(
             actor_params=actor_params,

@@ -13,7 +13,6 @@ from typing import Any
 import chex
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from fper_jax.agents.base import (
@@ -26,8 +25,8 @@ from fper_jax.agents.base import (
     check_obs_shape,
     check_positive_int,
     make_optimizer,
+    optimizer_step,
     select_tree,
-    with_learning_rate,
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
 from fper_jax.agents.networks import DuelingQNetwork
@@ -153,9 +152,7 @@ def make_agent(
             state.params, state.target_params, batch, weights, hp
         )
         tx = make_optimizer(optimizer, hp.lr)
-        opt_state = with_learning_rate(state.opt_state, hp.lr)
-        updates, opt_state = tx.update(grads, opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        params, opt_state = optimizer_step(tx, grads, state.opt_state, state.params, hp.lr)
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0
         new_state = DQNState(

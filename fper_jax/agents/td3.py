@@ -19,7 +19,6 @@ from typing import Any
 import chex
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from fper_jax.agents.base import (
@@ -32,9 +31,9 @@ from fper_jax.agents.base import (
     check_obs_shape,
     check_positive_int,
     make_optimizer,
+    optimizer_step,
     select_tree,
     soft_update,
-    with_learning_rate,
 )
 from fper_jax.agents.ddpg import check_action_space, make_continuous_act
 from fper_jax.agents.losses import (
@@ -150,18 +149,16 @@ def make_agent(
         (critic_loss, (td_error, q1_tm1)), critic_grads = jax.value_and_grad(
             critic_loss_fn, has_aux=True
         )(state.critic_params, state, batch, weights, k_smooth, hp)
-        critic_updates, critic_opt_state = tx.update(
-            critic_grads, with_learning_rate(state.critic_opt_state, hp.lr), state.critic_params
+        critic_params, critic_opt_state = optimizer_step(
+            tx, critic_grads, state.critic_opt_state, state.critic_params, hp.lr
         )
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
 
         actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(
             state.actor_params, critic_params, batch.obs
         )
-        actor_updates, delayed_actor_opt_state = tx.update(
-            actor_grads, with_learning_rate(state.actor_opt_state, hp.lr), state.actor_params
+        delayed_actor_params, delayed_actor_opt_state = optimizer_step(
+            tx, actor_grads, state.actor_opt_state, state.actor_params, hp.lr
         )
-        delayed_actor_params = optax.apply_updates(state.actor_params, actor_updates)
 
         update_count = state.update_count + 1
         is_policy_update = update_count % policy_delay == 0
