@@ -4,7 +4,7 @@ Twin critics trained on the clipped double-Q target with target policy smoothing
 (Eq. 7 on the first critic) and all target networks move only every ``policy_delay`` learner
 updates. The delayed update is computed every update and kept with ``jnp.where`` on
 ``update_count % policy_delay == 0`` (no ``lax.cond`` in the scanned step). Exploration is
-DDPG's (`ddpg.make_continuous_act`).
+DDPG's (`actor_critic.make_act`).
 
 The TD error handed back to the prioritized buffer is the first critic's δ1 (both critics share
 one target; δ1 is the error of the critic the actor follows).
@@ -21,29 +21,23 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from fper_jax.agents import actor_critic
 from fper_jax.agents.base import (
     Agent,
     AgentHParams,
     Transition,
-    batch_shape_of,
-    check_huber_delta,
-    check_layer_sizes,
-    check_obs_shape,
     check_positive_int,
     make_optimizer,
-    optimizer_step,
     select_tree,
     soft_update,
 )
-from fper_jax.agents.ddpg import check_action_space, make_continuous_act
 from fper_jax.agents.losses import (
-    ddpg_actor_objective,
     discount,
     td3_critic_td_errors,
     td3_smoothed_target_action,
     weighted_td_loss,
 )
-from fper_jax.agents.networks import Actor, TwinCritic
+from fper_jax.agents.networks import TwinCritic
 
 
 @struct.dataclass
@@ -86,37 +80,26 @@ def make_agent(
     Returns:
       An `Agent` whose state is a `TD3State` and whose actions are [action_dim] float32.
     """
-    obs_shape = check_obs_shape(obs_shape)
-    action_dim, low, high = check_action_space(action_dim, action_low, action_high)
-    hidden = check_layer_sizes("hidden", hidden)
-    random_steps = check_positive_int("random_steps", random_steps, minimum=0)
+    nets = actor_critic.build(
+        obs_shape,
+        action_dim,
+        action_low,
+        action_high,
+        hidden,
+        random_steps,
+        optimizer,
+        huber_delta,
+        TwinCritic,
+    )
     policy_delay = check_positive_int("policy_delay", policy_delay)
-    huber_delta = check_huber_delta(huber_delta)
-    make_optimizer(optimizer, 1e-3)
-
-    obs_ndim = len(obs_shape)
-    actor = Actor(hidden, tuple(low.tolist()), tuple(high.tolist()), obs_ndim)
-    critic = TwinCritic(hidden, obs_ndim)
-    action_low = jnp.asarray(low)
-    action_high = jnp.asarray(high)
+    actor, critic, huber_delta = nets.actor, nets.critic, nets.huber_delta
+    action_low = jnp.asarray(nets.action_low)
+    action_high = jnp.asarray(nets.action_high)
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> TD3State:
-        batch_shape_of(obs_example, obs_shape)
         k_actor, k_critic, k_state = jax.random.split(key, 3)
-        action_example = jnp.zeros((*obs_example.shape[: obs_example.ndim - obs_ndim], action_dim))
-        actor_params = actor.init(k_actor, obs_example)
-        critic_params = critic.init(k_critic, obs_example, action_example)
-        tx = make_optimizer(optimizer, hp.lr)
-        return TD3State(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_actor_params=actor_params,
-            target_critic_params=critic_params,
-            actor_opt_state=tx.init(actor_params),
-            critic_opt_state=tx.init(critic_params),
-            update_count=jnp.zeros((), jnp.int32),
-            key=k_state,
-        )
+        fields = actor_critic.init_fields(nets, k_actor, k_critic, obs_example, hp)
+        return TD3State(**fields, key=k_state)
 
     def critic_loss_fn(critic_params, state: TD3State, batch: Transition, weights, k_smooth, hp):
         target_action = actor.apply(state.target_actor_params, batch.next_obs)
@@ -134,30 +117,38 @@ def make_agent(
         )
         return loss, (td1, q1_tm1)
 
-    def actor_loss_fn(actor_params, critic_params, obs):
-        q1, _ = critic.apply(critic_params, obs, actor.apply(actor_params, obs))
-        return jnp.mean(jax.vmap(ddpg_actor_objective)(q1))
+    def q1_of_action(critic_params, obs, action):
+        return critic.apply(critic_params, obs, action)[0]
 
     def learn(
         state: TD3State, batch: Transition, weights: jax.Array, hp: AgentHParams
     ) -> tuple[TD3State, jax.Array, dict[str, jax.Array]]:
         chex.assert_rank([batch.reward, batch.terminated, weights], 1)
         chex.assert_rank(batch.action, 2)
-        tx = make_optimizer(optimizer, hp.lr)
+        tx = make_optimizer(nets.optimizer, hp.lr)
         key, k_smooth = jax.random.split(state.key)
 
-        (critic_loss, (td_error, q1_tm1)), critic_grads = jax.value_and_grad(
-            critic_loss_fn, has_aux=True
-        )(state.critic_params, state, batch, weights, k_smooth, hp)
-        critic_params, critic_opt_state = optimizer_step(
-            tx, critic_grads, state.critic_opt_state, state.critic_params, hp.lr
+        critic_params, critic_opt_state, critic_loss, (td_error, q1_tm1) = actor_critic.critic_step(
+            tx,
+            critic_loss_fn,
+            state.critic_params,
+            state.critic_opt_state,
+            hp.lr,
+            state,
+            batch,
+            weights,
+            k_smooth,
+            hp,
         )
-
-        actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(
-            state.actor_params, critic_params, batch.obs
-        )
-        delayed_actor_params, delayed_actor_opt_state = optimizer_step(
-            tx, actor_grads, state.actor_opt_state, state.actor_params, hp.lr
+        delayed_actor_params, delayed_actor_opt_state, actor_loss = actor_critic.actor_step(
+            nets,
+            tx,
+            q1_of_action,
+            state.actor_params,
+            state.actor_opt_state,
+            critic_params,
+            batch.obs,
+            hp.lr,
         )
 
         update_count = state.update_count + 1
@@ -187,13 +178,7 @@ def make_agent(
             update_count=update_count,
             key=key,
         )
-        metrics = {
-            "loss/critic": critic_loss,
-            "loss/actor": actor_loss,
-            "q/mean": jnp.mean(q1_tm1),
-            "td/abs_mean": jnp.mean(jnp.abs(td_error)),
-        }
+        metrics = actor_critic.learn_metrics(critic_loss, actor_loss, q1_tm1, td_error)
         return new_state, td_error, metrics
 
-    act = make_continuous_act(actor, obs_shape, low, high, random_steps)
-    return Agent(init=init, act=act, learn=learn)
+    return Agent(init=init, act=actor_critic.make_act(nets), learn=learn)
