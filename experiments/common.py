@@ -4,9 +4,10 @@ Each script names its *settings* (one env each: one vmapped sweep of variants ×
 through the CLI, `fper_jax.train.main`) and calls `run_experiment`. Per setting the sweep is
 written to ``<out>/<setting>/run/`` (a CLI run folder); an existing, unfinished folder is
 resumed (``resume=``), a finished one is left alone, so the same command can be repeated across
-time-limited jobs until everything is done. Bridged gymnasium envs cannot resume: they run in
-seed groups, ``<out>/<setting>/run_seeds<a>-<b>/``, each short enough for one job; a group
-folder left unfinished by a killed job is moved aside (``.incomplete-<n>``) and rerun.
+time-limited jobs until everything is done. Bridged gymnasium envs run in seed groups,
+``<out>/<setting>/run_seeds<a>-<b>/``; a group left unfinished by a killed job resumes from its
+checkpoint with new training episodes (the host envs do not survive the job), or, without one,
+is moved aside (``.incomplete-<n>``) and rerun.
 
 Afterwards the script pools each setting's run folders into ``<out>/stats.json``
 (`stats.folder_stats` plus wall-clock time and devices of every command, from
@@ -141,6 +142,12 @@ def is_complete(folder: Path) -> bool:
     )
 
 
+def has_checkpoint(folder: Path) -> bool:
+    """Whether a run folder holds an orbax checkpoint step to resume from."""
+    checkpoints = folder / "checkpoints"
+    return checkpoints.is_dir() and any(p.name.isdigit() for p in checkpoints.iterdir())
+
+
 def seed_groups(first: int, n: int, size: int) -> list[tuple[int, int]]:
     """(first seed, count) of consecutive groups of at most ``size`` covering n seeds."""
     return [(s, min(size, first + n - s)) for s in range(first, first + n, size)]
@@ -245,12 +252,12 @@ def train_setting(
             print(f"{folder}: finished, skipped")
             continue
         if folder.exists() and (folder / "config.yaml").is_file():
-            if setting.bridged:
+            if setting.bridged and not has_checkpoint(folder):
                 k = 1
                 while folder.with_name(f"{folder.name}.incomplete-{k}").exists():
                     k += 1
                 aside = folder.with_name(f"{folder.name}.incomplete-{k}")
-                print(f"{folder}: unfinished bridged run cannot resume; moved to {aside.name}")
+                print(f"{folder}: unfinished and no checkpoint to resume; moved to {aside.name}")
                 shutil.move(str(folder), str(aside))
             else:
                 saved = saved_total_steps(folder)

@@ -6,10 +6,10 @@ x-axis range, so the budget is the preset's 100k env steps per run (the paper's 
 reported crossing, PER at 3.5e4, is well inside it).
 
 LunarLander-v3 (paper: v2, no longer in gymnasium) is a gymnasium env stepped on the host
-through the bridge, so a run folder cannot be resumed: the seeds run in groups
-(``--group-size``, default 5: 15 runs per folder ``lunarlander/run_seeds<a>-<b>/``), each one
-vmapped sweep meant to finish within one 10-minute job; repeating the command skips finished
-groups and reruns an unfinished one. Statistics pool all groups.
+through the bridge; the seeds run in groups (``--group-size``, default 5: 15 runs per folder
+``lunarlander/run_seeds<a>-<b>/``), each one vmapped sweep; repeating the command skips finished
+groups and resumes an unfinished one from its checkpoint (with new training episodes: the host
+envs do not survive a job). Statistics pool all groups.
 
     python experiments/table1_lunarlander.py
     python experiments/table1_lunarlander.py --seeds 2 --total-steps 2000 --out /tmp/t1l

@@ -3,9 +3,10 @@
 The paper's settings (the HalfCheetah preset for both: 150k env steps, 10k random steps,
 no lifetime pointer, threshold 500; mu 0.98 HalfCheetah, 0.95 Ant), 20 seeds per cell, the
 gymnasium MuJoCo envs (v5; the paper's v1 no longer exist) stepped on the host through the
-bridge. Bridged runs cannot resume, so the seeds run in groups (``--group-size``, default 5:
-10 runs per folder ``<env>/run_seeds<a>-<b>/``); repeating the command skips finished groups
-and reruns an unfinished one. ``--only halfcheetah`` / ``--only ant`` runs one env.
+bridge. The seeds run in groups (``--group-size``, default 5: 10 runs per folder
+``<env>/run_seeds<a>-<b>/``), each checkpointed every evaluation; repeating the command skips
+finished groups and resumes an unfinished one (with new training episodes: the host envs do not
+survive a job). ``--only halfcheetah`` / ``--only ant`` runs one env.
 
     python experiments/table2_gym.py --only halfcheetah
     python experiments/table2_gym.py --seeds 2 --total-steps 2000 --out /tmp/t2g
@@ -17,17 +18,19 @@ import sys
 
 from common import Setting, run_experiment
 
+# A checkpoint every evaluation (5k steps), so a job killed at its time limit loses little.
+CHUNK = "checkpoint_every=5000"
 SETTINGS = (
     Setting(
         key="halfcheetah",
-        cli=("env=gym:HalfCheetah-v5", "variant=[per,fper]", "mu=[0.98]"),
+        cli=("env=gym:HalfCheetah-v5", "variant=[per,fper]", "mu=[0.98]", CHUNK),
         title="HalfCheetah-v5 (gymnasium bridge, DDPG)",
         total_steps=150_000,
         bridged=True,
     ),
     Setting(
         key="ant",
-        cli=("env=gym:Ant-v5", "variant=[per,fper]", "mu=[0.95]"),
+        cli=("env=gym:Ant-v5", "variant=[per,fper]", "mu=[0.95]", CHUNK),
         title="Ant-v5 (gymnasium bridge, DDPG)",
         total_steps=150_000,
         bridged=True,

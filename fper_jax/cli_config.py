@@ -152,7 +152,7 @@ class Plan:
     chunk_steps: int  # env steps per compiled call, checkpoint and progress update
     out: Path
     resume: bool
-    bridged: bool  # host-side gymnasium env: no checkpoints, no resume
+    bridged: bool  # host-side gymnasium env: one device; resume starts new episodes
 
 
 def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
@@ -284,11 +284,6 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
         overrides.update(out=str(folder), resume=str(folder))
 
     env = str(_typed("env", overrides.get("env", "cartpole")))
-    if resume and is_bridged(env):
-        raise UsageError(
-            f"resume is not supported for env={env!r}: a bridged gymnasium env keeps host-side "
-            "state that is not in the checkpoint; start a new run"
-        )
     values = preset_defaults(env)
     budget = str(_typed("budget", overrides.get("budget", "auto")))
     if budget not in BUDGETS:

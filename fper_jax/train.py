@@ -4,7 +4,9 @@ The whole grid (variant × mu × seeds) is one vmapped program (`fper_jax.loop.m
 called in chunks of ``checkpoint_every`` env steps; between chunks the host shows progress,
 saves an orbax checkpoint of the full sweep state and rewrites ``metrics.csv`` and
 ``summary.json``. ``resume=<run folder>`` continues from the last checkpoint and gives the same
-metrics as an uninterrupted run. See `fper_jax.cli_config` for the keys (``--help``).
+metrics as an uninterrupted run; a bridged gymnasium env (whose host-side env state is not in
+the checkpoint) continues with new training episodes instead. See `fper_jax.cli_config` for the
+keys (``--help``).
 """
 
 from __future__ import annotations
@@ -173,7 +175,7 @@ def execute(
     # several hosts: every process holds every run after `sharding.gather`; checkpoints are
     # written by single-host runs only (orbax would need every process to take part)
     single_host = jax.process_count() == 1
-    manager = _checkpoint_manager(plan.out) if single_host and not plan.bridged else None
+    manager = _checkpoint_manager(plan.out) if single_host else None
     done = (manager.latest_step() or 0) if manager is not None and plan.resume else 0
     if done:
         if done % chunk or done > config.total_steps:
@@ -185,6 +187,8 @@ def execute(
         }
         restored = manager.restore(done, args=ocp.args.StandardRestore(target))
         state = sharding.put_runs(_unstorable(restored["state"], shapes), mesh)
+        if plan.bridged:
+            state = restart_host_episodes(init, state, keys, hps, done)
         metrics = {k: np.asarray(v)[:n_runs] for k, v in restored["metrics"].items()}
         _write_outputs(plan, metrics, curves=False)
     else:
@@ -230,6 +234,31 @@ def execute(
     if manager is not None:
         manager.close()
     return _write_outputs(plan, metrics, curves=True)
+
+
+def restart_host_episodes(init: Callable, state, keys, hps, step: int):
+    """A restored sweep state whose bridged env starts new training episodes.
+
+    The host-side gymnasium envs of a bridged env do not outlive their process, so on resume
+    every run's training episode in flight at the checkpoint ends there (no transition is
+    stored for the cut) and a new one begins, its host env seeded from the run's key and
+    ``step``. Agent, replay, RNG key and step count are the checkpoint's.
+
+    Args:
+      init: the sweep's ``init(keys [R], hps [R])``; only its env reset is kept.
+      state: the restored TrainState [R].
+      keys, hps: the sweep's [R] keys and hyperparameters.
+      step: the checkpoint's env step.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    fresh = init(jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, step), hps)
+    return state.replace(
+        env_state=fresh.env_state,
+        obs=fresh.obs,
+        episode_return=jnp.zeros_like(state.episode_return),
+    )
 
 
 def _fmt(value: float | None, spec: str = ".1f") -> str:

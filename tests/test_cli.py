@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -196,13 +197,66 @@ def test_existing_out_without_resume(tmp_path):
     assert os.listdir(folder) == ["keep.txt"]
 
 
-def test_resume_refused_for_bridged_env(tmp_path):
-    folder = tmp_path / "lunar"
-    folder.mkdir()
-    (folder / "config.yaml").write_text("env: lunarlander\n")
-    code, _, err = run_main([f"resume={folder}"])
-    assert code == 2 and "bridged" in err
-    assert os.listdir(folder) == ["config.yaml"]
+BRIDGED_TINY = [
+    "env=gym:CartPole-v1",
+    "hidden=[16,16]",
+    "total_steps=600",
+    "eval_every=200",
+    "checkpoint_every=200",
+    "capacity=300",
+    "learning_starts=50",
+    "eval_episodes=2",
+    "seeds=2",
+    "variant=[fper_lp]",
+]
+
+
+def test_bridged_run_resumes_with_new_episodes(tmp_path):
+    """A bridged sweep interrupted after its first chunk resumes from the checkpoint: the
+    agent, replay and step come back, only the host envs start new episodes."""
+    folder = tmp_path / "bridged"
+    plan = resolve([*BRIDGED_TINY, f"out={folder}"])
+    init, run = train.build_sweep(plan)
+    calls = []
+
+    def run_then_interrupt(state, hps, n_steps):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(n_steps)
+        return run(state, hps, n_steps)
+
+    with pytest.raises(KeyboardInterrupt):
+        train.execute(plan, (init, run_then_interrupt), progress=False)
+    assert "200" in os.listdir(folder / "checkpoints")
+    first_rows = (folder / "metrics.csv").read_text()
+    assert len(first_rows.splitlines()) == 1 + 2  # header + 2 runs × 1 evaluation
+
+    plan = resolve([f"resume={folder}"])
+    init, run = train.build_sweep(plan)
+    resumed_from = []
+
+    def run_recording(state, hps, n_steps):
+        if not resumed_from:
+            resumed_from.append(jax.device_get(state))
+        return run(state, hps, n_steps)
+
+    train.execute(plan, (init, run_recording), progress=False)
+    start = resumed_from[0]
+    assert start.step.tolist() == [200, 200]
+    assert start.replay.size.tolist() == [200, 200]  # the buffer came back, not a fresh one
+    assert start.agent.update_count.tolist() == [151, 151]  # one per step from step 50 to 200
+    assert start.env_state.tick.tolist() == [0, 0]  # new episodes on a new pool generation
+    assert start.episode_return.tolist() == [0.0, 0.0]
+
+    with open(folder / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [200, 400, 600] * 2
+    assert (folder / "metrics.csv").read_text().startswith(first_rows.splitlines()[0])
+    first = {(r["seed"], r["step"]): r for r in csv.DictReader(io.StringIO(first_rows))}
+    for r in rows:
+        if r["step"] == "200":
+            assert r == first[(r["seed"], "200")]  # rows before the checkpoint are kept
+        assert r["status"] == "ok" and float(r["eval_return"]) > 0
 
 
 def test_help_lists_every_key(capsys):
