@@ -20,9 +20,9 @@ import sys
 
 from common import Setting, run_experiment
 
-# A checkpoint every evaluation (5k steps: ~1 min halfcheetah, ~3.5 min ant on an H100) so a
-# job killed at its time limit loses little; the CLI's default (a tenth of the run, 15k steps)
-# would be ~10 min per chunk on ant, longer than a job.
+# A checkpoint every evaluation (5k steps: ~1 min halfcheetah, ~15 s ant on an H100, measured
+# env cost) so a job killed at its time limit loses little; the CLI's default (a tenth of the
+# run, 15k steps) would lose ~3 min of halfcheetah.
 CHUNK = "checkpoint_every=5000"
 SETTINGS = (
     Setting(
