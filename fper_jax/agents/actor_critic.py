@@ -224,13 +224,3 @@ def learn_metrics(
         "q/mean": jnp.mean(q_tm1),
         "td/abs_mean": jnp.mean(jnp.abs(td_error)),
     }
-
-
-def critic_step(
-    tx, loss_fn: Callable[..., tuple[jax.Array, Any]], critic_params, critic_opt_state, lr, *args
-) -> tuple[Any, Any, jax.Array, Any]:
-    """One optimizer step of the critic(s) on ``loss_fn(critic_params, *args) -> (loss, aux)``
-    (Eq. 6, IS-weighted). Returns (new critic params, new optimizer state, loss, aux)."""
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(critic_params, *args)
-    new_params, new_opt_state = optimizer_step(tx, grads, critic_opt_state, critic_params, lr)
-    return new_params, new_opt_state, loss, aux

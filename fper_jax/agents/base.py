@@ -147,6 +147,25 @@ def optimizer_step(
     return optax.apply_updates(params, updates), opt_state
 
 
+def loss_step(
+    tx: optax.GradientTransformation,
+    loss_fn: Callable[..., tuple[jax.Array, Any]],
+    params: Any,
+    opt_state: Any,
+    lr: jax.Array,
+    *args: Any,
+) -> tuple[Any, Any, jax.Array, Any]:
+    """One optimizer step on ``loss_fn(params, *args) -> (loss, aux)`` (e.g. the IS-weighted
+    critic loss of Eq. 6 / Eq. 8).
+
+    Returns:
+      (new params, new optimizer state, loss before the step, aux).
+    """
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
+    new_params, new_opt_state = optimizer_step(tx, grads, opt_state, params, lr)
+    return new_params, new_opt_state, loss, aux
+
+
 def check_obs_shape(obs_shape: Sequence[int]) -> tuple[int, ...]:
     """Validate an observation shape in plain Python; return it as a tuple."""
     try:

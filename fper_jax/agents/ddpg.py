@@ -22,6 +22,7 @@ from fper_jax.agents.base import (
     Agent,
     AgentHParams,
     Transition,
+    loss_step,
     make_optimizer,
     soft_update,
 )
@@ -103,7 +104,7 @@ def make_agent(
         chex.assert_rank(batch.action, 2)
         tx = make_optimizer(nets.optimizer, hp.lr)
 
-        critic_params, critic_opt_state, critic_loss, (td_error, q_tm1) = actor_critic.critic_step(
+        critic_params, critic_opt_state, critic_loss, (td_error, q_tm1) = loss_step(
             tx,
             critic_loss_fn,
             state.critic_params,

@@ -24,8 +24,8 @@ from fper_jax.agents.base import (
     check_layer_sizes,
     check_obs_shape,
     check_positive_int,
+    loss_step,
     make_optimizer,
-    optimizer_step,
     select_tree,
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
@@ -148,11 +148,18 @@ def make_agent(
         state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams
     ) -> tuple[DQNState, jax.Array, dict[str, jax.Array]]:
         chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
-        (loss, (td_error, q_taken)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, state.target_params, batch, weights, hp
-        )
         tx = make_optimizer(optimizer, hp.lr)
-        params, opt_state = optimizer_step(tx, grads, state.opt_state, state.params, hp.lr)
+        params, opt_state, loss, (td_error, q_taken) = loss_step(
+            tx,
+            loss_fn,
+            state.params,
+            state.opt_state,
+            hp.lr,
+            state.target_params,
+            batch,
+            weights,
+            hp,
+        )
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0
         new_state = DQNState(

@@ -27,6 +27,7 @@ from fper_jax.agents.base import (
     AgentHParams,
     Transition,
     check_positive_int,
+    loss_step,
     make_optimizer,
     select_tree,
     soft_update,
@@ -128,7 +129,7 @@ def make_agent(
         tx = make_optimizer(nets.optimizer, hp.lr)
         key, k_smooth = jax.random.split(state.key)
 
-        critic_params, critic_opt_state, critic_loss, (td_error, q1_tm1) = actor_critic.critic_step(
+        critic_params, critic_opt_state, critic_loss, (td_error, q1_tm1) = loss_step(
             tx,
             critic_loss_fn,
             state.critic_params,
