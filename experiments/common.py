@@ -17,9 +17,12 @@ Afterwards the script pools each setting's run folders into ``<out>/stats.json``
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
+import fcntl
 import json
+import os
 import platform
 import shutil
 import sys
@@ -179,21 +182,28 @@ def device_description() -> list[str]:
     return [f"{d} {getattr(d, 'device_kind', '')}".strip() for d in jax.devices()]
 
 
+@contextlib.contextmanager
+def _timing_records(setting_dir: Path):
+    """``<setting_dir>/timing.json``'s records, locked: seed groups may run as parallel jobs."""
+    setting_dir.mkdir(parents=True, exist_ok=True)
+    path = setting_dir / TIMING_FILE
+    with open(setting_dir / (TIMING_FILE + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        records = json.loads(path.read_text()) if path.is_file() else []
+        yield records
+        path.write_text(json.dumps(records, indent=2) + "\n")
+
+
 def append_timing(setting_dir: Path, record: dict[str, Any]) -> None:
     """Adds one command's record to ``<setting_dir>/timing.json``."""
-    path = setting_dir / TIMING_FILE
-    records = json.loads(path.read_text()) if path.is_file() else []
-    records.append(record)
-    setting_dir.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(records, indent=2) + "\n")
+    with _timing_records(setting_dir) as records:
+        records.append(record)
 
 
-def replace_last_timing(setting_dir: Path, record: dict[str, Any]) -> None:
-    """Replaces the last record of ``<setting_dir>/timing.json`` (the one `_train` started)."""
-    path = setting_dir / TIMING_FILE
-    records = json.loads(path.read_text())
-    records[-1] = record
-    path.write_text(json.dumps(records, indent=2) + "\n")
+def replace_timing(setting_dir: Path, started: dict[str, Any], record: dict[str, Any]) -> None:
+    """Replaces the record ``started`` (the placeholder `_train` wrote) by ``record``."""
+    with _timing_records(setting_dir) as records:
+        records[records.index(started)] = record
 
 
 def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[str]) -> int:
@@ -205,7 +215,13 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
     before = read_steps_done(folder)
     print(f"$ python -m fper_jax.train {' '.join(argv)}", flush=True)
     # recorded first with wall_s None, so a job killed mid-run still leaves its command
-    append_timing(setting_dir, {"cli": "python -m fper_jax.train " + " ".join(argv), "rc": None})
+    started = {
+        "cli": "python -m fper_jax.train " + " ".join(argv),
+        "rc": None,
+        "started": datetime.datetime.now().isoformat(timespec="seconds"),
+        "pid": os.getpid(),
+    }
+    append_timing(setting_dir, started)
     start = time.perf_counter()
     try:
         rc = train.main(argv)
@@ -213,9 +229,11 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
         traceback.print_exc()
         rc = 1
     wall = time.perf_counter() - start
-    replace_last_timing(
+    replace_timing(
         setting_dir,
+        started,
         {
+            "started": started["started"],
             "date": datetime.datetime.now().isoformat(timespec="seconds"),
             "script": " ".join(script_argv),
             "cli": "python -m fper_jax.train " + " ".join(argv),
