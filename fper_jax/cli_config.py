@@ -24,6 +24,8 @@ from fper_jax.config import VARIANTS, TrainConfig
 from fper_jax.loop import RunSpec, sweep_specs
 
 CONFIG_FILE = "config.yaml"
+# Keys that change how fast a run goes, not what it computes: `resume=` accepts them.
+SPEED_KEYS = ("host_workers",)
 PAPER_SEEDS = 5  # the paper reports five seeds (Section 5)
 BUDGETS = ("auto", "quick", "paper")
 # Budgets that fit a laptop CPU: about a minute for `python -m fper_jax.train env=cartpole`.
@@ -88,7 +90,7 @@ HELP: dict[str, str] = {
     "seeds": "number of seeds: runs seed .. seed+seeds-1",
     "budget": "auto (quick on cartpole without total_steps, else paper), quick, paper",
     "out": "run folder (default runs/<env>-<YYYYmmdd-HHMMSS>); must not exist",
-    "resume": "run folder to continue from its last checkpoint (takes no other key)",
+    "resume": "run folder to continue from its last checkpoint (other keys: host_workers only)",
     "checkpoint_every": "env steps per chunk and checkpoint (0: about a tenth of the run)",
     "devices": "local devices to shard the runs axis over (0: all); bridged envs use one",
     "agent": "dueling_dqn, ddpg or td3",
@@ -106,6 +108,7 @@ HELP: dict[str, str] = {
     "optimizer": "rmsprop or adam",
     "huber_delta": "Huber loss threshold, null for a squared TD loss",
     "threshold": "eval return defining steps to threshold",
+    "host_workers": "worker processes stepping a gym: env's host envs (0: in this process)",
     "lr": "learning rate",
     "gamma": "discount",
     "tau": "soft target update rate (DDPG/TD3)",
@@ -271,17 +274,18 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
     overrides = parse_overrides(argv)
     resume = "resume" in overrides
     if resume:
-        if len(overrides) > 1:
-            others = ", ".join(k for k in overrides if k != "resume")
+        others = [k for k in overrides if k not in ("resume", *SPEED_KEYS)]
+        if others:
             raise UsageError(
-                f"resume= takes no other key (got {others}); the run continues with its "
-                f"{CONFIG_FILE}"
+                f"resume= takes no other key but {', '.join(SPEED_KEYS)} (got "
+                f"{', '.join(others)}); the run continues with its {CONFIG_FILE}"
             )
         folder = Path(str(_typed("resume", overrides["resume"])))
         if not folder.is_dir():
             raise UsageError(f"resume={str(folder)!r}: no such run folder")
+        speed = {k: overrides[k] for k in SPEED_KEYS if k in overrides}
         overrides = _load_saved(folder)
-        overrides.update(out=str(folder), resume=str(folder))
+        overrides.update(speed, out=str(folder), resume=str(folder))
 
     env = str(_typed("env", overrides.get("env", "cartpole")))
     values = preset_defaults(env)

@@ -49,6 +49,8 @@ class TrainConfig:
       optimizer: "rmsprop" or "adam".
       huber_delta: None for a squared TD loss, else the Huber threshold.
       threshold: eval return whose first crossing defines "steps to threshold".
+      host_workers: worker processes stepping a bridged (gym:) env's host envs, for the training
+        and the evaluation env each; 0 steps them in this process. Changes speed, not results.
     Traced defaults (overridable per run through `HParams`):
       lr, gamma, tau, eps_start, eps_end, noise, policy_noise, noise_clip, double, alpha,
       beta0, priority_eps, mu.
@@ -70,6 +72,7 @@ class TrainConfig:
     optimizer: str = "rmsprop"
     huber_delta: float | None = None
     threshold: float = 300.0
+    host_workers: int = 0
     lr: float = 5e-4
     gamma: float = 0.99
     tau: float = 0.005
@@ -100,6 +103,9 @@ class TrainConfig:
             )
         if not 0.0 < self.mu <= 1.0:
             raise ValueError(f"mu must be in (0, 1], got {self.mu!r}")
+        workers = self.host_workers
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"host_workers must be an int >= 0, got {self.host_workers!r}")
         if self.learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {self.learning_starts!r}")
         return self

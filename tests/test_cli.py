@@ -162,6 +162,8 @@ BAD = {
     "negative lr": ["lr=-1"],
     "too many devices": ["devices=4096"],
     "resume with other keys": ["resume=somewhere", "seeds=2"],
+    "negative host_workers": ["host_workers=-1"],
+    "host_workers on a JAX env": ["host_workers=2"],
     "resume missing folder": ["resume=does-not-exist"],
 }
 
@@ -308,3 +310,19 @@ def test_diverged_run_is_reported_and_others_untouched(reference, tmp_path):
     assert len(bad_rows) == 10 and all(r.endswith(",diverged") for r in bad_rows)
     others = [r for r in rows[1:] if not r.startswith("per,1.0,1,")]
     assert others == [r for r in ref_rows[1:] if not r.startswith("per,1.0,1,")]
+
+
+def test_host_workers_change_speed_not_results(tmp_path):
+    """The same bridged sweep with its host envs in 2 worker processes writes the same
+    metrics, row for row; resume= accepts host_workers (a speed key) and nothing else."""
+    argv = [*BRIDGED_TINY, "total_steps=400", "checkpoint_every=400"]
+    argv.remove("total_steps=600")
+    argv.remove("checkpoint_every=200")
+    in_process, in_workers = tmp_path / "in_process", tmp_path / "in_workers"
+    assert run_main([*argv, f"out={in_process}"])[0] == 0
+    assert run_main([*argv, "host_workers=2", f"out={in_workers}"])[0] == 0
+    rows = (in_process / "metrics.csv").read_text()
+    assert rows == (in_workers / "metrics.csv").read_text()
+    assert len(rows.splitlines()) == 1 + 2 * 2  # header + 2 runs × 2 evaluations
+    assert resolve([f"resume={in_workers}"]).config.host_workers == 2
+    assert resolve([f"resume={in_workers}", "host_workers=1"]).config.host_workers == 1

@@ -1,8 +1,10 @@
 """Environment throughput: env steps/s inside a jitted, vmapped `lax.scan`.
 
-Rows: native JAX CartPole, the gymnasium bridge (CartPole-v1, LunarLander-v3, HalfCheetah-v5),
-brax MJX halfcheetah and ant, a plain-Python gymnasium loop for reference, and the bridge's
-callback overhead alone (a `pure_callback` with the bridge's shapes that does nothing).
+Rows: native JAX CartPole, the gymnasium bridge (CartPole-v1, LunarLander-v3, HalfCheetah-v5,
+Ant-v5), brax MJX halfcheetah and ant, a plain-Python gymnasium loop for reference, and the
+bridge's callback overhead alone (a `pure_callback` with the bridge's shapes that does nothing).
+``--host-workers 0,4`` times each bridge row with its host envs in this process (0) and in 4
+worker processes (`fper_jax.envs.host_envs.ProcessEnvs`).
 
 Every row times the second call of a compiled rollout (compile time is printed apart), with
 random actions drawn inside JAX, so the scan mirrors the training loop's act-step pattern.
@@ -11,6 +13,8 @@ Usage:
   python experiments/benchmarks/envs.py                       # short default CPU run
   python experiments/benchmarks/envs.py --runs 1,64,1024 --mjx-runs 1,64,1024
   python experiments/benchmarks/envs.py --rows cartpole,mjx-halfcheetah --steps-budget 200000
+  python experiments/benchmarks/envs.py --rows bridge-ant,python-ant --runs 10,100 \
+      --host-workers 0,2
 """
 
 from __future__ import annotations
@@ -30,11 +34,13 @@ ROWS = {
     "bridge-cartpole": "gym:CartPole-v1",
     "bridge-lunarlander": "gym:LunarLander-v3",
     "bridge-halfcheetah": "gym:HalfCheetah-v5",
+    "bridge-ant": "gym:Ant-v5",
     "mjx-halfcheetah": "halfcheetah",
     "mjx-ant": "ant",
     "python-cartpole": "CartPole-v1",
     "python-lunarlander": "LunarLander-v3",
     "python-halfcheetah": "HalfCheetah-v5",
+    "python-ant": "Ant-v5",
     "null-callback": "gym:CartPole-v1",
     "null-callback-halfcheetah": "gym:HalfCheetah-v5",
 }
@@ -155,6 +161,9 @@ def main() -> None:
     parser.add_argument("--mjx-steps-budget", type=int, default=2_000)
     parser.add_argument("--min-steps", type=int, default=20, help="shortest scan")
     parser.add_argument("--max-steps", type=int, default=2_000, help="longest scan")
+    parser.add_argument(
+        "--host-workers", default="0", help="bridge rows: worker processes (0: in this process)"
+    )
     args = parser.parse_args()
 
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}")
@@ -167,23 +176,28 @@ def main() -> None:
         is_mjx = row.startswith("mjx-")
         runs_list = [int(r) for r in (args.mjx_runs if is_mjx else args.runs).split(",")]
         budget = args.mjx_steps_budget if is_mjx else args.steps_budget
-        for num_runs in runs_list:
-            num_steps = int(np.clip(budget // num_runs, args.min_steps, args.max_steps))
-            if row.startswith("python-"):
-                first, seconds = _time_python_loop(ROWS[row], num_runs, num_steps)
-            elif row.startswith("null-callback"):
-                spec = envs.make(ROWS[row]).spec
-                first, seconds = _time_null_callback(spec, num_runs, num_steps)
-            else:
-                env = envs.make(ROWS[row])
-                first, seconds = _time_env_rollout(env, num_runs, num_steps)
-            per_step_us = seconds / num_steps * 1e6
-            steps_per_s = num_runs * num_steps / seconds
-            print(
-                f"| {row} | {ROWS[row]} | {num_runs} | {num_steps} | {first:.1f} | "
-                f"{per_step_us:,.0f} µs | {steps_per_s:,.0f} |",
-                flush=True,
-            )
+        bridged = row.startswith("bridge-")
+        for workers in [int(w) for w in args.host_workers.split(",")] if bridged else [0]:
+            label = f"{row} ({workers} workers)" if workers else row
+            env = envs.make(ROWS[row], host_workers=workers) if bridged else None
+            for num_runs in runs_list:
+                num_steps = int(np.clip(budget // num_runs, args.min_steps, args.max_steps))
+                if row.startswith("python-"):
+                    first, seconds = _time_python_loop(ROWS[row], num_runs, num_steps)
+                elif row.startswith("null-callback"):
+                    spec = envs.make(ROWS[row]).spec
+                    first, seconds = _time_null_callback(spec, num_runs, num_steps)
+                else:
+                    first, seconds = _time_env_rollout(
+                        env or envs.make(ROWS[row]), num_runs, num_steps
+                    )
+                per_step_us = seconds / num_steps * 1e6
+                steps_per_s = num_runs * num_steps / seconds
+                print(
+                    f"| {label} | {ROWS[row]} | {num_runs} | {num_steps} | {first:.1f} | "
+                    f"{per_step_us:,.0f} µs | {steps_per_s:,.0f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ def names() -> tuple[str, ...]:
     return ("cartpole", "halfcheetah", "ant", *ALIASES, f"{GYM_PREFIX}<gymnasium id>")
 
 
-def make(name: str) -> Env:
+def make(name: str, host_workers: int = 0) -> Env:
     """Builds an environment by name.
 
     Each call for a bridged ("gym:...") env creates its own host-side pool, so make one Env for
@@ -27,12 +27,19 @@ def make(name: str) -> Env:
 
     Args:
       name: one of `names()`.
+      host_workers: for bridged envs, worker processes stepping the host envs (0: this process;
+        see `gym_bridge.make_gym_env`). Must be 0 for the JAX envs.
     Returns:
       Env with single-run `reset(key)` and auto-resetting `step(state, action, key)`.
     Raises:
       ValueError: unknown name, or a gymnasium id that cannot be made.
     """
     name = ALIASES.get(name, name)
+    bridged = name.startswith(GYM_PREFIX) and len(name) > len(GYM_PREFIX)
+    if host_workers and not bridged:
+        raise ValueError(
+            f"host_workers={host_workers!r} applies to gym:<id> envs only, not {name!r}"
+        )
     if name == "cartpole":
         from fper_jax.envs.cartpole import make_cartpole
 
@@ -41,8 +48,8 @@ def make(name: str) -> Env:
         from fper_jax.envs.brax import make_brax_env
 
         return make_brax_env(name)
-    if name.startswith(GYM_PREFIX) and len(name) > len(GYM_PREFIX):
+    if bridged:
         from fper_jax.envs.gym_bridge import make_gym_env
 
-        return make_gym_env(name[len(GYM_PREFIX) :])
+        return make_gym_env(name[len(GYM_PREFIX) :], host_workers=host_workers)
     raise ValueError(f"unknown env {name!r}; known: {', '.join(names())}")

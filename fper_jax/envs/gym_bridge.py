@@ -2,14 +2,15 @@
 
 How it works
 ------------
-`make_gym_env(env_id)` builds a host-side *pool*: a Python list of plain `gymnasium.make(env_id)`
-environments (with gymnasium's usual `TimeLimit`; no vector-env autoreset, so the final
-observation is exact). `reset` and `step` are pure JAX functions whose only real work is one
-`jax.pure_callback` into that pool, with `vmap_method="broadcast_all"`:
+`make_gym_env(env_id)` builds a host-side *pool*: plain `gymnasium.make(env_id)` environments,
+with gymnasium's usual `TimeLimit` and no vector-env autoreset, so the final observation is
+exact (`host_envs`: stepped in this process, or in worker processes with ``host_workers``).
+`reset` and `step` are pure JAX functions whose only real work is one `jax.pure_callback` into
+that pool, with `vmap_method="broadcast_all"`:
 
 * Under `jax.vmap` (any number of nested vmaps) the callback is called ONCE per step with the
-  whole batch: every input carries the full batch shape, the pool steps each run's env in one
-  Python loop and returns numpy batch arrays.
+  whole batch: every input carries the full batch shape, the pool steps each run's env and
+  returns numpy batch arrays.
 * The pool is sized by the batch that `reset` sees: `reset` with batch shape `[*B]` (re)uses
   envs `0 .. prod(B)-1` of the pool (creating missing ones), reseeds env `i` from run `i`'s key
   (`seed_from_key`), and gives each run its slot `i` in the env state. Later steps must use the
@@ -26,8 +27,9 @@ observation is exact). `reset` and `step` are pure JAX functions whose only real
   a plain gymnasium env would be; the `key` given to `step` is not used.
 * Cost per step: one callback (~50-300 us of fixed JAX overhead on a loaded 2-core CPU, paid
   once for the whole batch; see experiments/benchmarks/envs.py) plus a Python loop of
-  `env.step` over the runs. Inside a `lax.cond` whose predicate is batched by vmap, both
-  branches run, so keep evaluation under an unbatched predicate (e.g. a step count).
+  `env.step` over the runs, or, with ``host_workers=N``, N such loops in worker processes
+  running at the same time (`host_envs`). Inside a `lax.cond` whose predicate is batched by
+  vmap, both branches run, so keep evaluation under an unbatched predicate (e.g. a step count).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fper_jax.envs import host_envs
 from fper_jax.envs.base import Env, EnvSpec, TimeStep
 
 
@@ -50,18 +53,6 @@ class GymBridgeState(NamedTuple):
 def seed_from_key(key: jax.Array) -> jax.Array:
     """The gymnasium seed for a run's env at reset. Args: key. Returns [] uint32."""
     return jax.random.bits(key, (), jnp.uint32)
-
-
-def _make_host_env(env_id: str, make_kwargs: dict[str, Any]):
-    import gymnasium as gym
-
-    try:
-        return gym.make(env_id, disable_env_checker=True, **make_kwargs)
-    except (gym.error.Error, ImportError, ModuleNotFoundError) as error:
-        first_line = (str(error).strip().splitlines() or [""])[0]
-        raise ValueError(
-            f"gymnasium id {env_id!r} cannot be made: {type(error).__name__}: {first_line}"
-        ) from None
 
 
 def _spec_from_gym_env(name: str, gym_env, max_episode_steps: int | None) -> EnvSpec:
@@ -98,32 +89,24 @@ def _spec_from_gym_env(name: str, gym_env, max_episode_steps: int | None) -> Env
 
 
 class _HostPool:
-    """The host side of one bridged env: a list of gymnasium envs and their bookkeeping.
+    """The host side of one bridged env: its envs (`host_envs`) and the staleness bookkeeping.
 
     Mutable by nature (it wraps stateful simulators); only the bridge's callbacks touch it.
     """
 
-    def __init__(self, env_id: str, make_kwargs: dict[str, Any], first_env, spec: EnvSpec):
-        self.env_id = env_id
-        self.make_kwargs = make_kwargs
+    def __init__(self, spec: EnvSpec, envs: host_envs.LocalEnvs | host_envs.ProcessEnvs):
         self.spec = spec
-        self.envs = [first_env]
+        self.envs = envs
         self.generation = 0
         self.ticks = np.zeros(0, np.int32)  # [num_live_slots]
 
     def reset(self, seeds: np.ndarray):
         seeds = np.asarray(seeds)  # the callback receives jax Arrays
         batch_shape = seeds.shape
-        flat_seeds = seeds.reshape(-1)
-        num_slots = flat_seeds.size
-        while len(self.envs) < num_slots:
-            self.envs.append(_make_host_env(self.env_id, self.make_kwargs))
-        obs = np.empty((num_slots, *self.spec.obs_shape), np.float32)
-        for slot in range(num_slots):
-            obs[slot] = self.envs[slot].reset(seed=int(flat_seeds[slot]))[0]
+        obs = self.envs.reset(seeds.reshape(-1))
         self.generation += 1
-        self.ticks = np.zeros(num_slots, np.int32)
-        slots = np.arange(num_slots, dtype=np.int32).reshape(batch_shape)
+        self.ticks = np.zeros(obs.shape[0], np.int32)
+        slots = np.arange(obs.shape[0], dtype=np.int32).reshape(batch_shape)
         generation = np.full(batch_shape, self.generation, np.int32)
         return obs.reshape(*batch_shape, *self.spec.obs_shape), slots, generation
 
@@ -152,25 +135,9 @@ class _HostPool:
                 f"{self.generation}, state generation {np.unique(generation).tolist()}); keep one "
                 "live batch of env states per Env and make a separate Env for evaluation"
             )
-        num_rows = slots.size
-        obs_pair = np.empty((num_rows, 2, *self.spec.obs_shape), np.float32)
-        reward = np.empty(num_rows, np.float32)
-        flags = np.zeros((num_rows, 3), np.int32)
-        envs = self.envs
-        for row in range(num_rows):
-            env = envs[slots[row]]
-            step_obs, step_reward, step_terminated, step_truncated, _ = env.step(actions[row])
-            obs_pair[row, 1] = step_obs
-            reward[row] = step_reward
-            if step_terminated:
-                flags[row, 0] = 1
-                step_obs = env.reset()[0]
-            elif step_truncated:
-                flags[row, 1] = 1
-                step_obs = env.reset()[0]
-            obs_pair[row, 0] = step_obs
+        obs_pair, reward, ended = self.envs.step(slots, actions)
         self.ticks[slots] += 1
-        flags[:, 2] = ticks + 1
+        flags = np.concatenate([ended, (ticks + 1)[:, None].astype(np.int32)], axis=1)
         return (
             obs_pair.reshape(*batch_shape, *obs_pair.shape[1:]),
             reward.reshape(batch_shape),
@@ -182,6 +149,7 @@ def make_gym_env(
     env_id: str,
     name: str | None = None,
     max_episode_steps: int | None = None,
+    host_workers: int = 0,
     **make_kwargs: Any,
 ) -> Env:
     """A gymnasium environment stepped from compiled code through a host-side pool.
@@ -190,6 +158,8 @@ def make_gym_env(
       env_id: gymnasium id, e.g. "CartPole-v1", "LunarLander-v3", "HalfCheetah-v5".
       name: name for the spec; defaults to "gym:<env_id>".
       max_episode_steps: overrides gymnasium's registered time limit.
+      host_workers: 0 steps the host envs in this process; N >= 1 spreads them over N worker
+        processes that step at the same time (`host_envs.ProcessEnvs`; same trajectories).
       **make_kwargs: passed to `gymnasium.make`.
     Returns:
       Env whose `reset`/`step` call the host once per call for a whole vmapped batch; obs are
@@ -200,9 +170,16 @@ def make_gym_env(
     name = name or f"gym:{env_id}"
     if max_episode_steps is not None:
         make_kwargs = {**make_kwargs, "max_episode_steps": max_episode_steps}
-    first_env = _make_host_env(env_id, make_kwargs)
+    if isinstance(host_workers, bool) or not isinstance(host_workers, int) or host_workers < 0:
+        raise ValueError(f"host_workers must be an int >= 0, got {host_workers!r}")
+    first_env = host_envs.make_host_env(env_id, make_kwargs)
     spec = _spec_from_gym_env(name, first_env, max_episode_steps)
-    pool = _HostPool(env_id, make_kwargs, first_env, spec)
+    if host_workers:
+        first_env.close()
+        pool_envs = host_envs.ProcessEnvs(env_id, make_kwargs, spec.obs_shape, host_workers)
+    else:
+        pool_envs = host_envs.LocalEnvs(env_id, make_kwargs, spec.obs_shape, first_env)
+    pool = _HostPool(spec, pool_envs)
     obs_struct = jax.ShapeDtypeStruct(spec.obs_shape, jnp.float32)
     int_struct = jax.ShapeDtypeStruct((), jnp.int32)
 

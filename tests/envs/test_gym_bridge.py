@@ -158,3 +158,39 @@ def test_mujoco_envs_through_the_bridge(env_id, action_dim):
     np.testing.assert_array_equal(timesteps.final_obs, direct["final_obs"])
     np.testing.assert_array_equal(timesteps.reward, direct["reward"])
     assert np.isfinite(timesteps.obs).all()
+
+
+@pytest.mark.parametrize(
+    ("env_id", "num_steps", "max_episode_steps"),
+    [("CartPole-v1", 120, 15), ("LunarLander-v3", 300, None)],
+)
+def test_worker_processes_give_the_trajectories_of_gymnasium(env_id, num_steps, max_episode_steps):
+    """3 runs over 2 workers (slots 0, 2 in one, 1 in the other), resets included."""
+    env = gym_bridge.make_gym_env(env_id, max_episode_steps=max_episode_steps, host_workers=2)
+    make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    keys = jax.random.split(jax.random.key(11), NUM_RUNS)
+    seeds = np.asarray(jax.vmap(gym_bridge.seed_from_key)(keys))
+    actions = _random_actions(env.spec, num_steps, NUM_RUNS, seed=5)
+    first_obs, timesteps = _bridged_rollout(env, keys, actions)
+    direct_first_obs, direct = _direct_rollout(env_id, seeds, actions, **make_kwargs)
+    np.testing.assert_array_equal(first_obs, direct_first_obs)
+    for field in ("obs", "reward", "terminated", "truncated", "final_obs"):
+        np.testing.assert_array_equal(getattr(timesteps, field), direct[field], err_msg=field)
+    assert timesteps.terminated.sum() + timesteps.truncated.sum() >= NUM_RUNS
+
+
+def test_a_worker_error_is_raised_with_its_traceback():
+    env = gym_bridge.make_gym_env("CartPole-v1", host_workers=2)
+    keys = jax.random.split(jax.random.key(0), 2)
+    state, _ = jax.vmap(env.reset)(keys)
+    bad_actions = jnp.array([0, 7], jnp.int32)  # CartPole has actions 0 and 1
+    with pytest.raises(Exception, match="host env worker 1 failed") as error:
+        jax.block_until_ready(jax.vmap(env.step)(state, bad_actions, keys))
+    assert "Traceback" in str(error.value)
+
+
+def test_host_workers_must_be_a_nonnegative_int_for_gym_envs_only():
+    with pytest.raises(ValueError, match="host_workers"):
+        gym_bridge.make_gym_env("CartPole-v1", host_workers=-1)
+    with pytest.raises(ValueError, match="gym:<id> envs only"):
+        envs.make("cartpole", host_workers=2)
