@@ -107,7 +107,8 @@ def parse_args(
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="extra CLI override, e.g. --set hidden=[32,32] (repeatable)",
+        help="extra CLI override, e.g. --set hidden=[32,32] (repeatable); a resumed folder "
+        "takes only the speed keys (--set host_workers=8)",
     )
     p.add_argument("--stats-only", action="store_true", help="no training; statistics only")
     p.add_argument("--resamples", type=int, default=st.N_RESAMPLES, help="bootstrap resamples")
@@ -281,7 +282,10 @@ def train_setting(
                 saved = saved_total_steps(folder)
                 if saved != total:
                     print(f"{folder}: resuming with its saved total_steps={saved} (not {total})")
-                rc = _train(folder, [f"resume={folder}"], setting_dir, script_argv)
+                from fper_jax.cli_config import SPEED_KEYS
+
+                speed = [o for o in args.overrides if o.split("=")[0] in SPEED_KEYS]
+                rc = _train(folder, [f"resume={folder}", *speed], setting_dir, script_argv)
                 if rc:
                     return rc
                 continue
