@@ -60,22 +60,27 @@ def _direct_rollout(env_id, seeds, actions, **make_kwargs):
 
 
 @pytest.mark.parametrize(
-    ("name", "env_id", "num_steps", "max_episode_steps"),
+    ("name", "env_id", "num_steps", "max_episode_steps", "host_workers"),
     [
-        ("gym:CartPole-v1", "CartPole-v1", 400, None),
-        ("lunarlander", "LunarLander-v3", 400, None),
-        ("truncated cartpole", "CartPole-v1", 200, 15),
+        ("gym:CartPole-v1", "CartPole-v1", 400, None, 0),
+        ("lunarlander", "LunarLander-v3", 400, None, 0),
+        ("truncated cartpole", "CartPole-v1", 200, 15, 0),
+        # 3 runs over 2 worker processes: slots 0 and 2 in one, slot 1 in the other
+        ("lunarlander in workers", "LunarLander-v3", 400, None, 2),
+        ("truncated cartpole in workers", "CartPole-v1", 200, 15, 2),
     ],
 )
 def test_vmapped_scan_matches_gymnasium_stepped_directly(
-    name, env_id, num_steps, max_episode_steps
+    name, env_id, num_steps, max_episode_steps, host_workers
 ):
-    if max_episode_steps is None:
+    if max_episode_steps is None and not host_workers:
         env = envs.make(name)
         make_kwargs = {}
     else:
-        env = gym_bridge.make_gym_env(env_id, max_episode_steps=max_episode_steps)
-        make_kwargs = {"max_episode_steps": max_episode_steps}
+        env = gym_bridge.make_gym_env(
+            env_id, max_episode_steps=max_episode_steps, host_workers=host_workers
+        )
+        make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     keys = jax.random.split(jax.random.key(7), NUM_RUNS)
     seeds = np.asarray(jax.vmap(gym_bridge.seed_from_key)(keys))
     assert len(set(seeds.tolist())) == NUM_RUNS
@@ -158,25 +163,6 @@ def test_mujoco_envs_through_the_bridge(env_id, action_dim):
     np.testing.assert_array_equal(timesteps.final_obs, direct["final_obs"])
     np.testing.assert_array_equal(timesteps.reward, direct["reward"])
     assert np.isfinite(timesteps.obs).all()
-
-
-@pytest.mark.parametrize(
-    ("env_id", "num_steps", "max_episode_steps"),
-    [("CartPole-v1", 120, 15), ("LunarLander-v3", 300, None)],
-)
-def test_worker_processes_give_the_trajectories_of_gymnasium(env_id, num_steps, max_episode_steps):
-    """3 runs over 2 workers (slots 0, 2 in one, 1 in the other), resets included."""
-    env = gym_bridge.make_gym_env(env_id, max_episode_steps=max_episode_steps, host_workers=2)
-    make_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    keys = jax.random.split(jax.random.key(11), NUM_RUNS)
-    seeds = np.asarray(jax.vmap(gym_bridge.seed_from_key)(keys))
-    actions = _random_actions(env.spec, num_steps, NUM_RUNS, seed=5)
-    first_obs, timesteps = _bridged_rollout(env, keys, actions)
-    direct_first_obs, direct = _direct_rollout(env_id, seeds, actions, **make_kwargs)
-    np.testing.assert_array_equal(first_obs, direct_first_obs)
-    for field in ("obs", "reward", "terminated", "truncated", "final_obs"):
-        np.testing.assert_array_equal(getattr(timesteps, field), direct[field], err_msg=field)
-    assert timesteps.terminated.sum() + timesteps.truncated.sum() >= NUM_RUNS
 
 
 def test_a_worker_error_is_raised_with_its_traceback():
