@@ -118,7 +118,9 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, tmp_path):
     finally:
         proc.wait()
     assert proc.returncode == -signal.SIGKILL, "finished before it could be killed"
-    assert len((folder / "metrics.csv").read_text().splitlines()) < 1 + 40
+    # the kill may land between the checkpoint and the metrics.csv written after it
+    metrics = folder / "metrics.csv"
+    assert not metrics.exists() or len(metrics.read_text().splitlines()) < 1 + 40
 
     code, _, _ = run_main([f"resume={folder}"])
     assert code == 0
