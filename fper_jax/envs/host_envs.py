@@ -134,7 +134,7 @@ class ProcessEnvs:
             raise ValueError(f"workers must be an int >= 1, got {workers!r}")
         self.env_id, self.obs_shape, self.workers = env_id, tuple(obs_shape), workers
         context = multiprocessing.get_context("spawn")
-        self._conns, processes = [], []
+        self._conns, self.processes = [], []
         for _ in range(workers):
             parent_end, child_end = context.Pipe()
             process = context.Process(
@@ -146,8 +146,8 @@ class ProcessEnvs:
             process.start()
             child_end.close()
             self._conns.append(parent_end)
-            processes.append(process)
-        self._close = weakref.finalize(self, _shutdown, self._conns, processes)
+            self.processes.append(process)
+        self._close = weakref.finalize(self, _shutdown, self._conns, self.processes)
 
     def close(self) -> None:
         """Stops the workers (also done when the object is collected or at exit)."""

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fper_jax import envs
-from fper_jax.envs import gym_bridge
+from fper_jax.envs import gym_bridge, host_envs
 
 NUM_RUNS = 3
 
@@ -180,3 +180,13 @@ def test_host_workers_must_be_a_nonnegative_int_for_gym_envs_only():
         gym_bridge.make_gym_env("CartPole-v1", host_workers=-1)
     with pytest.raises(ValueError, match="gym:<id> envs only"):
         envs.make("cartpole", host_workers=2)
+
+
+def test_process_envs_reset_in_slot_order_and_close_their_workers():
+    pool = host_envs.ProcessEnvs("CartPole-v1", {}, (4,), workers=2)
+    seeds = np.array([3, 4, 5])
+    expected = [gym.make("CartPole-v1").reset(seed=int(s))[0] for s in seeds]
+    np.testing.assert_array_equal(pool.reset(seeds), np.stack(expected).astype(np.float32))
+    assert all(p.is_alive() for p in pool.processes)
+    pool.close()
+    assert not any(p.is_alive() for p in pool.processes)
