@@ -315,16 +315,17 @@ def test_diverged_run_is_reported_and_others_untouched(reference, tmp_path):
 
 
 def test_host_workers_change_speed_not_results(tmp_path):
-    """The same bridged sweep with its host envs in 2 worker processes writes the same
-    metrics, row for row; resume= accepts host_workers (a speed key) and nothing else."""
-    argv = [*BRIDGED_TINY, "total_steps=400", "checkpoint_every=400"]
-    argv.remove("total_steps=600")
-    argv.remove("checkpoint_every=200")
+    """The same bridged sweep with its host envs in a worker process (one per pool; the split
+    over several workers is tested in tests/envs) writes the same metrics, row for row;
+    resume= accepts host_workers (a speed key) and nothing else."""
+    argv = [a for a in BRIDGED_TINY if not a.startswith(("total_steps=", "checkpoint_every="))]
+    argv += ["total_steps=200", "checkpoint_every=200"]
     in_process, in_workers = tmp_path / "in_process", tmp_path / "in_workers"
     assert run_main([*argv, f"out={in_process}"])[0] == 0
-    assert run_main([*argv, "host_workers=2", f"out={in_workers}"])[0] == 0
+    assert run_main([*argv, "host_workers=1", f"out={in_workers}"])[0] == 0
     rows = (in_process / "metrics.csv").read_text()
     assert rows == (in_workers / "metrics.csv").read_text()
-    assert len(rows.splitlines()) == 1 + 2 * 2  # header + 2 runs × 2 evaluations
-    assert resolve([f"resume={in_workers}"]).config.host_workers == 2
-    assert resolve([f"resume={in_workers}", "host_workers=1"]).config.host_workers == 1
+    assert len(rows.splitlines()) == 1 + 2  # header + 2 runs × 1 evaluation
+    assert float(rows.splitlines()[1].split(",")[-4]) > 0  # an eval return was measured
+    assert resolve([f"resume={in_workers}"]).config.host_workers == 1
+    assert resolve([f"resume={in_workers}", "host_workers=3"]).config.host_workers == 3
