@@ -1,4 +1,5 @@
-"""DDPG and TD3 through the compiled loop on brax/MJX halfcheetah: a short CPU run."""
+"""DDPG on brax/MJX halfcheetah and TD3 on gymnasium's Pendulum-v1 (through the bridge) through
+the compiled loop: short CPU runs. MJX compiles slowly on CPU, so only one agent goes through it."""
 
 import dataclasses
 
@@ -8,11 +9,14 @@ import pytest
 
 from fper_jax import loop, presets
 from fper_jax.envs.brax import make_brax_env
+from fper_jax.envs.gym_bridge import make_gym_env
+
+ENVS = {"halfcheetah": make_brax_env, "Pendulum-v1": make_gym_env}
 
 
 @pytest.mark.usefixtures("fast_compile")
-@pytest.mark.parametrize("agent", ["ddpg", "td3"])
-def test_short_halfcheetah_run_is_finite_and_learns_on_its_batches(agent):
+@pytest.mark.parametrize(("agent", "env_name"), [("ddpg", "halfcheetah"), ("td3", "Pendulum-v1")])
+def test_short_continuous_run_is_finite_and_learns_on_its_batches(agent, env_name):
     config = dataclasses.replace(
         presets.HALFCHEETAH,
         agent=agent,
@@ -27,15 +31,15 @@ def test_short_halfcheetah_run_is_finite_and_learns_on_its_batches(agent):
     specs = loop.sweep_specs(["per", "fper"], [0.98], [0])
     keys, hps = loop.sweep_inputs(config, specs)
     short = dict(max_episode_steps=150)  # episodes end (truncated) inside the run
-    env, eval_env = make_brax_env("halfcheetah", **short), make_brax_env("halfcheetah", **short)
+    env, eval_env = ENVS[env_name](env_name, **short), ENVS[env_name](env_name, **short)
     init, run = loop.make_sweep(config, env=env, eval_env=eval_env)
     states, metrics = jax.device_get(run(init(keys, hps), hps, config.total_steps))
     assert metrics.finite.all()
     assert np.isfinite(metrics.loss).all() and np.isfinite(metrics.eval_return).all()
     assert np.all(states.agent.update_count == config.total_steps - config.learning_starts + 1)
-    # halfcheetah never terminates: every stored transition bootstraps
+    # neither env terminates: every stored transition bootstraps
     assert not states.replay.items.terminated.any()
-    assert np.all(np.abs(states.replay.items.action) <= 1.0)
+    assert np.all(np.abs(states.replay.items.action) <= env.spec.action_high)
     # every replayed slot holds Eq. (12)'s priority: mu^C |delta| + eps (mu = 1 for PER)
     for run_index, mu in enumerate([1.0, 0.98]):
         buffer = jax.tree.map(lambda x, i=run_index: x[i], states.replay)
