@@ -91,22 +91,16 @@ class LocalEnvs:
 
 
 def _serve(conn, env_id: str, make_kwargs: dict[str, Any], obs_shape: tuple[int, ...]) -> None:
-    """A worker's loop: ("reset", seeds) / ("step", local indices, actions) / ("close",)."""
-    envs: list[Any] = []
+    """A worker's loop over its own `LocalEnvs`: ("reset", seeds) / ("step", local indices,
+    actions) / ("close",)."""
+    envs = LocalEnvs(env_id, make_kwargs, obs_shape)
     while True:
         request = conn.recv()
         if request[0] == "close":
             conn.close()
             return
         try:
-            if request[0] == "reset":
-                seeds = request[1]
-                while len(envs) < len(seeds):
-                    envs.append(make_host_env(env_id, make_kwargs))
-                reply = reset_envs(envs[: len(seeds)], seeds, obs_shape)
-            else:
-                _, local, actions = request
-                reply = step_envs([envs[i] for i in local], actions, obs_shape)
+            reply = envs.reset(request[1]) if request[0] == "reset" else envs.step(*request[1:])
             conn.send(("ok", reply))
         except Exception:  # sent back and raised in the parent, with the worker's traceback
             conn.send(("error", traceback.format_exc()))
