@@ -1,7 +1,9 @@
 """CartPole-v1 in pure JAX, step for step equal to gymnasium's `CartPole-v1`.
 
 Gymnasium integrates in float64 and returns float32 observations; here the state is float32
-throughout, which keeps observations within about 1e-6 of gymnasium's over a 500-step episode.
+throughout. One step from the same state agrees to ~1e-7, but the upright pole is unstable, so
+rounding grows along a trajectory: over a long balanced episode two open-loop runs drift apart
+(~2e-5 by step 100, O(1) by step 300 under the same actions). Compare one step at a time.
 """
 
 from __future__ import annotations

@@ -195,7 +195,8 @@ def sample(
     """Draws a batch (Eq. 10-11): stratified by priority, or uniform over filled slots.
 
     With ``hp.prioritized`` the B draws are stratified: draw j is uniform in the j-th of B equal
-    segments of the total mass. Weights are w_i = (N P(i))^-beta / max_k w_k with N the number
+    segments of the total mass (of B - 1 segments with ``hp.combined``, so that every slot
+    stays reachable). Weights are w_i = (N P(i))^-beta / max_k w_k with N the number
     of filled slots; the maximum comes from the min-tree of p^alpha, so w_i = (p_min / p_i)^
     (alpha beta) without any O(N) work. With ``hp.combined`` the newest slot replaces the last
     draw (CER); its weight follows the same formula. The buffer must hold >= 1 transition.
@@ -212,7 +213,9 @@ def sample(
     """
     k_prio, k_unif = jax.random.split(key)
     total = sum_tree.root(state.tree)[sum_tree.SUM]
-    segment = total / batch_size
+    # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
+    strata = jnp.where(hp.combined, max(batch_size - 1, 1), batch_size)
+    segment = total / strata
     offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
     targets = (jnp.arange(batch_size, dtype=jnp.float32) + offsets) * segment
     by_priority = sum_tree.find_prefix_sum(state.tree, state.layout, targets)

@@ -139,6 +139,24 @@ def test_sampling_distribution_chi_square():
     assert stats.chisquare(observed[:n])[1] < 1e-6
 
 
+def test_cer_keeps_every_slot_reachable_chi_square():
+    """CER's B - 1 prioritized draws follow P(i) over the whole buffer; the last is the newest."""
+    n, batch, draws = 50, 8, 4000
+    state, hp = filled_state(100, n, alpha=0.7)
+    hp = hp.replace(combined=jnp.asarray(True))
+    keys = jax.random.split(jax.random.PRNGKey(5), draws)
+    indices = np.asarray(
+        jax.jit(jax.vmap(lambda k: replay.sample(state, k, batch, hp, 0.5).indices))(keys)
+    )
+    np.testing.assert_array_equal(indices[:, -1], int(state.newest))
+    observed = np.bincount(indices[:, :-1].ravel(), minlength=100)
+    assert observed[n:].sum() == 0
+    p = np.asarray(state.priority[:n], np.float64) ** 0.7
+    expected = p / p.sum() * observed.sum()
+    chi2, p_value = stats.chisquare(observed[:n], expected)
+    assert p_value > 1e-3, (chi2, p_value)
+
+
 def test_uniform_sampling_chi_square_and_unit_weights():
     n, batch, draws = 40, 32, 2000
     state, hp = filled_state(64, n, alpha=0.6)
