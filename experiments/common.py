@@ -6,8 +6,9 @@ written to ``<out>/<setting>/run/`` (a CLI run folder); an existing, unfinished 
 resumed (``resume=``), a finished one is left alone, so the same command can be repeated across
 time-limited jobs until everything is done. Bridged gymnasium envs run in seed groups,
 ``<out>/<setting>/run_seeds<a>-<b>/``; a group left unfinished by a killed job resumes from its
-checkpoint with new training episodes (the host envs do not survive the job), or, without one,
-is moved aside (``.incomplete-<n>``) and rerun.
+checkpoint with new training episodes (the host envs do not survive the job). Any unfinished
+folder without a checkpoint (killed before its first, or its git-ignored checkpoints gone with
+the machine) is moved aside (``.incomplete-<n>``) and rerun from the start.
 
 Afterwards the script pools each setting's run folders into ``<out>/stats.json``
 (`stats.folder_stats` plus wall-clock time and devices of every command, from
@@ -271,7 +272,7 @@ def train_setting(
             print(f"{folder}: finished, skipped")
             continue
         if folder.exists() and (folder / "config.yaml").is_file():
-            if setting.bridged and not has_checkpoint(folder):
+            if not has_checkpoint(folder):
                 k = 1
                 while folder.with_name(f"{folder.name}.incomplete-{k}").exists():
                     k += 1

@@ -27,7 +27,10 @@ CHUNK = "checkpoint_every=5000"
 SETTINGS = (
     Setting(
         key="halfcheetah",
-        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]", CHUNK),
+        # brax's halfcheetah runs its line search as a 50-step scan; 8 sufficed in a float64
+        # check (64 envs x 1000 bang-bang steps, trajectories equal to 50's; tests/envs/
+        # test_brax.py repeats a short one). The partial run of 2026-12-12 used 50.
+        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]", "mjx_ls_iterations=8", CHUNK),
         title="halfcheetah (brax MJX, DDPG)",
         total_steps=150_000,
     ),

@@ -109,6 +109,7 @@ HELP: dict[str, str] = {
     "huber_delta": "Huber loss threshold, null for a squared TD loss",
     "threshold": "eval return defining steps to threshold",
     "host_workers": "worker processes stepping a gym: env's host envs (0: in this process)",
+    "mjx_ls_iterations": "MJX line-search cap for halfcheetah/ant (null: the env's own, 50/4)",
     "lr": "learning rate",
     "gamma": "discount",
     "tau": "soft target update rate (DDPG/TD3)",
@@ -132,6 +133,7 @@ _TYPE_NAMES = {
     "out": "a path",
     "resume": "a path",
     "huber_delta": "a number or null",
+    "mjx_ls_iterations": "an integer or null",
 }
 _TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "mu"))
 

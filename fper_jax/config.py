@@ -51,6 +51,9 @@ class TrainConfig:
       threshold: eval return whose first crossing defines "steps to threshold".
       host_workers: worker processes stepping a bridged (gym:) env's host envs, for the training
         and the evaluation env each; 0 steps them in this process. Changes speed, not results.
+      mjx_ls_iterations: halfcheetah / ant on MJX: the constraint solver's line-search cap
+        (None: the env's own; see `envs.brax.make_brax_env`). Changes speed and the float32
+        rounding of the physics.
     Traced defaults (overridable per run through `HParams`):
       lr, gamma, tau, eps_start, eps_end, noise, policy_noise, noise_clip, double, alpha,
       beta0, priority_eps, mu.
@@ -73,6 +76,7 @@ class TrainConfig:
     huber_delta: float | None = None
     threshold: float = 300.0
     host_workers: int = 0
+    mjx_ls_iterations: int | None = None
     lr: float = 5e-4
     gamma: float = 0.99
     tau: float = 0.005
@@ -106,6 +110,14 @@ class TrainConfig:
         workers = self.host_workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
             raise ValueError(f"host_workers must be an int >= 0, got {self.host_workers!r}")
+        cap = self.mjx_ls_iterations
+        if cap is not None:
+            if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
+                raise ValueError(f"mjx_ls_iterations must be an int >= 1 or None, got {cap!r}")
+            if self.env not in ("halfcheetah", "ant"):
+                raise ValueError(
+                    f"mjx_ls_iterations applies to halfcheetah and ant only, not env={self.env!r}"
+                )
         if self.learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {self.learning_starts!r}")
         return self

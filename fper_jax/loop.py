@@ -105,8 +105,14 @@ def make_train(
       ``Metrics`` has one row per evaluation. Both are unbatched; ``jax.vmap`` them over runs.
     """
     config.validate()
-    env = envs.make(config.env, config.host_workers) if env is None else env
-    eval_env = envs.make(config.env, config.host_workers) if eval_env is None else eval_env
+    env = (
+        envs.make(config.env, config.host_workers, config.mjx_ls_iterations) if env is None else env
+    )
+    eval_env = (
+        envs.make(config.env, config.host_workers, config.mjx_ls_iterations)
+        if eval_env is None
+        else eval_env
+    )
     spec = env.spec
     agent = make_agent(config, spec)
     example = _example_transition(spec)

@@ -166,6 +166,8 @@ BAD = {
     "resume with other keys": ["resume=somewhere", "seeds=2"],
     "negative host_workers": ["host_workers=-1"],
     "host_workers on a JAX env": ["host_workers=2"],
+    "mjx_ls_iterations on cartpole": ["mjx_ls_iterations=8"],
+    "zero mjx_ls_iterations": ["env=halfcheetah", "mjx_ls_iterations=0"],
     "resume missing folder": ["resume=does-not-exist"],
 }
 

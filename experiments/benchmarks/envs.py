@@ -4,7 +4,8 @@ Rows: native JAX CartPole, the gymnasium bridge (CartPole-v1, LunarLander-v3, Ha
 Ant-v5), brax MJX halfcheetah and ant, a plain-Python gymnasium loop for reference, and the
 bridge's callback overhead alone (a `pure_callback` with the bridge's shapes that does nothing).
 ``--host-workers 0,4`` times each bridge row with its host envs in this process (0) and in 4
-worker processes (`fper_jax.envs.host_envs.ProcessEnvs`).
+worker processes (`fper_jax.envs.host_envs.ProcessEnvs`); ``--mjx-ls-iterations env,8`` times each
+MJX row with the env's own constraint line-search cap and with 8 (`envs.brax.make_brax_env`).
 
 Every row times the second call of a compiled rollout (compile time is printed apart), with
 random actions drawn inside JAX, so the scan mirrors the training loop's act-step pattern.
@@ -164,6 +165,11 @@ def main() -> None:
     parser.add_argument(
         "--host-workers", default="0", help="bridge rows: worker processes (0: in this process)"
     )
+    parser.add_argument(
+        "--mjx-ls-iterations",
+        default="env",
+        help="MJX rows: comma list of line-search caps ('env': the env's own, 50 / 4)",
+    )
     args = parser.parse_args()
 
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}")
@@ -177,9 +183,22 @@ def main() -> None:
         runs_list = [int(r) for r in (args.mjx_runs if is_mjx else args.runs).split(",")]
         budget = args.mjx_steps_budget if is_mjx else args.steps_budget
         bridged = row.startswith("bridge-")
-        for workers in [int(w) for w in args.host_workers.split(",")] if bridged else [0]:
+        caps = [None if c == "env" else int(c) for c in args.mjx_ls_iterations.split(",")]
+        variants = (
+            [(w, None) for w in map(int, args.host_workers.split(","))]
+            if bridged
+            else [(0, c) for c in caps]
+            if is_mjx
+            else [(0, None)]
+        )
+        for workers, cap in variants:
             label = f"{row} ({workers} workers)" if workers else row
-            env = envs.make(ROWS[row], host_workers=workers) if bridged else None
+            label = f"{label} (ls {cap})" if cap else label
+            env = (
+                envs.make(ROWS[row], host_workers=workers, mjx_ls_iterations=cap)
+                if bridged or is_mjx
+                else None
+            )
             for num_runs in runs_list:
                 num_steps = int(np.clip(budget // num_runs, args.min_steps, args.max_steps))
                 if row.startswith("python-"):

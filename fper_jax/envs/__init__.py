@@ -19,7 +19,7 @@ def names() -> tuple[str, ...]:
     return ("cartpole", "halfcheetah", "ant", *ALIASES, f"{GYM_PREFIX}<gymnasium id>")
 
 
-def make(name: str, host_workers: int = 0) -> Env:
+def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None) -> Env:
     """Builds an environment by name.
 
     Each call for a bridged ("gym:...") env creates its own host-side pool, so make one Env for
@@ -29,6 +29,8 @@ def make(name: str, host_workers: int = 0) -> Env:
       name: one of `names()`.
       host_workers: for bridged envs, worker processes stepping the host envs (0: this process;
         see `gym_bridge.make_gym_env`). Must be 0 for the JAX envs.
+      mjx_ls_iterations: for the brax envs, the MJX solver's line-search cap
+        (`brax.make_brax_env`'s `ls_iterations`; None: the env's own). Must be None otherwise.
     Returns:
       Env with single-run `reset(key)` and auto-resetting `step(state, action, key)`.
     Raises:
@@ -40,6 +42,11 @@ def make(name: str, host_workers: int = 0) -> Env:
         raise ValueError(
             f"host_workers={host_workers!r} applies to gym:<id> envs only, not {name!r}"
         )
+    if mjx_ls_iterations is not None and name not in ("halfcheetah", "ant"):
+        raise ValueError(
+            f"mjx_ls_iterations={mjx_ls_iterations!r} applies to halfcheetah and ant only, "
+            f"not {name!r}"
+        )
     if name == "cartpole":
         from fper_jax.envs.cartpole import make_cartpole
 
@@ -47,7 +54,7 @@ def make(name: str, host_workers: int = 0) -> Env:
     if name in ("halfcheetah", "ant"):
         from fper_jax.envs.brax import make_brax_env
 
-        return make_brax_env(name)
+        return make_brax_env(name, ls_iterations=mjx_ls_iterations)
     if bridged:
         from fper_jax.envs.gym_bridge import make_gym_env
 

@@ -30,7 +30,10 @@ class BraxEnvState(NamedTuple):
 
 
 def make_brax_env(
-    name: str, max_episode_steps: int = MAX_EPISODE_STEPS, backend: str = "mjx"
+    name: str,
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+    backend: str = "mjx",
+    ls_iterations: int | None = None,
 ) -> Env:
     """A brax environment behind the `Env` interface.
 
@@ -38,6 +41,12 @@ def make_brax_env(
       name: brax environment name, "halfcheetah" or "ant".
       max_episode_steps: time limit; reaching it sets `truncated` (unless also terminated).
       backend: brax physics backend.
+      ls_iterations: MJX only: cap on the constraint solver's line-search iterations per Newton
+        iteration (None: the env's own; brax sets 50 for halfcheetah, 4 for ant). MJX runs the
+        line search as a scan of this fixed length, and under `vmap` every iteration executes,
+        so on a GPU the cap sets most of halfcheetah's step latency. A cap the search never
+        reaches leaves the physics as it was (halfcheetah at 8: float64 trajectories equal to
+        50's; float32 ones differ by the rounding of the differently compiled program).
     Returns:
       Env with obs float32 [observation_size] and actions float32 [action_size] in [-1, 1].
     """
@@ -45,7 +54,16 @@ def make_brax_env(
 
     if name not in BRAX_NAMES:
         raise ValueError(f"unknown brax env {name!r}; known: {', '.join(BRAX_NAMES)}")
+    if ls_iterations is not None:
+        if backend != "mjx":
+            raise ValueError(f"ls_iterations applies to the mjx backend only, not {backend!r}")
+        if isinstance(ls_iterations, bool) or not isinstance(ls_iterations, int):
+            raise ValueError(f"ls_iterations must be an int >= 1 or None, got {ls_iterations!r}")
+        if ls_iterations < 1:
+            raise ValueError(f"ls_iterations must be an int >= 1 or None, got {ls_iterations!r}")
     brax_env = brax.envs.get_environment(name, backend=backend)
+    if ls_iterations is not None:
+        brax_env.unwrapped.sys = brax_env.sys.tree_replace({"opt.ls_iterations": ls_iterations})
     ctrl_range = np.asarray(brax_env.sys.actuator_ctrlrange)
     if not (np.all(ctrl_range[:, 0] == -1.0) and np.all(ctrl_range[:, 1] == 1.0)):
         raise ValueError(f"brax env {name!r} has control range {ctrl_range.tolist()}, not [-1, 1]")

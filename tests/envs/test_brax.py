@@ -64,3 +64,62 @@ def test_short_vmapped_rollout_truncates_at_the_limit(name, obs_dim, action_dim)
 
 def test_make_uses_the_1000_step_limit():
     assert envs.make("halfcheetah").spec.max_episode_steps == 1000
+
+
+def _halfcheetah_bang_bang_qpos(ls_iterations, num_runs=2, num_steps=60):
+    env = make_brax_env("halfcheetah", ls_iterations=ls_iterations)
+    actions = jax.numpy.sign(
+        jax.random.uniform(jax.random.key(1), (num_steps, num_runs, 6), minval=-1, maxval=1)
+    )
+
+    @jax.jit
+    def rollout(key):
+        state, _ = jax.vmap(env.reset)(jax.random.split(key, num_runs))
+        step_keys = jax.random.split(jax.random.key(2), (num_steps, num_runs))
+
+        def body(state, xs):
+            action, keys = xs
+            state, _ = jax.vmap(env.step)(state, action, keys)
+            return state, state.brax_state.pipeline_state.qpos
+
+        return jax.lax.scan(body, state, (actions, step_keys))[1]
+
+    return np.asarray(rollout(jax.random.key(0)))
+
+
+def test_line_search_cap_of_8_leaves_halfcheetah_physics_unchanged_in_float64():
+    """The cap binds only if a line search needs more than 8 iterations; in float64 (no f32
+    rounding differences between the two compiled programs) the trajectories are identical."""
+    enable_x64 = jax.enable_x64 if hasattr(jax, "enable_x64") else jax.experimental.enable_x64
+    with enable_x64(True):
+        stock = _halfcheetah_bang_bang_qpos(None)
+        capped = _halfcheetah_bang_bang_qpos(8)
+    assert stock.dtype == np.float64
+    assert np.isfinite(stock).all() and np.ptp(stock[:, :, 1]) > 0.1  # it fell and moved
+    np.testing.assert_array_equal(capped, stock)
+
+
+def test_line_search_cap_reaches_the_mjx_model(monkeypatch):
+    import brax.envs
+
+    made = []
+    get_environment = brax.envs.get_environment
+    monkeypatch.setattr(
+        brax.envs,
+        "get_environment",
+        lambda *a, **k: made.append(get_environment(*a, **k)) or made[-1],
+    )
+    make_brax_env("halfcheetah")
+    make_brax_env("halfcheetah", ls_iterations=8)
+    make_brax_env("ant", ls_iterations=3)
+    assert [int(env.sys.opt.ls_iterations) for env in made] == [50, 8, 3]
+
+
+def test_bad_line_search_caps_are_refused():
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="ls_iterations must be an int >= 1"):
+            make_brax_env("halfcheetah", ls_iterations=bad)
+    with pytest.raises(ValueError, match="mjx backend only"):
+        make_brax_env("halfcheetah", backend="generalized", ls_iterations=8)
+    with pytest.raises(ValueError, match="halfcheetah and ant only"):
+        envs.make("cartpole", mjx_ls_iterations=8)
