@@ -58,15 +58,34 @@ def make_hparams(
     combined: ArrayLike = False,
     lifetime_pointer: ArrayLike = False,
 ) -> ReplayHParams:
-    """Builds ``ReplayHParams`` with float32 / bool leaves (any leading batch shape)."""
+    """Builds ``ReplayHParams`` with float32 / bool leaves (any leading batch shape).
+
+    Raises:
+      ValueError: a concrete mu outside (0, 1], alpha < 0 or eps <= 0 (eps = 0 would give a
+        slot of zero |td| zero probability and every IS weight 0 / 0). Traced values are not
+        checked.
+    """
+    mu, alpha, eps = (jnp.asarray(x, jnp.float32) for x in (mu, alpha, eps))
+    _check_concrete("mu", mu, (mu > 0) & (mu <= 1), "in (0, 1]")
+    _check_concrete("alpha", alpha, alpha >= 0, ">= 0")
+    _check_concrete("eps", eps, eps > 0, "> 0")
     return ReplayHParams(
-        mu=jnp.asarray(mu, jnp.float32),
-        alpha=jnp.asarray(alpha, jnp.float32),
-        eps=jnp.asarray(eps, jnp.float32),
+        mu=mu,
+        alpha=alpha,
+        eps=eps,
         prioritized=jnp.asarray(prioritized, bool),
         combined=jnp.asarray(combined, bool),
         lifetime_pointer=jnp.asarray(lifetime_pointer, bool),
     )
+
+
+def _check_concrete(name: str, value: jax.Array, ok: jax.Array, expected: str) -> None:
+    try:
+        valid = bool(jnp.all(ok))
+    except jax.errors.ConcretizationTypeError:  # traced: checked by the caller, if at all
+        return
+    if not valid:
+        raise ValueError(f"{name} must be {expected}, got {value.tolist()!r}")
 
 
 @struct.dataclass

@@ -114,7 +114,8 @@ def test_lifetime_pointer_overwrites_lowest_td_slot():
 
 def filled_state(capacity, n_filled, alpha, seed=0):
     """A buffer with n_filled slots of known, distinct priorities."""
-    hp = replay.make_hparams(alpha=alpha, eps=0.0)
+    # eps = 0 (make_hparams refuses it) so the expected priorities are exactly |td|^alpha
+    hp = replay.make_hparams(alpha=alpha).replace(eps=jnp.float32(0.0))
     state = replay.init(capacity, item_of(0.0))
     add = jax.jit(replay.add)
     for v in range(n_filled):
@@ -263,3 +264,22 @@ def test_update_not_applied_leaves_state_unchanged():
     changed = replay.update(state, indices, td, hp, apply=True)
     assert int(changed.count[3]) == int(state.count[3]) + 2
     assert float(changed.td_abs[7]) == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(eps=0.0), "eps must be > 0"),
+        (dict(mu=0.0), "mu must be in"),
+        (dict(mu=[0.9, 1.5]), "mu must be in"),
+        (dict(alpha=-0.1), "alpha must be >= 0"),
+    ],
+)
+def test_make_hparams_refuses_bad_concrete_values(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        replay.make_hparams(**kwargs)
+
+
+def test_make_hparams_leaves_traced_values_unchecked():
+    hp = jax.jit(lambda eps: replay.make_hparams(eps=eps))(jnp.float32(0.0))
+    assert float(hp.eps) == 0.0
