@@ -29,6 +29,8 @@ policy_delay: 2
 optimizer: rmsprop
 huber_delta: null
 threshold: 300.0
+host_workers: 0
+mjx_ls_iterations: null
 lr: 0.0005
 gamma: 0.99
 tau: 0.005

@@ -29,6 +29,7 @@ policy_delay: 2
 optimizer: rmsprop
 huber_delta: null
 threshold: -100.0
+host_workers: 0
 lr: 0.0005
 gamma: 0.99
 tau: 0.005
