@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from fper_jax.agents.base import AgentHParams
+from fper_jax.envs.brax import BRAX_NAMES
 from fper_jax.replay import ReplayHParams, make_hparams
 
 AGENTS = ("dueling_dqn", "ddpg", "td3")
@@ -114,7 +115,7 @@ class TrainConfig:
         if cap is not None:
             if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
                 raise ValueError(f"mjx_ls_iterations must be an int >= 1 or None, got {cap!r}")
-            if self.env not in ("halfcheetah", "ant"):
+            if self.env not in BRAX_NAMES:
                 raise ValueError(
                     f"mjx_ls_iterations applies to halfcheetah and ant only, not env={self.env!r}"
                 )

@@ -105,14 +105,12 @@ def make_train(
       ``Metrics`` has one row per evaluation. Both are unbatched; ``jax.vmap`` them over runs.
     """
     config.validate()
-    env = (
-        envs.make(config.env, config.host_workers, config.mjx_ls_iterations) if env is None else env
-    )
-    eval_env = (
-        envs.make(config.env, config.host_workers, config.mjx_ls_iterations)
-        if eval_env is None
-        else eval_env
-    )
+
+    def make_env() -> envs.Env:
+        return envs.make(config.env, config.host_workers, config.mjx_ls_iterations)
+
+    env = make_env() if env is None else env
+    eval_env = make_env() if eval_env is None else eval_env
     spec = env.spec
     agent = make_agent(config, spec)
     example = _example_transition(spec)

@@ -184,13 +184,12 @@ def main() -> None:
         budget = args.mjx_steps_budget if is_mjx else args.steps_budget
         bridged = row.startswith("bridge-")
         caps = [None if c == "env" else int(c) for c in args.mjx_ls_iterations.split(",")]
-        variants = (
-            [(w, None) for w in map(int, args.host_workers.split(","))]
-            if bridged
-            else [(0, c) for c in caps]
-            if is_mjx
-            else [(0, None)]
-        )
+        if bridged:
+            variants = [(int(w), None) for w in args.host_workers.split(",")]
+        elif is_mjx:
+            variants = [(0, cap) for cap in caps]
+        else:
+            variants = [(0, None)]
         for workers, cap in variants:
             label = f"{row} ({workers} workers)" if workers else row
             label = f"{label} (ls {cap})" if cap else label

@@ -7,6 +7,7 @@ Names: "cartpole" (native JAX CartPole-v1), "halfcheetah" and "ant" (brax, MJX b
 from __future__ import annotations
 
 from fper_jax.envs.base import Env, EnvSpec, TimeStep
+from fper_jax.envs.brax import BRAX_NAMES
 
 ALIASES = {"lunarlander": "gym:LunarLander-v3"}
 GYM_PREFIX = "gym:"
@@ -42,7 +43,7 @@ def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None)
         raise ValueError(
             f"host_workers={host_workers!r} applies to gym:<id> envs only, not {name!r}"
         )
-    if mjx_ls_iterations is not None and name not in ("halfcheetah", "ant"):
+    if mjx_ls_iterations is not None and name not in BRAX_NAMES:
         raise ValueError(
             f"mjx_ls_iterations={mjx_ls_iterations!r} applies to halfcheetah and ant only, "
             f"not {name!r}"
@@ -51,7 +52,7 @@ def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None)
         from fper_jax.envs.cartpole import make_cartpole
 
         return make_cartpole()
-    if name in ("halfcheetah", "ant"):
+    if name in BRAX_NAMES:
         from fper_jax.envs.brax import make_brax_env
 
         return make_brax_env(name, ls_iterations=mjx_ls_iterations)

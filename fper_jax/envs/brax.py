@@ -57,9 +57,11 @@ def make_brax_env(
     if ls_iterations is not None:
         if backend != "mjx":
             raise ValueError(f"ls_iterations applies to the mjx backend only, not {backend!r}")
-        if isinstance(ls_iterations, bool) or not isinstance(ls_iterations, int):
-            raise ValueError(f"ls_iterations must be an int >= 1 or None, got {ls_iterations!r}")
-        if ls_iterations < 1:
+        if (
+            isinstance(ls_iterations, bool)
+            or not isinstance(ls_iterations, int)
+            or ls_iterations < 1
+        ):
             raise ValueError(f"ls_iterations must be an int >= 1 or None, got {ls_iterations!r}")
     brax_env = brax.envs.get_environment(name, backend=backend)
     if ls_iterations is not None:
