@@ -38,6 +38,7 @@ import stats as st
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PAPER_SEEDS_HERE = 20  # seeds per cell in these scripts (the paper used five)
+BRIDGED_GROUP_SIZE = 5  # seeds per run folder of a bridged env (host stepping; one job each)
 DISPLAY = {
     "per": "PER",
     "cer": "CER",
@@ -99,8 +100,9 @@ def parse_args(
     p.add_argument(
         "--group-size",
         type=int,
-        default=5,
-        help="bridged envs: seeds per run folder (each must finish within one job)",
+        default=None,
+        help="seeds per run folder run_seeds<a>-<b> (default: 5 for bridged envs, which step on "
+        "the host; all seeds in one folder 'run' otherwise)",
     )
     p.add_argument(
         "--set",
@@ -156,6 +158,23 @@ def has_checkpoint(folder: Path) -> bool:
 def seed_groups(first: int, n: int, size: int) -> list[tuple[int, int]]:
     """(first seed, count) of consecutive groups of at most ``size`` covering n seeds."""
     return [(s, min(size, first + n - s)) for s in range(first, first + n, size)]
+
+
+def job_folders(
+    setting_dir: Path, bridged: bool, first: int, n: int, group_size: int | None
+) -> list[tuple[Path, int, int]]:
+    """(run folder, first seed, seed count) of each job of a setting.
+
+    One folder ``run`` holding all seeds, unless a group size is given (or the env is bridged,
+    whose host stepping makes a smaller job the unit: ``BRIDGED_GROUP_SIZE``): then one folder
+    ``run_seeds<a>-<b>`` per group of consecutive seeds.
+    """
+    size = group_size or (BRIDGED_GROUP_SIZE if bridged else None)
+    if size is None:
+        return [(setting_dir / "run", first, n)]
+    return [
+        (setting_dir / f"run_seeds{s}-{s + k - 1}", s, k) for s, k in seed_groups(first, n, size)
+    ]
 
 
 def run_folders(setting_dir: Path) -> list[Path]:
@@ -260,13 +279,7 @@ def train_setting(
     setting_dir = out / setting.key
     total = args.total_steps or setting.total_steps
     base = [*setting.cli, f"total_steps={total}", *args.overrides]
-    if not setting.bridged:
-        jobs = [(setting_dir / "run", args.seed, args.seeds)]
-    else:
-        jobs = [
-            (setting_dir / f"run_seeds{s}-{s + n - 1}", s, n)
-            for s, n in seed_groups(args.seed, args.seeds, args.group_size)
-        ]
+    jobs = job_folders(setting_dir, setting.bridged, args.seed, args.seeds, args.group_size)
     for folder, first, n in jobs:
         if folder.exists() and is_complete(folder):
             print(f"{folder}: finished, skipped")
