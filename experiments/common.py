@@ -227,6 +227,14 @@ def replace_timing(setting_dir: Path, started: dict[str, Any], record: dict[str,
         records[records.index(started)] = record
 
 
+def relabel_timing(setting_dir: Path, folder: str, new_folder: str) -> None:
+    """Points the records of run folder ``folder`` at ``new_folder`` (it was moved aside)."""
+    with _timing_records(setting_dir) as records:
+        for record in records:
+            if record.get("folder") == folder:
+                record["folder"] = new_folder
+
+
 def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[str]) -> int:
     """Runs the CLI in-process and records wall time, devices and steps before/after."""
     import jax
@@ -240,6 +248,7 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
         "cli": "python -m fper_jax.train " + " ".join(argv),
         "rc": None,
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
+        "folder": folder.name,
         "pid": os.getpid(),
     }
     append_timing(setting_dir, started)
@@ -292,6 +301,7 @@ def train_setting(
                 aside = folder.with_name(f"{folder.name}.incomplete-{k}")
                 print(f"{folder}: unfinished and no checkpoint to resume; moved to {aside.name}")
                 shutil.move(str(folder), str(aside))
+                relabel_timing(setting_dir, folder.name, aside.name)
             else:
                 saved = saved_total_steps(folder)
                 if saved != total:
@@ -317,11 +327,15 @@ def timing_summary(setting_dir: Path) -> dict[str, Any]:
     """Commands, total wall time and devices from a setting's timing.json."""
     path = setting_dir / TIMING_FILE
     records = json.loads(path.read_text()) if path.is_file() else []
+    # folders moved aside (".incomplete-<n>") are not in the statistics, so not in the time
+    set_aside = [r for r in records if "." in r.get("folder", "")]
+    records = [r for r in records if r not in set_aside]
     killed = [r for r in records if r.get("wall_s") is None]
     records = [r for r in records if r.get("wall_s") is not None]
     return {
         "wall_s_total": round(sum(r["wall_s"] for r in records), 1),
         "killed_commands": len(killed),  # jobs killed mid-run: their time is not counted
+        "set_aside_commands": len(set_aside),
         "devices": sorted({", ".join(r["devices"]) for r in records}),
         "commands": [
             {k: r[k] for k in ("date", "script", "cli", "wall_s", "steps_before", "steps_after")}

@@ -50,3 +50,18 @@ def test_run_folders_keep_a_lone_unfinished_folder(tmp_path):
     partial = _run_folder(tmp_path / "run", 20_000, 10_000)
     assert common.read_steps_done(partial) == 10_000
     assert common.run_folders(tmp_path) == [partial]
+
+
+def test_timing_of_a_folder_moved_aside_leaves_the_totals(tmp_path):
+    def record(folder, wall_s, device):
+        fields = {"date": "d", "script": "s", "cli": "c", "steps_before": 0, "steps_after": 1}
+        return {"folder": folder, "wall_s": wall_s, "devices": [device], **fields}
+
+    common.append_timing(tmp_path, record("run", 100.0, "cpu:0 cpu"))
+    common.append_timing(tmp_path, record("run_seeds0-9", 30.0, "cuda:0 H100"))
+    common.append_timing(tmp_path, {"folder": "run_seeds0-9", "wall_s": None, "rc": None})
+    common.relabel_timing(tmp_path, "run", "run.incomplete-1")
+    summary = common.timing_summary(tmp_path)
+    assert summary["wall_s_total"] == 30.0
+    assert summary["devices"] == ["cuda:0 H100"]
+    assert (summary["set_aside_commands"], summary["killed_commands"]) == (1, 1)
