@@ -177,6 +177,11 @@ def job_folders(
     ]
 
 
+def is_set_aside(folder_name: str) -> bool:
+    """Whether a run folder was moved aside (``run.incomplete-<n>``): out of stats and times."""
+    return "." in folder_name
+
+
 def run_folders(setting_dir: Path) -> list[Path]:
     """The run folders of a setting that have a summary.json (``run`` or ``run_seeds*``).
 
@@ -189,7 +194,7 @@ def run_folders(setting_dir: Path) -> list[Path]:
     folders = sorted(
         p
         for p in setting_dir.iterdir()
-        if p.is_dir() and p.name.startswith("run") and "." not in p.name
+        if p.is_dir() and p.name.startswith("run") and not is_set_aside(p.name)
         if (p / "summary.json").is_file()
     )
     complete = [p for p in folders if is_complete(p)]
@@ -327,8 +332,7 @@ def timing_summary(setting_dir: Path) -> dict[str, Any]:
     """Commands, total wall time and devices from a setting's timing.json."""
     path = setting_dir / TIMING_FILE
     records = json.loads(path.read_text()) if path.is_file() else []
-    # folders moved aside (".incomplete-<n>") are not in the statistics, so not in the time
-    set_aside = [r for r in records if "." in r.get("folder", "")]
+    set_aside = [r for r in records if is_set_aside(r.get("folder", ""))]
     records = [r for r in records if r not in set_aside]
     killed = [r for r in records if r.get("wall_s") is None]
     records = [r for r in records if r.get("wall_s") is not None]
