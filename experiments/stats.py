@@ -22,8 +22,18 @@ Definitions (per cell = one variant at one mu):
   threshold (what a table read off the paper's mean curves would give), or None.
 - final return: mean ± std (ddof 0) of the last evaluation's return over the runs where it is
   finite.
+- ``auc_return``: area under the evaluation curve, i.e. the mean eval return over a run's
+  evaluations (the primary learning-speed measure); per cell the mean over runs with a
+  percentile bootstrap CI, per comparison the difference of the two cells' means with a
+  bootstrap CI (each cell resampled on its own).
 - comparisons: two-sided Mann-Whitney U (scipy) of FPER against PER and CER on steps to
-  threshold (censored runs tie for last) and on final return.
+  threshold (censored runs tie for last), on final return and on ``auc_return``; each p also
+  Holm-Bonferroni corrected (``p_holm``) across the comparisons of one family (one table) of
+  a setting, per measure.
+- ``paper_reading``: the paper reports five seeds; 5 of each cell's seeds are drawn without
+  replacement, `N_RESAMPLES` times, and the 5-seed mean curves' first threshold crossings
+  compared: the shares where ``a`` crosses first, ``b`` first, both at the same evaluation
+  (tie), neither within the budget.
 """
 
 from __future__ import annotations
@@ -43,6 +53,8 @@ BOOTSTRAP_SEED = 0
 N_RESAMPLES = 10_000
 CI_LEVEL = 0.95
 ALPHA = 0.05  # significance level used in the sentences of `describe_comparison`
+PAPER_SEEDS = 5  # seeds per cell in the paper, for `crossing_order`
+MEASURES = ("steps_to_threshold", "final_return", "auc_return")
 FPER_VARIANTS = ("fper", "fper_lp")
 BASELINES = ("per", "cer")
 
@@ -151,6 +163,131 @@ def mean_curve_steps(
     return (float(steps[hit[0]]) if hit.size else None), mean
 
 
+def _order_statistic_ci(sorted_values: np.ndarray, level: float) -> tuple[float, float]:
+    """Percentile bounds of sorted resampled values (floor / ceil order statistics)."""
+    n = sorted_values.size
+    tail = (1.0 - level) / 2.0
+    lo = int(math.floor(tail * (n - 1)))
+    hi = int(math.ceil((1.0 - tail) * (n - 1)))
+    return float(sorted_values[lo]), float(sorted_values[hi])
+
+
+def curve_auc(returns: Sequence[float]) -> float:
+    """Area under one run's evaluation curve [E]: its mean eval return over the evaluations
+    (non-finite evaluations left out; nan if none is finite)."""
+    r = np.asarray(returns, np.float64)
+    r = r[np.isfinite(r)]
+    return float(r.mean()) if r.size else math.nan
+
+
+def bootstrap_mean_ci(
+    values: Sequence[float],
+    n_resamples: int = N_RESAMPLES,
+    level: float = CI_LEVEL,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean of finite ``values`` (resampled with replacement,
+    ``numpy.random.default_rng(seed)``; bounds as in `bootstrap_median_ci`)."""
+    x = np.asarray(values, np.float64)
+    if x.size == 0:
+        raise ValueError("bootstrap of no values")
+    rng = np.random.default_rng(seed)
+    means = np.sort(x[rng.integers(0, x.size, size=(n_resamples, x.size))].mean(axis=1))
+    return _order_statistic_ci(means, level)
+
+
+def bootstrap_diff_ci(
+    a: Sequence[float],
+    b: Sequence[float],
+    n_resamples: int = N_RESAMPLES,
+    level: float = CI_LEVEL,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float, float]:
+    """(mean(a) - mean(b), CI low, CI high): percentile bootstrap of the difference of means,
+    ``a`` and ``b`` resampled with replacement each on its own (``default_rng(seed)``, a's
+    draws first)."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.size == 0 or y.size == 0:
+        raise ValueError("bootstrap of no values")
+    rng = np.random.default_rng(seed)
+    ia = rng.integers(0, x.size, size=(n_resamples, x.size))
+    ib = rng.integers(0, y.size, size=(n_resamples, y.size))
+    diffs = np.sort(x[ia].mean(axis=1) - y[ib].mean(axis=1))
+    return (float(x.mean() - y.mean()), *_order_statistic_ci(diffs, level))
+
+
+def holm(pvalues: Sequence[float | None]) -> list[float | None]:
+    """Holm-Bonferroni adjusted p-values, in the input order; None entries stay None and do
+    not count as tests. With the m p-values sorted, p_(1) <= ... <= p_(m), the adjusted
+    p_(i) is ``min(1, max_{j <= i} (m - j + 1) p_(j))``; reject where it is below alpha."""
+    tested = [(p, i) for i, p in enumerate(pvalues) if p is not None]
+    out: list[float | None] = [None] * len(pvalues)
+    m, running = len(tested), 0.0
+    for rank, (p, i) in enumerate(sorted(tested)):
+        running = max(running, min(1.0, (m - rank) * float(p)))
+        out[i] = running
+    return out
+
+
+def _first_crossing(mean_curves: np.ndarray, threshold: float) -> np.ndarray:
+    """Index of the first evaluation of each row [K, E] at or above ``threshold``; E if none."""
+    hit = mean_curves >= threshold
+    return np.where(hit.any(axis=-1), hit.argmax(axis=-1), mean_curves.shape[-1])
+
+
+def crossing_order(
+    a: np.ndarray,
+    b: np.ndarray,
+    threshold: float,
+    k: int = PAPER_SEEDS,
+    n_resamples: int = N_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> dict[str, Any]:
+    """The paper's reading of two cells: which k-seed mean curve crosses the threshold first.
+
+    Args:
+      a, b: eval returns [R_a, E] and [R_b, E] of two cells at the same evaluations.
+      threshold: the eval return to reach.
+      k: seeds per draw (the paper's five; at most the smaller R).
+
+    Each of ``n_resamples`` draws takes k runs of ``a`` and k of ``b`` without replacement
+    (``default_rng(seed)``, a's draw first), averages each draw's curves (non-finite returns
+    left out) and compares the first evaluations where the means reach ``threshold``.
+
+    Returns:
+      ``{"k", "resamples", "a_first", "b_first", "tie", "neither"}``: shares of the draws where
+      a crosses first (b crossing later or never), b first, both at the same evaluation, and
+      neither within the budget; they sum to 1.
+    """
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"curves must be [R, E] at the same evaluations, got {a.shape}, {b.shape}")
+    k = min(k, a.shape[0], b.shape[0])
+    if k < 1:
+        raise ValueError("crossing order of an empty cell")
+    rng = np.random.default_rng(seed)
+
+    def draw_means(x: np.ndarray) -> np.ndarray:  # [n_resamples, E]
+        idx = np.argsort(rng.random((n_resamples, x.shape[0])), axis=1)[:, :k]
+        runs = np.where(np.isfinite(x), x, np.nan)[idx]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan evaluation gives nan
+            return np.nanmean(runs, axis=1)
+
+    first_a = _first_crossing(draw_means(a), threshold)
+    first_b = _first_crossing(draw_means(b), threshold)
+    never = a.shape[1]
+    neither = (first_a == never) & (first_b == never)
+    return {
+        "k": int(k),
+        "resamples": int(n_resamples),
+        "a_first": float(np.mean(first_a < first_b)),
+        "b_first": float(np.mean(first_b < first_a)),
+        "tie": float(np.mean((first_a == first_b) & ~neither)),
+        "neither": float(np.mean(neither)),
+    }
+
+
 def cell_stats(
     run_summaries: Sequence[dict[str, Any]],
     threshold: float,
@@ -163,7 +300,8 @@ def cell_stats(
       run_summaries: dicts with ``steps_to_threshold`` (None: never) and ``final_return``
         (None: not finite), one per seed.
       threshold: the eval return defining steps to threshold.
-      curves: optional (steps [E], eval returns [R, E]) for ``mean_curve_steps``.
+      curves: optional (steps [E], eval returns [R, E]) for ``mean_curve_steps`` and the
+        per-run ``auc_return`` (rows in the order of the runs' seeds).
     """
     steps = censored([r["steps_to_threshold"] for r in run_summaries])
     finals = np.array(
@@ -188,17 +326,50 @@ def cell_stats(
     }
     if curves is not None:
         out["mean_curve_steps"] = mean_curve_steps(curves[0], curves[1], threshold)[0]
+        aucs = [curve_auc(r) for r in curves[1]]
+        finite = [v for v in aucs if math.isfinite(v)]
+        out["auc_evaluations"] = int(curves[1].shape[1])
+        out["auc_return_runs"] = [_json_number(v) for v in aucs]
+        out["auc_return_mean"] = _json_number(np.mean(finite)) if finite else None
+        out["auc_return_ci95"] = (
+            [_json_number(v) for v in bootstrap_mean_ci(finite, n_resamples=n_resamples)]
+            if finite
+            else [None, None]
+        )
     return out
 
 
-def compare_cells(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    """Mann-Whitney tests of cell ``a`` against cell ``b`` (both from `cell_stats`)."""
+def compare_cells(
+    a: dict[str, Any], b: dict[str, Any], n_resamples: int = N_RESAMPLES
+) -> dict[str, Any]:
+    """Mann-Whitney tests of cell ``a`` against cell ``b`` (both from `cell_stats`); with
+    curves, also ``auc_return``: the difference of mean AUC ``diff`` (a - b) with its bootstrap
+    ``ci95`` and the Mann-Whitney test of the per-run AUCs."""
     sa = [from_json_number(v) for v in a["steps_to_threshold"]]
     sb = [from_json_number(v) for v in b["steps_to_threshold"]]
-    return {
+    out = {
         "steps_to_threshold": mann_whitney(sa, sb),
         "final_return": mann_whitney(a["final_returns"], b["final_returns"]),
     }
+    auc_a = [v for v in a.get("auc_return_runs", []) if isinstance(v, float | int)]
+    auc_b = [v for v in b.get("auc_return_runs", []) if isinstance(v, float | int)]
+    if auc_a and auc_b:
+        diff, lo, hi = bootstrap_diff_ci(auc_a, auc_b, n_resamples=n_resamples)
+        out["auc_return"] = {"diff": diff, "ci95": [lo, hi], **mann_whitney(auc_a, auc_b)}
+    return out
+
+
+def add_holm(comparisons: Sequence[dict[str, Any]]) -> None:
+    """Adds ``p_holm`` to every measure of ``comparisons`` (in place): Holm-Bonferroni across
+    the comparisons of the same ``family`` (default one family), measure by measure."""
+    families: dict[str, list[dict[str, Any]]] = {}
+    for comp in comparisons:
+        families.setdefault(comp.get("family", "main"), []).append(comp)
+    for members in families.values():
+        for measure in MEASURES:
+            tests = [c[measure] for c in members if measure in c]
+            for test, p in zip(tests, holm([t["p"] for t in tests]), strict=True):
+                test["p_holm"] = p
 
 
 def default_pairs(labels: Sequence[str], variants: dict[str, str]) -> list[tuple[str, str]]:
@@ -221,21 +392,24 @@ def describe_comparison(
     a_label: str, b_label: str, cells: dict[str, Any], test: dict[str, Any], threshold: float
 ) -> str:
     """One sentence on steps to threshold of ``a`` vs ``b``, e.g. "fper_lp reaches 300 earlier
-    than per (median 31k vs 37k, p=0.04)" or "... no significant difference (p=0.6)"."""
+    than per (median 31k vs 37k, p=0.01, Holm p=0.02)" or "... no significant difference
+    (p=0.6)"; significance is read from the Holm p where the test has one."""
     a, b = cells[a_label], cells[b_label]
     p = test["steps_to_threshold"]["p"]
+    p_holm = test["steps_to_threshold"].get("p_holm")
     ma, mb = _fmt_steps(a["median_steps"]), _fmt_steps(b["median_steps"])
     medians = f"median {ma} vs {mb}"
     if p is None:
         return f"{a_label} vs {b_label}: no test ({medians})"
-    if p >= ALPHA:
+    ps = f"p={p:.2g}" + ("" if p_holm is None else f", Holm p={p_holm:.2g}")
+    if (p if p_holm is None else p_holm) >= ALPHA:
         return (
             f"{a_label} vs {b_label} on steps to {threshold:g}: no significant difference "
-            f"({medians}, p={p:.2g})"
+            f"({medians}, {ps})"
         )
     earlier = test["steps_to_threshold"]["auc"] < 0.5  # a's steps tend to be smaller
     word = "earlier" if earlier else "later"
-    return f"{a_label} reaches {threshold:g} {word} than {b_label} ({medians}, p={p:.2g})"
+    return f"{a_label} reaches {threshold:g} {word} than {b_label} ({medians}, {ps})"
 
 
 def pooled_runs(folders: Sequence[Path]) -> tuple[dict[str, Any], list[dict], list]:
@@ -278,14 +452,17 @@ def folder_stats(
     Args:
       folders: run folders of ``python -m fper_jax.train`` (config.yaml, summary.json,
         metrics.csv), e.g. one per seed group.
-      pairs: (a, b) cell labels to compare; default `default_pairs`. Labels are
-        ``variant`` or ``variant(mu=0.9)`` where a variant ran at several mu
-        (`fper_jax.results.group_label`).
+      pairs: (a, b) or (a, b, family) cell labels to compare; default `default_pairs`.
+        Labels are ``variant`` or ``variant(mu=0.9)`` where a variant ran at several mu
+        (`fper_jax.results.group_label`). Holm's correction runs within a family (default
+        "main": all of them).
 
     Returns:
       ``{"env", "threshold", "total_steps", "steps_done", "complete", "folders", "cells":
-      {label: cell_stats}, "comparisons": [{"a", "b", "steps_to_threshold": {u, p, auc},
-      "final_return": {...}, "sentence"}]}``; ``inf`` is written as "inf".
+      {label: cell_stats}, "comparisons": [{"a", "b", "family", "steps_to_threshold": {u, p,
+      auc, p_holm}, "final_return": {...}, "auc_return": {diff, ci95, u, p, auc, p_holm},
+      "paper_reading": `crossing_order`, "sentence"}]}``; ``inf`` is written as "inf". (The
+      Mann-Whitney ``auc`` is P(a's value > b's), not the curve's area.)
     """
     from fper_jax.results import group_label
 
@@ -302,25 +479,33 @@ def folder_stats(
     for c in curves:
         label = group_label(c.variant, c.mu, len(mus[c.variant]) > 1)
         curve_groups.setdefault(label, []).append(c)
-    cells = {}
+    cells, curve_arrays = {}, {}
     steps_done = min((int(c.step[-1]) if len(c.step) else 0) for c in curves) if curves else 0
     for label, group in groups.items():
-        cg = curve_groups.get(label, [])
+        cg = sorted(curve_groups.get(label, []), key=lambda c: c.seed)
         n = min((len(c.step) for c in cg), default=0)
         curve = None
         if n:
             curve = (cg[0].step[:n], np.stack([c.eval_return[:n] for c in cg]).astype(np.float64))
+            curve_arrays[label] = curve[1]
         cells[label] = cell_stats(group, threshold, curve, n_resamples=n_resamples)
     variants = {label: cell["variant"] for label, cell in cells.items()}
     pairs = default_pairs(list(cells), variants) if pairs is None else list(pairs)
     comparisons = []
-    for a, b in pairs:
+    for a, b, *family in pairs:
         if a not in cells or b not in cells:
             raise ValueError(f"comparison ({a}, {b}): cells are {list(cells)}")
-        test = compare_cells(cells[a], cells[b])
-        comparisons.append(
-            {"a": a, "b": b, **test, "sentence": describe_comparison(a, b, cells, test, threshold)}
-        )
+        comp = {"a": a, "b": b, "family": family[0] if family else "main"}
+        comp.update(compare_cells(cells[a], cells[b], n_resamples=n_resamples))
+        if a in curve_arrays and b in curve_arrays:
+            e = min(curve_arrays[a].shape[1], curve_arrays[b].shape[1])
+            comp["paper_reading"] = crossing_order(
+                curve_arrays[a][:, :e], curve_arrays[b][:, :e], threshold, n_resamples=n_resamples
+            )
+        comparisons.append(comp)
+    add_holm(comparisons)
+    for comp in comparisons:
+        comp["sentence"] = describe_comparison(comp["a"], comp["b"], cells, comp, threshold)
     return {
         "env": settings["env"],
         "threshold": threshold,
@@ -340,7 +525,8 @@ def format_table(stats: dict[str, Any]) -> str:
     rows = [
         f"{stats['env']}: threshold {stats['threshold']:g}, {stats['steps_done']:,} of "
         f"{stats['total_steps']:,} steps",
-        f"{'cell':<22}{'n':>4}{'cens.':>6}{'median steps [95% CI]':>28}{'final return':>20}",
+        f"{'cell':<22}{'n':>4}{'cens.':>6}{'median steps [95% CI]':>28}{'final return':>20}"
+        f"{'AUC [95% CI]':>26}",
     ]
     for label, c in stats["cells"].items():
         lo, hi = c["ci95"]
@@ -350,10 +536,27 @@ def format_table(stats: dict[str, Any]) -> str:
             if c["final_return_mean"] is None
             else f"{c['final_return_mean']:.1f} ± {c['final_return_std']:.1f}"
         )
-        rows.append(f"{label:<22}{c['n']:>4}{c['n_censored']:>6}{med:>28}{final:>20}")
+        auc = "-"
+        if c.get("auc_return_mean") is not None:
+            a_lo, a_hi = c["auc_return_ci95"]
+            auc = f"{c['auc_return_mean']:.1f} [{a_lo:.1f}, {a_hi:.1f}]"
+        rows.append(f"{label:<22}{c['n']:>4}{c['n_censored']:>6}{med:>28}{final:>20}{auc:>26}")
     for comp in stats["comparisons"]:
         p_final = comp["final_return"]["p"]
         extra = "" if p_final is None else f"; final return p={p_final:.2g}"
+        if "auc_return" in comp:
+            t = comp["auc_return"]
+            extra += (
+                f"; AUC {t['diff']:+.1f} [{t['ci95'][0]:+.1f}, {t['ci95'][1]:+.1f}], "
+                f"p={t['p']:.2g}, Holm p={t['p_holm']:.2g}"
+            )
+        if "paper_reading" in comp:
+            r = comp["paper_reading"]
+            extra += (
+                f"; {r['k']}-seed draws: {comp['a']} first {r['a_first']:.2f}, "
+                f"{comp['b']} first {r['b_first']:.2f}, tie {r['tie']:.2f}, "
+                f"neither {r['neither']:.2f}"
+            )
         rows.append("  " + comp["sentence"] + extra)
     return "\n".join(rows)
 

@@ -99,3 +99,87 @@ def test_mean_curve_steps():
     returns = np.array([[0.0, 2.0, 4.0], [0.0, 0.0, 4.0]])
     assert stats.mean_curve_steps(steps, returns, 1.0)[0] == 2.0
     assert stats.mean_curve_steps(steps, returns, 5.0)[0] is None
+
+
+def test_holm_on_a_known_list():
+    # sorted: 0.005*4=0.02, 0.01*3=0.03, 0.03*2=0.06, 0.04*1=0.04 -> max so far 0.06
+    assert stats.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert stats.holm([0.2, None, 0.9]) == [pytest.approx(0.4), None, pytest.approx(0.9)]
+    assert stats.holm([0.4, 0.3]) == [0.6, 0.6]  # capped at 1 before the running max: 0.6
+    assert stats.holm([0.7, 0.8]) == [1.0, 1.0]
+    assert stats.holm([]) == []
+
+
+def test_holm_is_monotone_in_the_raw_order_and_never_below_raw():
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0, 0.2, size=12)
+    adj = np.array(stats.holm(list(p)))
+    order = np.argsort(p)
+    assert np.all(np.diff(adj[order]) >= 0) and np.all(adj >= p) and np.all(adj <= 1)
+    assert adj[order[0]] == pytest.approx(min(1.0, 12 * p[order[0]]))
+
+
+def test_curve_auc_on_a_known_curve():
+    assert stats.curve_auc([0.0, 100.0, 200.0, 300.0]) == 150.0
+    assert stats.curve_auc([10.0, math.nan, 30.0]) == 20.0
+    assert math.isnan(stats.curve_auc([math.nan]))
+
+
+def test_bootstrap_mean_and_difference_ci():
+    assert stats.bootstrap_mean_ci([3.0] * 6, n_resamples=200) == (3.0, 3.0)
+    assert stats.bootstrap_diff_ci([3.0] * 5, [1.0] * 4, n_resamples=200) == (2.0, 2.0, 2.0)
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(10.0, 1.0, size=40), rng.normal(7.0, 1.0, size=40)
+    diff, lo, hi = stats.bootstrap_diff_ci(a, b, n_resamples=2_000)
+    assert diff == pytest.approx(a.mean() - b.mean()) and lo < diff < hi
+    assert lo > 2.0 and hi < 4.0  # the true difference 3 with 40 runs of sd 1 per side
+    assert stats.bootstrap_diff_ci(a, b, n_resamples=500) == stats.bootstrap_diff_ci(
+        a, b, n_resamples=500
+    )
+
+
+def test_crossing_order_deterministic_cases():
+    # a's every run crosses at evaluation 1, b's at evaluation 2: a is always first
+    a = np.array([[0.0, 5.0, 5.0]] * 6)
+    b = np.array([[0.0, 0.0, 5.0]] * 6)
+    r = stats.crossing_order(a, b, 1.0, n_resamples=300)
+    assert (r["a_first"], r["b_first"], r["tie"], r["neither"]) == (1.0, 0.0, 0.0, 0.0)
+    assert stats.crossing_order(b, a, 1.0, n_resamples=300)["b_first"] == 1.0
+    assert stats.crossing_order(a, a, 1.0, n_resamples=300)["tie"] == 1.0
+    low = np.zeros((6, 3))
+    assert stats.crossing_order(low, low, 1.0, n_resamples=300)["neither"] == 1.0
+    assert stats.crossing_order(a, low, 1.0, n_resamples=300)["a_first"] == 1.0  # b never
+    assert stats.crossing_order(a[:3], b, 1.0, n_resamples=10)["k"] == 3
+
+
+def test_crossing_order_matches_the_hypergeometric_share():
+    # a: 6 runs, one scores 10 at evaluation 0, the others 0; a 5-run mean reaches 2 there
+    # exactly when that run is drawn: P = C(5,4)/C(6,5) = 5/6. Otherwise a crosses at
+    # evaluation 1, with b: a tie.
+    a = np.zeros((6, 3))
+    a[0, 0] = 10.0
+    a[:, 1:] = 5.0
+    b = np.array([[0.0, 5.0, 5.0]] * 8)
+    r = stats.crossing_order(a, b, 2.0, n_resamples=10_000)
+    assert r["a_first"] == pytest.approx(5 / 6, abs=0.02)  # 5 binomial sd is 0.019
+    assert r["tie"] == pytest.approx(1 / 6, abs=0.02)
+    assert r["a_first"] + r["b_first"] + r["tie"] + r["neither"] == pytest.approx(1.0)
+    assert r["b_first"] == 0.0
+
+
+def test_compare_cells_auc_and_holm_families():
+    runs = [_run("per", s, 1_000, 1.0) for s in range(5)]
+    steps = np.arange(1, 4)
+    cell_a = stats.cell_stats(runs, 1.0, (steps, np.array([[1.0, 2.0, 3.0]] * 5)), 200)
+    cell_b = stats.cell_stats(runs, 1.0, (steps, np.array([[0.0, 1.0, 2.0]] * 5)), 200)
+    assert cell_a["auc_return_mean"] == 2.0 and cell_a["auc_return_ci95"] == [2.0, 2.0]
+    test = stats.compare_cells(cell_a, cell_b, n_resamples=200)
+    assert test["auc_return"]["diff"] == 1.0 and test["auc_return"]["ci95"] == [1.0, 1.0]
+    comps = [
+        {"family": "x", "auc_return": {"p": 0.01}, "final_return": {"p": 0.2}},
+        {"family": "x", "auc_return": {"p": 0.02}, "final_return": {"p": None}},
+        {"family": "y", "auc_return": {"p": 0.02}, "final_return": {"p": 0.2}},
+    ]
+    stats.add_holm(comps)
+    assert [c["auc_return"]["p_holm"] for c in comps] == pytest.approx([0.02, 0.02, 0.02])
+    assert [c["final_return"]["p_holm"] for c in comps] == [0.2, None, 0.2]
