@@ -44,9 +44,17 @@ DISPLAY = {
     "cer": "CER",
     "fper": "FPER",
     "fper_lp": "FPER + lifetime pointer",
+    "per_lp": "PER + lifetime pointer",
+    "fper_lpp": "FPER + pointer (priority rule)",
     "uniform": "uniform",
 }
 TIMING_FILE = "timing.json"
+# comparisons of a setting: cells -> [(a, b) or (a, b, family)], or one such map per setting key
+PairsArg = (
+    Callable[[dict[str, Any]], list[tuple[str, ...]]]
+    | dict[str, Callable[[dict[str, Any]], list[tuple[str, ...]]]]
+    | None
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +66,9 @@ class Setting:
     title: panel title, e.g. "CartPole-v1 (native JAX)".
     total_steps: the paper's budget for this env.
     bridged: a gymnasium env stepped on the host (no resume: run in seed groups).
+    extra: further sweeps of the same setting, (tag, cli) each, written to ``run_<tag>``
+      folders (``run_<tag>_seeds<a>-<b>`` in groups) and pooled with ``run``'s runs: cells a
+      grid over ``cli`` would repeat needlessly (their runs must not repeat a cell of ``cli``).
     """
 
     key: str
@@ -65,6 +76,7 @@ class Setting:
     title: str
     total_steps: int
     bridged: bool = False
+    extra: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
 
 def label_of(cell_label: str) -> str:
@@ -161,19 +173,25 @@ def seed_groups(first: int, n: int, size: int) -> list[tuple[int, int]]:
 
 
 def job_folders(
-    setting_dir: Path, bridged: bool, first: int, n: int, group_size: int | None
+    setting_dir: Path,
+    bridged: bool,
+    first: int,
+    n: int,
+    group_size: int | None,
+    prefix: str = "run",
 ) -> list[tuple[Path, int, int]]:
     """(run folder, first seed, seed count) of each job of a setting.
 
     One folder ``run`` holding all seeds, unless a group size is given (or the env is bridged,
     whose host stepping makes a smaller job the unit: ``BRIDGED_GROUP_SIZE``): then one folder
-    ``run_seeds<a>-<b>`` per group of consecutive seeds.
+    ``run_seeds<a>-<b>`` per group of consecutive seeds (``prefix`` replaces ``run``).
     """
     size = group_size or (BRIDGED_GROUP_SIZE if bridged else None)
     if size is None:
-        return [(setting_dir / "run", first, n)]
+        return [(setting_dir / prefix, first, n)]
     return [
-        (setting_dir / f"run_seeds{s}-{s + k - 1}", s, k) for s, k in seed_groups(first, n, size)
+        (setting_dir / f"{prefix}_seeds{s}-{s + k - 1}", s, k)
+        for s, k in seed_groups(first, n, size)
     ]
 
 
@@ -292,9 +310,15 @@ def train_setting(
     """Runs (or resumes, or skips when finished) one setting's sweep(s); returns an exit code."""
     setting_dir = out / setting.key
     total = args.total_steps or setting.total_steps
-    base = [*setting.cli, f"total_steps={total}", *args.overrides]
-    jobs = job_folders(setting_dir, setting.bridged, args.seed, args.seeds, args.group_size)
-    for folder, first, n in jobs:
+    jobs = []
+    for tag, cli in ((None, setting.cli), *setting.extra):
+        base = [*cli, f"total_steps={total}", *args.overrides]
+        prefix = "run" if tag is None else f"run_{tag}"
+        folders = job_folders(
+            setting_dir, setting.bridged, args.seed, args.seeds, args.group_size, prefix
+        )
+        jobs += [(folder, first, n, base) for folder, first, n in folders]
+    for folder, first, n, base in jobs:
         if folder.exists() and is_complete(folder):
             print(f"{folder}: finished, skipped")
             continue
@@ -352,7 +376,7 @@ def experiment_stats(
     name: str,
     settings: Sequence[Setting],
     out: Path,
-    pairs: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None,
+    pairs: PairsArg = None,
     resamples: int = st.N_RESAMPLES,
 ) -> dict[str, Any]:
     """Statistics of every setting that has run folders; ``{"experiment", "settings"}``."""
@@ -362,8 +386,9 @@ def experiment_stats(
         if not folders:
             continue
         chosen = None
-        if pairs is not None:
-            chosen = pairs(st.folder_stats(folders, pairs=[], n_resamples=10)["cells"])
+        choose = pairs.get(setting.key) if isinstance(pairs, dict) else pairs
+        if choose is not None:
+            chosen = choose(st.folder_stats(folders, pairs=[], n_resamples=10)["cells"])
         s = st.folder_stats(folders, pairs=chosen, n_resamples=resamples)
         s["title"] = setting.title
         s["timing"] = timing_summary(out / setting.key)
@@ -429,7 +454,7 @@ def run_experiment(
     description: str,
     settings: Sequence[Setting],
     argv: Sequence[str] | None = None,
-    pairs: Callable[[dict[str, Any]], list[tuple[str, str]]] | None = None,
+    pairs: PairsArg = None,
     figure: Callable[[Sequence[Setting], Path, dict[str, Any], Path], Any] = curves_figure,
 ) -> int:
     """Trains (resuming where possible), then writes ``stats.json`` and ``<name>.png``.
@@ -439,8 +464,9 @@ def run_experiment(
       description: the script's one-line description (for --help).
       settings: its sweeps.
       argv: flags (default ``sys.argv[1:]``), see `parse_args`.
-      pairs: maps a setting's cells to the (a, b) labels to compare; default: FPER vs
-        PER and CER (`stats.default_pairs`).
+      pairs: maps a setting's cells to the (a, b) or (a, b, family) labels to compare, or
+        a dict of such maps by setting key; default: FPER vs PER and CER
+        (`stats.default_pairs`).
       figure: draws the figure from (settings, out, stats, path).
     """
     script_argv = [Path(sys.argv[0]).name, *(sys.argv[1:] if argv is None else argv)]

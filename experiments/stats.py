@@ -55,6 +55,19 @@ CI_LEVEL = 0.95
 ALPHA = 0.05  # significance level used in the sentences of `describe_comparison`
 PAPER_SEEDS = 5  # seeds per cell in the paper, for `crossing_order`
 MEASURES = ("steps_to_threshold", "final_return", "auc_return")
+# metrics.csv columns of the replay's freshness, averaged over a cell's runs at the last
+# evaluation where present: mean age of the buffer's slots, of the sampled transitions (env
+# steps since insertion), sampling mass on the newest 10 % of slots, mean replay count C.
+DIAGNOSTICS = ("buffer_age", "sampled_age", "newest_mass", "sampled_count")
+# The ablation's verdict rows: (name, cell a, cell b); a and b are variants, FPER ones at the
+# task's mu. "pointer with freshness" stands in for "pointer" where per_lp was not run.
+VERDICT_ROWS = (
+    ("μ", "fper", "per"),
+    ("pointer", "per_lp", "per"),
+    ("pointer with freshness", "fper_lp", "fper"),
+    ("pointer rule", "fper_lpp", "fper_lp"),
+    ("combination", "fper_lp", "per"),
+)
 FPER_VARIANTS = ("fper", "fper_lp")
 BASELINES = ("per", "cer")
 
@@ -379,6 +392,51 @@ def default_pairs(labels: Sequence[str], variants: dict[str, str]) -> list[tuple
     return [(f, b) for f in fper for b in base]
 
 
+def find_cell(cells: dict[str, Any], variant: str, mu: float | None = None) -> str | None:
+    """Label of the cell of ``variant`` (at ``mu`` where the variant ran at several), or None."""
+    found = [label for label, c in cells.items() if c["variant"] == variant]
+    if len(found) > 1 and mu is not None:
+        found = [label for label in found if math.isclose(cells[label]["mu"], mu)]
+    return found[0] if len(found) == 1 else None
+
+
+def verdict_pairs(cells: dict[str, Any], mu: float) -> list[tuple[str, str, str]]:
+    """(a, b, "verdict") for each `VERDICT_ROWS` row whose two cells exist (FPER cells at ``mu``),
+    then (fper at every other mu, fper at ``mu``, "mu") for the mu sweep."""
+    pairs = []
+    for _, va, vb in VERDICT_ROWS:
+        a, b = find_cell(cells, va, mu), find_cell(cells, vb, mu)
+        if a is not None and b is not None:
+            pairs.append((a, b, "verdict"))
+    ref = find_cell(cells, "fper", mu)
+    others = [lbl for lbl, c in cells.items() if c["variant"] == "fper" and lbl != ref]
+    pairs += [(lbl, ref, "mu") for lbl in sorted(others, key=lambda x: cells[x]["mu"])]
+    return pairs
+
+
+def final_diagnostics(path: str | Path) -> dict[tuple[str, float, int], dict[str, float]]:
+    """{(variant, mu, seed): {column: value}} of the `DIAGNOSTICS` columns a metrics.csv has, at
+    each run's last evaluation (empty dicts where it has none of them)."""
+    import csv
+
+    last: dict[tuple[str, float, int], dict[str, str]] = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            key = (row["variant"], float(row["mu"]), int(row["seed"]))
+            if key not in last or int(row["step"]) >= int(last[key]["step"]):
+                last[key] = row
+    out = {}
+    for key, row in last.items():
+        values = {}
+        for col in DIAGNOSTICS:
+            try:
+                values[col] = float(row[col])
+            except (KeyError, TypeError, ValueError):  # absent or empty column
+                continue
+        out[key] = values
+    return out
+
+
 def _fmt_steps(value: float | str | None) -> str:
     value = from_json_number(value)
     if value is None:
@@ -467,6 +525,9 @@ def folder_stats(
     from fper_jax.results import group_label
 
     settings, runs, curves = pooled_runs([Path(f) for f in folders])
+    diagnostics = {}
+    for folder in folders:
+        diagnostics.update(final_diagnostics(Path(folder) / "metrics.csv"))
     threshold = float(settings["threshold"])
     mus: dict[str, set[float]] = {}
     for r in runs:
@@ -489,6 +550,16 @@ def folder_stats(
             curve = (cg[0].step[:n], np.stack([c.eval_return[:n] for c in cg]).astype(np.float64))
             curve_arrays[label] = curve[1]
         cells[label] = cell_stats(group, threshold, curve, n_resamples=n_resamples)
+        finals = [
+            diagnostics.get((r["variant"], float(r["mu"]), int(r["seed"])), {}) for r in group
+        ]
+        means = {
+            col: float(np.mean(v))
+            for col in DIAGNOSTICS
+            if (v := [d[col] for d in finals if col in d and math.isfinite(d[col])])
+        }
+        if means:
+            cells[label]["diagnostics_final"] = means
     variants = {label: cell["variant"] for label, cell in cells.items()}
     pairs = default_pairs(list(cells), variants) if pairs is None else list(pairs)
     comparisons = []
