@@ -183,3 +183,80 @@ def test_compare_cells_auc_and_holm_families():
     stats.add_holm(comps)
     assert [c["auc_return"]["p_holm"] for c in comps] == pytest.approx([0.02, 0.02, 0.02])
     assert [c["final_return"]["p_holm"] for c in comps] == [0.2, None, 0.2]
+
+
+def _synthetic_cell(variant, mu, level, n=8):
+    """A cell of n runs whose curves rise to ``level`` (plus a small per-seed offset)."""
+    steps = np.arange(1, 6) * 1_000
+    curves = np.array([np.linspace(0.0, level, 5) + s for s in range(n)])
+    runs = [_run(variant, s, None, float(curves[s, -1]), mu) for s in range(n)]
+    return stats.cell_stats(runs, 1e9, (steps, curves), n_resamples=300), curves
+
+
+def test_verdict_rows_on_synthetic_stats():
+    from experiments import report
+
+    assert report.VERDICT_ROWS == stats.VERDICT_ROWS
+    assert report.ABLATION_TASKS["cartpole"] == 0.9
+    levels = {"per": 100.0, "per_lp": 100.0, "fper": 200.0, "fper_lp": 200.0, "fper_lpp": 20.0}
+    cells = {}
+    for variant, level in levels.items():
+        mu = 1.0 if variant.startswith("per") else 0.9
+        cells[variant], _ = _synthetic_cell(variant, mu, level)
+    cells["fper"]["diagnostics_final"] = {"buffer_age": 1234.0, "sampled_age": 50.0}
+    pairs = stats.verdict_pairs(cells, 0.9)
+    assert [p[:2] for p in pairs] == [
+        ("fper", "per"),
+        ("per_lp", "per"),
+        ("fper_lp", "fper"),
+        ("fper_lpp", "fper_lp"),
+        ("fper_lp", "per"),
+    ]
+    comps = [
+        {"a": a, "b": b, "family": f, **stats.compare_cells(cells[a], cells[b], 300)}
+        for a, b, f in pairs
+    ]
+    stats.add_holm(comps)
+    s = {"cells": cells, "comparisons": comps, "threshold": 1e9}
+    table = report.verdict_rows(s, 0.9)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in table if line.startswith("| ")}
+    assert rows["μ"].endswith("| helps |") and "1.23e+03 / -" in rows["μ"]
+    assert rows["pointer"].endswith("| indistinguishable here |")
+    assert rows["pointer rule"].endswith("| hurts |")
+    assert rows["combination"].endswith("| helps |")
+    assert "- pointer rule: fper_lpp against fper_lp hurts (AUC -90.0" in "\n".join(table)
+    # a row whose cells were not run
+    del cells["per_lp"]
+    s["comparisons"] = [c for c in comps if c["a"] != "per_lp"]
+    assert "| pointer | per_lp vs per | not run |" in "\n".join(report.verdict_rows(s, 0.9))
+
+
+def test_verdict_pairs_find_cells_at_the_task_mu_and_the_mu_sweep():
+    cells = {"per": {"variant": "per", "mu": 1.0}}
+    for mu in (0.7, 0.9, 0.99):
+        cells[f"fper(mu={mu:g})"] = {"variant": "fper", "mu": mu}
+        cells[f"fper_lp(mu={mu:g})"] = {"variant": "fper_lp", "mu": mu}
+    pairs = stats.verdict_pairs(cells, 0.9)
+    assert pairs == [
+        ("fper(mu=0.9)", "per", "verdict"),
+        ("fper_lp(mu=0.9)", "fper(mu=0.9)", "verdict"),
+        ("fper_lp(mu=0.9)", "per", "verdict"),
+        ("fper(mu=0.7)", "fper(mu=0.9)", "mu"),
+        ("fper(mu=0.99)", "fper(mu=0.9)", "mu"),
+    ]
+
+
+def test_final_diagnostics_read_the_last_evaluation_and_tolerate_absent_columns(tmp_path):
+    with_cols = tmp_path / "a.csv"
+    with_cols.write_text(
+        "variant,mu,seed,step,eval_return,buffer_age,sampled_age\n"
+        "fper,0.9,0,2000,1.0,300.0,20.0\n"
+        "fper,0.9,0,1000,1.0,100.0,10.0\n"
+        "per,1.0,0,1000,1.0,,\n"
+    )
+    got = stats.final_diagnostics(with_cols)
+    assert got[("fper", 0.9, 0)] == {"buffer_age": 300.0, "sampled_age": 20.0}
+    assert got[("per", 1.0, 0)] == {}
+    without = tmp_path / "b.csv"
+    without.write_text("variant,mu,seed,step,eval_return\nper,1.0,0,1000,1.0\n")
+    assert stats.final_diagnostics(without) == {("per", 1.0, 0): {}}
