@@ -260,3 +260,32 @@ def test_final_diagnostics_read_the_last_evaluation_and_tolerate_absent_columns(
     without = tmp_path / "b.csv"
     without.write_text("variant,mu,seed,step,eval_return\nper,1.0,0,1000,1.0\n")
     assert stats.final_diagnostics(without) == {("per", 1.0, 0): {}}
+
+
+def test_ablation_lunarlander_runs_the_mu_sweep_as_a_second_folder_set(tmp_path, monkeypatch):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import ablation_freshness
+    import common
+
+    calls = []
+    monkeypatch.setattr(common, "_train", lambda folder, argv, *_: calls.append(argv) or 0)
+    (setting,) = [s for s in ablation_freshness.make_settings() if s.key == "lunarlander"]
+    args = common.parse_args("x", ["--seeds", "10", "--out", str(tmp_path)], [setting], "a")
+    assert common.train_setting(setting, args, tmp_path, ["a"]) == 0
+    outs = [a[-1] for a in calls]
+    assert [o.rsplit("/", 1)[1] for o in outs] == [
+        "run_seeds0-4",
+        "run_seeds5-9",
+        "run_mu_seeds0-4",
+        "run_mu_seeds5-9",
+    ]
+    assert "variant=[per,per_lp,fper,fper_lp,fper_lpp]" in calls[0]
+    assert "mu=[0.9]" in calls[0]
+    assert calls[2][:3] == ["env=lunarlander", "variant=[fper]", "mu=[0.7,0.8,0.95,0.99]"]
+    (cartpole,) = [
+        s for s in ablation_freshness.make_settings(["per", "fper"]) if s.key == "cartpole"
+    ]
+    assert cartpole.cli == ("env=cartpole", "variant=[per,fper]", "mu=[0.7,0.8,0.9,0.95,0.99]")
