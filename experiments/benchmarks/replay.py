@@ -256,40 +256,130 @@ def bench_fper(
     return rate
 
 
-def bench_fper_substeps(
-    capacity: int, batch: int, branching: int, args: argparse.Namespace
+# ----------------------------------------------------------------------------- call patterns
+
+# A caller's step is some of add / sample / update in this order, with delta from one of:
+#   items: a cheap function of the sampled items (the issue-24 harness); const: a constant,
+#   so update depends on sample only through the indices; weighted: items x IS weights;
+#   mlp: a small Q-network's TD error on the sampled items, after one SGD step on them (as
+#   our loop does). "update" alone writes random slots. Every pattern is a scan body
+#   ``(state, key, t, acc, params) -> same``; a cliff in any of them shows as a row.
+PATTERNS = (
+    "add",
+    "sample",
+    "update",
+    "add+sample",
+    "add+update",
+    "sample+update:items",
+    "sample+update:const",
+    "add+sample+update:items",
+    "add+sample+update:const",
+    "add+sample+update:weighted",
+    "add+sample+update:mlp",
+)
+MLP_HIDDEN = 32
+
+
+def mlp_init(key: jax.Array) -> dict[str, jax.Array]:
+    """A 4 -> MLP_HIDDEN -> 2 Q-network's parameters."""
+    k1, k2 = jax.random.split(key)
+    return {
+        "w1": jax.random.normal(k1, (4, MLP_HIDDEN)) * 0.5,
+        "b1": jnp.zeros((MLP_HIDDEN,)),
+        "w2": jax.random.normal(k2, (MLP_HIDDEN, 2)) * 0.1,
+        "b2": jnp.zeros((2,)),
+    }
+
+
+def mlp_td(params: dict[str, jax.Array], items: dict[str, Any]) -> jax.Array:
+    """DQN TD errors [B] of the Q-network on the sampled items."""
+
+    def q(obs):
+        return jnp.tanh(obs @ params["w1"] + params["b1"]) @ params["w2"] + params["b2"]
+
+    not_done = 1.0 - items["terminated"].astype(jnp.float32)
+    target = items["reward"] + GAMMA * not_done * jnp.max(q(items["next_obs"]), -1)
+    q_taken = jnp.take_along_axis(q(items["obs"]), items["action"][:, None], -1)[:, 0]
+    return jax.lax.stop_gradient(target) - q_taken
+
+
+def pattern_body(pattern: str, capacity: int, batch: int, hp: replay.ReplayHParams):
+    """The scan body of one call pattern (see ``PATTERNS``)."""
+    parts, _, td_kind = pattern.partition(":")
+    parts = parts.split("+")
+
+    def body(c, _):
+        state, key, t, acc, params = c
+        key, k_sample, k_idx = jax.random.split(key, 3)
+        if "add" in parts:
+            state = replay.add(state, step_transition(t), hp)
+        if "sample" in parts:
+            s = replay.sample(state, k_sample, batch, hp, BETA)
+            acc = acc + jnp.sum(s.weights)
+            if td_kind == "items":
+                td = jnp.abs(s.items["obs"][:, 0]) * 1e-3 + 1e-3
+            elif td_kind == "const":
+                td = jnp.full((batch,), 0.5, jnp.float32)
+            elif td_kind == "weighted":
+                td = td_error(s.items) * s.weights
+            elif td_kind == "mlp":
+
+                def loss(p):
+                    return jnp.mean(s.weights * mlp_td(p, s.items) ** 2)
+
+                grads = jax.grad(loss)(params)
+                params = jax.tree.map(lambda p, g: p - 1e-3 * g, params, grads)
+                td = mlp_td(params, s.items)
+            else:
+                td = td_error(s.items)
+                acc = acc + jnp.sum(td)
+            indices = s.indices
+        else:
+            indices = jax.random.randint(k_idx, (batch,), 0, capacity)
+            td = jnp.sin(indices.astype(jnp.float32) + acc)
+            acc = acc + 1e-3
+        if "update" in parts:
+            state = replay.update(state, indices, td, hp)
+        return (state, key, t + 1, acc, params), None
+
+    return body
+
+
+def make_pattern_run(
+    pattern: str, capacity: int, batch: int, chunk: int, donate: bool = True
+) -> Callable[[Any], Any]:
+    """Jitted ``carry -> carry`` doing ``chunk`` steps of ``pattern``."""
+    body = pattern_body(pattern, capacity, batch, fper_hparams())
+
+    def run(carry):
+        return jax.lax.scan(body, carry, None, length=chunk)[0]
+
+    return jax.jit(run, donate_argnums=0 if donate else ())
+
+
+def pattern_carry(state: replay.ReplayState) -> tuple:
+    return (
+        state,
+        jax.random.PRNGKey(1),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros(()),
+        mlp_init(jax.random.PRNGKey(7)),
+    )
+
+
+def bench_patterns(
+    capacity: int, batch: int, branching: int, args: argparse.Namespace, patterns: list[str]
 ) -> dict[str, float]:
-    """Steps/s of add only, sample only and update only (random indices) at one setting."""
-    hp = fper_hparams()
+    """Steps/s of each call pattern on a full buffer of ``capacity`` slots."""
     items, td_abs, priority = prefill_data(capacity)
     build = jax.jit(fper_build, static_argnums=(3, 4))
-    chunk = args.chunk
-
-    def add_body(c, _):
-        state, key, t, acc = c
-        return (replay.add(state, step_transition(t), hp), key, t + 1, acc), None
-
-    def sample_body(c, _):
-        state, key, t, acc = c
-        key, k = jax.random.split(key)
-        s = replay.sample(state, k, batch, hp, BETA)
-        return (state, key, t + 1, acc + jnp.sum(td_error(s.items) * s.weights)), None
-
-    def update_body(c, _):
-        state, key, t, acc = c
-        key, k = jax.random.split(key)
-        idx = jax.random.randint(k, (batch,), 0, capacity)
-        td = jnp.sin(idx.astype(jnp.float32) + acc)
-        return (replay.update(state, idx, td, hp), key, t + 1, acc + 1e-3), None
-
     out = {}
-    for name, body in (("add", add_body), ("sample", sample_body), ("update", update_body)):
+    for pattern in patterns:
         state = build(items, td_abs, priority, capacity, branching)
-        carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
-        run = jax.jit(
-            lambda c, body=body: jax.lax.scan(body, c, None, length=chunk)[0], donate_argnums=0
+        run = make_pattern_run(pattern, capacity, batch, args.chunk, donate=not args.no_donate)
+        out[pattern], _ = time_calls(
+            run, pattern_carry(state), args.chunk, args.seconds, args.repeats
         )
-        out[name], _ = time_calls(run, carry, chunk, args.seconds, args.repeats)
     return out
 
 
@@ -528,9 +618,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="skip flashbax where its prefill takes longer (s)",
     )
     p.add_argument(
-        "--substeps",
-        action="store_true",
-        help="also time fper_jax add / sample / update alone for each K",
+        "--patterns",
+        default="",
+        help="also time fper_jax call patterns (comma list of PATTERNS, or 'all') for each K",
+    )
+    p.add_argument(
+        "--substeps", action="store_true", help="shorthand for --patterns add,sample,update"
+    )
+    p.add_argument(
+        "--no-donate", action="store_true", help="run the pattern scans without donation"
     )
     p.add_argument(
         "--quick",
@@ -544,7 +640,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             args.runs = 8
     if args.runs is None:
         args.runs = 64 if jax.default_backend() == "cpu" else 1024
+    if args.substeps and not args.patterns:
+        args.patterns = "add,sample,update"
+    args.patterns = list(PATTERNS) if args.patterns == "all" else _names(args.patterns)
+    unknown = sorted(set(args.patterns) - set(PATTERNS))
+    if unknown:
+        p.error(f"unknown patterns {unknown}; choose from {', '.join(PATTERNS)}")
     return args
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
 
 
 def _ints(text: str) -> list[int]:
@@ -600,18 +706,21 @@ def main(argv: list[str] | None = None) -> None:
                 lo, hi = min(got), max(got)
                 print(f"  {name} B={b}: N={lo:,} -> N={hi:,}: {got[lo] / got[hi]:.2f}x slower")
 
-    if args.substeps:
-        print("\n| K | N | B | add only | sample only | update only | (steps/s) |")
-        print("|---:|---:|---:|---:|---:|---:|---|")
+    if args.patterns:
+        donation = "not donated" if args.no_donate else "donated"
+        print(f"\nCall patterns, fper_jax steps/s ({donation} state; see PATTERNS):")
+        lo, hi = min(sizes), max(sizes)
+        print("| K | B | pattern | " + " | ".join(f"N={n:,}" for n in sizes) + " | slowdown |")
+        print("|---:|---:|---|" + "---:|" * len(sizes) + "---:|")
         for k in ks:
-            for n in sizes:
-                for b in batches:
-                    sub = bench_fper_substeps(n, b, k, args)
-                    print(
-                        f"| {k} | {n:,} | {b} | {sub['add']:,.0f} | {sub['sample']:,.0f} | "
-                        f"{sub['update']:,.0f} | |",
-                        flush=True,
-                    )
+            for b in batches:
+                got = {n: bench_patterns(n, b, k, args, args.patterns) for n in sizes}
+                for pattern in args.patterns:
+                    cells = " | ".join(f"{got[n][pattern]:,.0f}" for n in sizes)
+                    ratio = got[lo][pattern] / got[hi][pattern]
+                    print(f"| {k} | {b} | {pattern} | {cells} | {ratio:.2f}x |", flush=True)
+        if len(sizes) > 1:
+            print(f"\nslowdown: steps/s at N={lo:,} over steps/s at N={hi:,}.")
 
 
 if __name__ == "__main__":

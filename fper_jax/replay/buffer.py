@@ -14,6 +14,13 @@ stack of hyperparameters runs every variant side by side in one program:
 Paper references (Ma et al. 2022): Eq. (9) p = |delta| + eps (PER), Eq. (12) p = mu^C |delta| + eps
 (FPER), Eq. (10) P(i) = p_i^alpha / sum_k p_k^alpha, Eq. (11) w_i = (N P(i))^-beta / max_j w_j,
 Section 3.4 and Algorithm 1 lines 8-11 for the lifetime pointer.
+
+In-place writes: inside a jitted loop XLA writes ``add`` and ``update`` into the state's arrays
+in place only if every earlier read of those arrays is an ancestor of the write; any other read
+makes it copy the whole array at every step (O(N): ~130 steps/s at N = 1e6 on a CPU). ``sample``
+reads the tree only in ops its returned indices depend on, so ``update(state, batch.indices,
+...)`` stays in place whatever the caller computes delta from. A caller's own reads of the
+state (``state.count[indices]`` for a diagnostic) are safe after the last write of the step.
 """
 
 from __future__ import annotations
@@ -219,6 +226,8 @@ def sample(
     of filled slots; the maximum comes from the min-tree of p^alpha, so w_i = (p_min / p_i)^
     (alpha beta) without any O(N) work. With ``hp.combined`` the newest slot replaces the last
     draw (CER); its weight follows the same formula. The buffer must hold >= 1 transition.
+    Every read of the tree is an ancestor of the returned indices, so a later ``update`` with
+    them writes the tree in place (see the module docstring).
 
     Args:
       state: the buffer.
@@ -241,11 +250,18 @@ def sample(
     uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
     indices = jnp.where(hp.prioritized, by_priority, uniform).astype(jnp.int32)
     indices = indices.at[-1].set(jnp.where(hp.combined, state.newest, indices[-1]))
+    # One gather of the root and the sampled leaves, and the indices read back from it (a
+    # filled leaf's TD_ARGMIN is its own slot): every read of the tree here is then an
+    # ancestor of the indices, so XLA can write the tree in place in a later ``update``.
+    # A read that ``update`` does not depend on would force a copy of the whole tree.
+    rows = state.tree[
+        jnp.concatenate([jnp.zeros((1,), jnp.int32), state.layout.leaf_offset + indices])
+    ]
+    min_scaled, scaled = rows[0, sum_tree.MIN], rows[1:, sum_tree.SUM]
+    indices = rows[1:, sum_tree.TD_ARGMIN].astype(jnp.int32)
 
-    scaled = state.tree[state.layout.leaf_offset + indices, sum_tree.SUM]
     size = jnp.maximum(state.size, 1).astype(jnp.float32)
     probs = jnp.where(hp.prioritized, scaled / total, 1.0 / size)
-    min_scaled = sum_tree.root(state.tree)[sum_tree.MIN]
     weights = jnp.where(hp.prioritized, (min_scaled / scaled) ** beta, 1.0)
     items = jax.tree.map(lambda buf: buf[indices], state.items)
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
