@@ -175,6 +175,12 @@ def fper_build(
         return sum_tree.update(tree, lay, idx, scaled[idx], td_abs[idx]), None
 
     tree, _ = jax.lax.scan(write, state.tree, index.reshape(n_chunks, chunk))
+    stamps = {}
+    if hasattr(state, "inserted"):  # absent before the stamps: lets a copy of old code run here
+        stamps = dict(
+            inserted=jnp.arange(1, capacity + 1, dtype=jnp.int32),
+            added=jnp.asarray(capacity, jnp.int32),
+        )
     return state.replace(
         items=items,
         priority=priority,
@@ -187,6 +193,7 @@ def fper_build(
         cursor=jnp.zeros((), jnp.int32),
         size=jnp.asarray(capacity, jnp.int32),
         newest=jnp.asarray(capacity - 1, jnp.int32),
+        **stamps,
     )
 
 

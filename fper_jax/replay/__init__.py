@@ -2,10 +2,16 @@
 
 from fper_jax.replay import sum_tree
 from fper_jax.replay.buffer import (
+    POINTER_PRIORITY,
+    POINTER_RULES,
+    POINTER_TD,
+    Freshness,
     ReplayHParams,
     ReplayState,
     Sample,
     add,
+    ages,
+    freshness,
     init,
     make_hparams,
     sample,
@@ -13,10 +19,16 @@ from fper_jax.replay.buffer import (
 )
 
 __all__ = [
+    "POINTER_PRIORITY",
+    "POINTER_RULES",
+    "POINTER_TD",
+    "Freshness",
     "ReplayHParams",
     "ReplayState",
     "Sample",
     "add",
+    "ages",
+    "freshness",
     "init",
     "make_hparams",
     "sample",

@@ -11,6 +11,9 @@ stack of hyperparameters runs every variant side by side in one program:
 | fper      | True        | False    | False            | < 1   |
 | fper_lp   | True        | False    | True             | < 1   |
 
+and ``pointer_rule`` picks what the pointer evicts by: ``"td"`` (the paper: lowest stored |delta|)
+or ``"priority"`` (lowest current priority mu^C |delta| + eps, the slot least likely sampled).
+
 Paper references (Ma et al. 2022): Eq. (9) p = |delta| + eps (PER), Eq. (12) p = mu^C |delta| + eps
 (FPER), Eq. (10) P(i) = p_i^alpha / sum_k p_k^alpha, Eq. (11) w_i = (N P(i))^-beta / max_j w_j,
 Section 3.4 and Algorithm 1 lines 8-11 for the lifetime pointer.
@@ -46,7 +49,9 @@ class ReplayHParams:
       eps: [] float, priority floor epsilon (Eq. 9, 12), > 0.
       prioritized: [] bool, sample by priority (else uniform, weights 1).
       combined: [] bool, CER: the newest transition replaces the last element of every batch.
-      lifetime_pointer: [] bool, once full, write at the slot of lowest |td| (Section 3.4).
+      lifetime_pointer: [] bool, once full, write at the pointer's slot (Section 3.4).
+      pointer_rule: [] int32, what the pointer evicts by: ``POINTER_TD`` (0, lowest stored
+        |delta|, the paper) or ``POINTER_PRIORITY`` (1, lowest current priority p).
     """
 
     mu: jax.Array
@@ -55,6 +60,11 @@ class ReplayHParams:
     prioritized: jax.Array
     combined: jax.Array
     lifetime_pointer: jax.Array
+    pointer_rule: jax.Array
+
+
+POINTER_TD, POINTER_PRIORITY = 0, 1
+POINTER_RULES = {"td": POINTER_TD, "priority": POINTER_PRIORITY}
 
 
 def make_hparams(
@@ -64,18 +74,33 @@ def make_hparams(
     prioritized: ArrayLike = True,
     combined: ArrayLike = False,
     lifetime_pointer: ArrayLike = False,
+    pointer_rule: str | ArrayLike = "td",
 ) -> ReplayHParams:
-    """Builds ``ReplayHParams`` with float32 / bool leaves (any leading batch shape).
+    """Builds ``ReplayHParams`` with float32 / bool / int32 leaves (any leading batch shape).
+
+    Args:
+      pointer_rule: ``"td"`` or ``"priority"``, or an int array of ``POINTER_TD`` /
+        ``POINTER_PRIORITY`` (traceable, so a sweep can mix the rules).
 
     Raises:
       ValueError: a concrete mu outside (0, 1], alpha < 0 or eps <= 0 (eps = 0 would give a
-        slot of zero |td| zero probability and every IS weight 0 / 0). Traced values are not
-        checked.
+        slot of zero |td| zero probability and every IS weight 0 / 0), an unknown rule name or
+        a concrete rule not in {0, 1}. Traced values are not checked.
     """
     mu, alpha, eps = (jnp.asarray(x, jnp.float32) for x in (mu, alpha, eps))
     _check_concrete("mu", mu, (mu > 0) & (mu <= 1), "in (0, 1]")
     _check_concrete("alpha", alpha, alpha >= 0, ">= 0")
     _check_concrete("eps", eps, eps > 0, "> 0")
+    if isinstance(pointer_rule, str):
+        if pointer_rule not in POINTER_RULES:
+            raise ValueError(
+                f"pointer_rule must be one of {sorted(POINTER_RULES)}, got {pointer_rule!r}"
+            )
+        pointer_rule = POINTER_RULES[pointer_rule]
+    pointer_rule = jnp.asarray(pointer_rule, jnp.int32)
+    _check_concrete(
+        "pointer_rule", pointer_rule, (pointer_rule == 0) | (pointer_rule == 1), "0 or 1"
+    )
     return ReplayHParams(
         mu=mu,
         alpha=alpha,
@@ -83,6 +108,7 @@ def make_hparams(
         prioritized=jnp.asarray(prioritized, bool),
         combined=jnp.asarray(combined, bool),
         lifetime_pointer=jnp.asarray(lifetime_pointer, bool),
+        pointer_rule=pointer_rule,
     )
 
 
@@ -99,22 +125,25 @@ def _check_concrete(name: str, value: jax.Array, ok: jax.Array, expected: str) -
 class ReplayState:
     """A replay buffer of ``capacity`` slots. Scalars are [] arrays; N = capacity.
 
-    Slot i holds ``items`` [i], its priority p_i, its latest |delta_i| and its replay count
-    C(i). ``tree`` (see ``sum_tree``) reduces, per node, the sum and min of p^alpha and the min
-    of td_abs with its slot over filled slots.
+    Slot i holds ``items`` [i], its priority p_i, its latest |delta_i|, its replay count C(i)
+    and its insertion stamp. ``tree`` (see ``sum_tree``) reduces, per node, the sum and min of
+    p^alpha and the min of the eviction key (td_abs or p, by ``hp.pointer_rule``) with its slot
+    over filled slots. Slots [0, size) are the filled ones.
     """
 
     items: Any  # pytree, every leaf [N, ...]
     priority: jax.Array  # [N] float32, p_i before alpha (0 on empty slots)
     td_abs: jax.Array  # [N] float32, latest |delta_i|
     count: jax.Array  # [N] int32, replays C(i) since the slot was written
-    tree: jax.Array  # [layout.size, 4] float32: sum p^alpha, min p^alpha, min td_abs, its slot
+    inserted: jax.Array  # [N] int32, value of ``added`` just after the slot was written (0: empty)
+    tree: jax.Array  # [layout.size, 4] float32: sum p^alpha, min p^alpha, min key, its slot
     max_priority: jax.Array  # [] float32, max_{i<t} p_i ever assigned, 1.0 at start
     max_td_abs: jax.Array  # [] float32, max |delta| ever seen, 1.0 at start
-    pointer: jax.Array  # [] int32, lifetime pointer: filled slot of lowest td_abs
+    pointer: jax.Array  # [] int32, lifetime pointer: filled slot of lowest eviction key
     cursor: jax.Array  # [] int32, next cyclic write position
     size: jax.Array  # [] int32, filled slots, <= N
     newest: jax.Array  # [] int32, slot of the last added transition (CER)
+    added: jax.Array  # [] int32, adds so far (one per env step in our loop)
     layout: sum_tree.TreeLayout = struct.field(pytree_node=False)
 
     @property
@@ -160,6 +189,7 @@ def init(
         priority=jnp.zeros((capacity,), jnp.float32),
         td_abs=jnp.zeros((capacity,), jnp.float32),
         count=jnp.zeros((capacity,), jnp.int32),
+        inserted=jnp.zeros((capacity,), jnp.int32),
         tree=sum_tree.init(tree_layout),
         max_priority=jnp.ones((), jnp.float32),
         max_td_abs=jnp.ones((), jnp.float32),
@@ -167,15 +197,17 @@ def init(
         cursor=jnp.zeros((), jnp.int32),
         size=jnp.zeros((), jnp.int32),
         newest=jnp.zeros((), jnp.int32),
+        added=jnp.zeros((), jnp.int32),
         layout=tree_layout,
     )
 
 
 def _write_slots(
-    state: ReplayState, index: jax.Array, priority: jax.Array, td_abs: jax.Array, alpha
+    state: ReplayState, index: jax.Array, priority: jax.Array, td_abs: jax.Array, hp
 ) -> ReplayState:
     """Sets priority and td_abs at ``index`` [B] and refreshes the tree and the pointer."""
-    tree = sum_tree.update(state.tree, state.layout, index, priority**alpha, td_abs)
+    key = jnp.where(hp.pointer_rule == POINTER_PRIORITY, priority, td_abs)
+    tree = sum_tree.update(state.tree, state.layout, index, priority**hp.alpha, key)
     return state.replace(
         priority=state.priority.at[index].set(priority),
         td_abs=state.td_abs.at[index].set(td_abs),
@@ -188,13 +220,14 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     """Stores one transition (Algorithm 1, lines 8-11).
 
     The slot is the cyclic cursor, or the lifetime pointer once the buffer is full and
-    ``hp.lifetime_pointer`` is on. The slot gets the running maximum priority, count 0 and
-    td_abs = the running maximum |delta|, so the pointer does not evict it at once.
+    ``hp.lifetime_pointer`` is on. The slot gets the running maximum priority, count 0,
+    td_abs = the running maximum |delta| (so the pointer does not evict it at once under
+    either rule) and the insertion stamp ``added + 1``; ``added`` counts the add.
 
     Args:
       state: the buffer.
       item: one transition, same structure as ``example_item`` in ``init``.
-      hp: replay hyperparameters (uses ``alpha`` and ``lifetime_pointer``).
+      hp: replay hyperparameters (uses ``alpha``, ``lifetime_pointer``, ``pointer_rule``).
 
     Returns:
       The new state.
@@ -206,13 +239,13 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     state = state.replace(
         items=items,
         count=state.count.at[slot].set(0),
+        inserted=state.inserted.at[slot].set(state.added + 1),
+        added=state.added + 1,
         cursor=jnp.where(at_pointer, state.cursor, (state.cursor + 1) % state.capacity),
         size=jnp.minimum(state.size + 1, state.capacity),
         newest=slot,
     )
-    return _write_slots(
-        state, slot[None], state.max_priority[None], state.max_td_abs[None], hp.alpha
-    )
+    return _write_slots(state, slot[None], state.max_priority[None], state.max_td_abs[None], hp)
 
 
 def sample(
@@ -291,7 +324,7 @@ def update(
       state: the buffer.
       indices: [B] int slots from ``sample``.
       td: [B] TD errors delta (any sign).
-      hp: replay hyperparameters (uses ``mu``, ``eps``, ``alpha``).
+      hp: replay hyperparameters (uses ``mu``, ``eps``, ``alpha``, ``pointer_rule``).
       apply: [] bool; where False the state comes back unchanged, at O(B log N) cost (a
         training loop's warm-up steps, without a ``lax.cond``).
 
@@ -311,4 +344,52 @@ def update(
         max_priority=jnp.maximum(state.max_priority, jnp.where(apply, jnp.max(priority), 0.0)),
         max_td_abs=jnp.maximum(state.max_td_abs, jnp.max(td_abs_batch)),
     )
-    return _write_slots(state, indices, priority, td_abs, hp.alpha)
+    return _write_slots(state, indices, priority, td_abs, hp)
+
+
+def ages(state: ReplayState, indices: jax.Array) -> jax.Array:
+    """Adds since slots ``indices`` [B] were written, [B] int32 (0: written by the last add).
+
+    In our loop one add is one env step, so this is the age in env steps. Read it from the
+    state after the step's last write (see the module docstring).
+    """
+    return state.added - state.inserted[indices]
+
+
+class Freshness(NamedTuple):
+    """Buffer-wide freshness diagnostics; NaN where the buffer is empty.
+
+    Attributes:
+      mean_age: [] float32, mean ``ages`` over the filled slots.
+      newest_share: [] float32, sampling mass on the newest ceil(size / 10) filled slots (by
+        insertion stamp): sum of p^alpha there over the total (Eq. 10), or their share of the
+        filled slots when sampling uniformly. CER's forced newest draw is not counted.
+    """
+
+    mean_age: jax.Array
+    newest_share: jax.Array
+
+
+def freshness(state: ReplayState, hp: ReplayHParams) -> Freshness:
+    """``Freshness`` of the buffer: O(N log N) (a sort), for once-per-evaluation use; jit- and
+    vmap-able."""
+    n = state.capacity
+    filled = jnp.arange(n) < state.size
+    size = state.size.astype(jnp.float32)
+    age = (state.added - state.inserted).astype(jnp.float32)
+    mean_age = jnp.sum(jnp.where(filled, age, 0.0)) / size
+    newest_count = (state.size + 9) // 10
+    # filled stamps are distinct, so the newest_count largest are the newest slots
+    stamps = jnp.sort(jnp.where(filled, state.inserted, -1))
+    threshold = stamps[jnp.clip(n - newest_count, 0, n - 1)]
+    newest = filled & (state.inserted >= threshold)
+    mass = jnp.where(
+        hp.prioritized, sum_tree.leaves(state.tree, state.layout)[:, sum_tree.SUM], 1.0
+    )
+    mass = jnp.where(filled, mass, 0.0)
+    newest_share = jnp.sum(jnp.where(newest, mass, 0.0)) / jnp.sum(mass)
+    empty = state.size == 0
+    return Freshness(
+        mean_age=jnp.where(empty, jnp.nan, mean_age),
+        newest_share=jnp.where(empty, jnp.nan, newest_share),
+    )

@@ -6,11 +6,13 @@ Every node holds, over the leaves below it:
 |-------------|-----------|--------------------------|-------------------------|
 | `SUM`       | sum       | p_i^alpha                | 0                       |
 | `MIN`       | min       | p_i^alpha                | +inf                    |
-| `TD_MIN`    | min       | td_abs_i                 | +inf                    |
+| `TD_MIN`    | min       | key_i                    | +inf                    |
 | `TD_ARGMIN` | its slot  | i                        | 0                       |
 
 so the root gives the sampling mass (Eq. 10), the largest IS weight's denominator (Eq. 11)
-and the lifetime pointer (Section 3.4) at once. The tree is one [size, 4] float32 array (slots
+and the lifetime pointer (Section 3.4) at once. The eviction key is what the pointer evicts by:
+td_abs_i (the paper's rule, hence the channel names) or the priority p_i (the buffer's
+``pointer_rule``). The tree is one [size, 4] float32 array (slots
 are exact in float32 up to 2^24). Its levels are stored top to bottom: level 0 is the root,
 and node ``j`` of level ``l`` owns children ``j * K .. j * K + K - 1`` of level ``l + 1``.
 Slots past ``capacity`` hold the identities and never change.
@@ -118,7 +120,7 @@ def root(tree: jax.Array) -> jax.Array:
 
 
 def pointer(tree: jax.Array) -> jax.Array:
-    """The slot of the lowest |td| over filled slots (lowest slot among ties), [] int32."""
+    """The slot of the lowest key over filled slots (lowest slot among ties), [] int32."""
     return tree[0, TD_ARGMIN].astype(jnp.int32)
 
 
@@ -142,7 +144,7 @@ def update(
     tree_layout: TreeLayout,
     index: jax.Array,
     scaled: jax.Array,
-    td_abs: jax.Array,
+    key: jax.Array,
 ) -> jax.Array:
     """Writes leaves ``index`` and recomputes every touched ancestor from its children.
 
@@ -151,7 +153,7 @@ def update(
       tree_layout: its static layout.
       index: [B] int slots in [0, capacity); duplicates must carry equal values.
       scaled: [B] p^alpha (> 0) of those slots.
-      td_abs: [B] |td| of those slots.
+      key: [B] eviction keys of those slots (|td|, or p).
 
     Returns:
       The new tree.
@@ -159,9 +161,9 @@ def update(
     if index.shape[0] == 1:
         # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
         # array at every level; a duplicated row (equal values, so harmless) keeps it in place
-        index, scaled, td_abs = (jnp.concatenate([x, x]) for x in (index, scaled, td_abs))
+        index, scaled, key = (jnp.concatenate([x, x]) for x in (index, scaled, key))
     index = index.astype(jnp.int32)
-    rows = jnp.stack([scaled, scaled, td_abs, index.astype(jnp.float32)], axis=-1)
+    rows = jnp.stack([scaled, scaled, key, index.astype(jnp.float32)], axis=-1)
     tree = tree.at[tree_layout.leaf_offset + index].set(rows.astype(tree.dtype))
     node = index
     for level in range(tree_layout.depth - 1, -1, -1):

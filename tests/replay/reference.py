@@ -11,31 +11,50 @@ import numpy as np
 class ReferenceFPER:
     """Replay memory H with count array C and lifetime pointer L (Algorithm 1, line 3)."""
 
-    def __init__(self, capacity, mu, alpha, eps, lifetime_pointer):
+    def __init__(self, capacity, mu, alpha, eps, lifetime_pointer, pointer_rule="td"):
         self.capacity = capacity
         self.mu, self.alpha, self.eps = mu, alpha, eps
         self.lifetime_pointer = lifetime_pointer
+        self.pointer_rule = pointer_rule
         self.items = [None] * capacity
         self.priority = np.zeros(capacity)
         self.td_abs = np.zeros(capacity)
         self.count = np.zeros(capacity, np.int64)
+        self.inserted = np.zeros(capacity, np.int64)  # value of `added` after the slot's add
+        self.added = 0
         self.max_priority = 1.0
         self.max_td_abs = 1.0
         self.cursor = 0
         self.size = 0
         self.newest = 0
 
+    def eviction_key(self):
+        """What L minimises over filled slots: |delta| (line 11) or, by the "priority" rule, p."""
+        key = self.td_abs if self.pointer_rule == "td" else self.priority
+        return key[: self.size]
+
     @property
     def pointer(self):
-        """L points to the filled slot with the lowest absolute TD-error (line 11)."""
+        """L points to the filled slot with the lowest eviction key (line 11)."""
         if self.size == 0:
             return 0
-        return int(np.argmin(self.td_abs[: self.size]))
+        return int(np.argmin(self.eviction_key()))
 
-    def add(self, item):
-        """Line 8: store at L with maximal priority; line 9: reset C(L) = 0."""
+    def ages(self, indices):
+        return self.added - self.inserted[indices]
+
+    def add(self, item, slot=None):
+        """Line 8: store at L with maximal priority; line 9: reset C(L) = 0.
+
+        ``slot``: where the fast buffer wrote; under the pointer it must be an argmin of the key
+        up to float32 rounding (the float64 argmin may differ between near-equal keys), and the
+        reference follows it so that the two stay comparable.
+        """
         if self.size == self.capacity and self.lifetime_pointer:
-            slot = self.pointer
+            key = self.eviction_key()
+            if slot is None:
+                slot = self.pointer
+            assert key[slot] <= key.min() * (1 + 1e-5), (slot, key[slot], key.min())
         else:
             slot = self.cursor
             self.cursor = (self.cursor + 1) % self.capacity
@@ -43,6 +62,8 @@ class ReferenceFPER:
         self.priority[slot] = self.max_priority
         self.td_abs[slot] = self.max_td_abs
         self.count[slot] = 0
+        self.added += 1
+        self.inserted[slot] = self.added
         self.size = min(self.size + 1, self.capacity)
         self.newest = slot
 
@@ -67,3 +88,12 @@ class ReferenceFPER:
             self.td_abs[j] = abs(delta)
         self.max_priority = max(self.max_priority, float(np.max(self.priority[indices])))
         self.max_td_abs = max(self.max_td_abs, float(np.max(np.abs(td))))
+
+    def freshness(self):
+        """(mean age of filled slots, sampling mass on the newest ceil(size / 10) filled slots)."""
+        if self.size == 0:
+            return float("nan"), float("nan")
+        n = self.size
+        newest = np.argsort(-self.inserted[:n])[: -(-n // 10)]
+        mass = self.probs()
+        return float(np.mean(self.ages(np.arange(n)))), float(mass[newest].sum())

@@ -32,13 +32,19 @@ def assert_matches(state, ref):
     assert int(state.cursor) == ref.cursor
     assert int(state.newest) == ref.newest
     np.testing.assert_array_equal(np.asarray(state.count), ref.count)
+    np.testing.assert_array_equal(np.asarray(state.inserted), ref.inserted)
+    assert int(state.added) == ref.added
     np.testing.assert_allclose(np.asarray(state.priority), ref.priority, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(np.asarray(state.td_abs), ref.td_abs, rtol=1e-6)
     np.testing.assert_allclose(float(state.max_priority), ref.max_priority, rtol=1e-5)
     np.testing.assert_allclose(float(state.max_td_abs), ref.max_td_abs, rtol=1e-6)
     if n:
         # the pointer is the argmin; under float32 ties it may name any slot of the minimum
-        assert ref.td_abs[int(state.pointer)] == pytest.approx(ref.td_abs[:n].min(), rel=1e-6)
+        key = ref.eviction_key()
+        assert key[int(state.pointer)] == pytest.approx(key.min(), rel=1e-5)
+        np.testing.assert_array_equal(
+            np.asarray(replay.ages(state, jnp.arange(n))), ref.ages(np.arange(n))
+        )
         stored = np.asarray(state.items["obs"][:n, 0])
         np.testing.assert_array_equal(stored, [ref.items[i] for i in range(n)])
 
@@ -52,16 +58,22 @@ def assert_matches(state, ref):
     lifetime_pointer=st.booleans(),
     combined=st.booleans(),
     branching=st.sampled_from([2, 3, 32]),
+    pointer_rule=st.sampled_from(["td", "priority"]),
 )
 def test_random_sequences_match_reference(
-    seed, capacity, mu, alpha, lifetime_pointer, combined, branching
+    seed, capacity, mu, alpha, lifetime_pointer, combined, branching, pointer_rule
 ):
     rng = np.random.default_rng(seed)
     eps = 1e-3
     hp = replay.make_hparams(
-        mu=mu, alpha=alpha, eps=eps, combined=combined, lifetime_pointer=lifetime_pointer
+        mu=mu,
+        alpha=alpha,
+        eps=eps,
+        combined=combined,
+        lifetime_pointer=lifetime_pointer,
+        pointer_rule=pointer_rule,
     )
-    ref = ReferenceFPER(capacity, mu, alpha, eps, lifetime_pointer)
+    ref = ReferenceFPER(capacity, mu, alpha, eps, lifetime_pointer, pointer_rule)
     state = replay.init(capacity, item_of(0.0), branching=branching)
     add, sample, update = ADD, SAMPLE, UPDATE
     key = jax.random.PRNGKey(seed)
@@ -69,7 +81,7 @@ def test_random_sequences_match_reference(
     for _ in range(4 * capacity + 6):  # wraps around several times
         if ref.size == 0 or rng.random() < 0.5:
             state = add(state, item_of(next_value), hp)
-            ref.add(next_value)
+            ref.add(next_value, slot=int(state.newest))
             next_value += 1.0
         else:
             key, k_sample = jax.random.split(key)
@@ -203,6 +215,7 @@ def test_vmap_over_variants_equals_runs_one_by_one():
         dict(mu=1.0, combined=True),
         dict(mu=0.9),
         dict(mu=0.9, lifetime_pointer=True),
+        dict(mu=0.9, lifetime_pointer=True, pointer_rule="priority"),
     ]
     hps = [replay.make_hparams(eps=1e-3, **v) for v in variants]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *hps)
