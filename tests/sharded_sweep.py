@@ -1,6 +1,12 @@
-"""Run by tests/test_sharding.py in a subprocess with 4 forced host devices."""
+"""Run by tests/test_sharding.py in a subprocess with 4 forced host devices.
+
+Prints JSON: for each case (a sweep of some runs at a run width on some devices), every run's
+metric rows and a hash of its final agent parameters, plus how the runs axis was sharded.
+Usage: ``python tests/sharded_sweep.py [width ...]`` ("null": the platform's default).
+"""
 
 import dataclasses
+import hashlib
 import json
 import sys
 
@@ -9,32 +15,90 @@ import numpy as np
 
 from fper_jax import loop, presets, sharding
 
-config = dataclasses.replace(
+BASE = dataclasses.replace(
     presets.CARTPOLE,
-    hidden=(128, 128),
-    total_steps=400,
-    eval_every=200,
+    hidden=(64, 64),  # at this width XLA:CPU's bias-gradient sum depends on the vmap width
+    total_steps=300,
+    eval_every=150,
     eval_episodes=2,
     capacity=200,
     learning_starts=50,
     target_period=50,
 )
-specs = loop.sweep_specs(["per", "fper_lp"], [0.9], range(3))  # 6 runs: padding on 4 devices
-keys, hps = loop.sweep_inputs(config, specs)
-out = {"n_devices": len(jax.devices())}
-for n_devices in (1, 4):
+SPECS = loop.sweep_specs(["per", "fper"], [0.9], range(3))  # 6 runs: padding on 4 devices
+
+
+def params_hash(agent_state, i: int) -> str:
+    """sha256 over the bytes of every leaf of run i's agent state (params, targets, optimizer)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(agent_state):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)[i]).tobytes())
+    return digest.hexdigest()
+
+
+def run_sweep(config, specs, n_devices: int) -> dict:
     mesh = sharding.runs_mesh(n_devices)
     n_padded = sharding.padded_size(len(specs), mesh)
-    init, run = loop.make_sweep(config, mesh=mesh)
-    keys_in, hps_in = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
-    states, metrics = run(init(keys_in, hps_in), hps_in, config.total_steps)
+    init, run = sweep_fns(config, n_devices)
+    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
+    states, metrics = run(init(keys, hps), hps, config.total_steps)
     leaf = jax.tree.leaves(states.replay)[0]
-    out[n_devices] = {
+    metrics = sharding.gather(metrics, len(specs))
+    agent = sharding.gather(states.agent, len(specs))
+    return {
         "padded": n_padded,
         "shards": len(leaf.sharding.device_set),
         "shard_rows": [s.data.shape[0] for s in leaf.addressable_shards],
-        "eval_return": sharding.gather(metrics, len(specs)).eval_return.tolist(),
-        "loss": sharding.gather(metrics, len(specs)).loss.tolist(),
-        "params": float(np.sum(sharding.gather(states.agent, len(specs)).update_count)),
+        "runs": {
+            f"{s.variant}/{s.seed}": {
+                "eval_return": metrics.eval_return[i].tolist(),
+                "train_return": metrics.train_return[i].tolist(),
+                "loss": metrics.loss[i].tolist(),
+                "params": params_hash(agent, i),
+            }
+            for i, s in enumerate(specs)
+        },
     }
-json.dump(out, sys.stdout)
+
+
+_SWEEPS: dict = {}
+
+
+def sweep_fns(config, n_devices: int):
+    """One compiled (init, run) per (config, devices): sweeps of the same size share it."""
+    key = (config, n_devices)
+    if key not in _SWEEPS:
+        _SWEEPS[key] = loop.make_sweep(config, mesh=sharding.runs_mesh(n_devices))
+    return _SWEEPS[key]
+
+
+def main(widths: list[int | None]) -> dict:
+    """Per width: the 6-run sweep on 1 device, in reverse order, on 4 devices (default width
+    only), every run alone, and two runs together.
+
+    Compiled programs are few (each compile takes tens of seconds on 2 cores): a lone run on 4
+    devices pads to 4 runs, the same program as the two-run sweep on 4 devices.
+    """
+    out = {"n_devices": len(jax.devices()), "widths": {}}
+    pair = [s for s in SPECS if s.seed == 1]  # seed=1 seeds=1 variant=[per,fper]
+    for width in widths:
+        config = dataclasses.replace(BASE, run_width=width)
+        alone_devices = 1 if width is None else 4  # the default width also on one device
+        alone = {}
+        for spec in SPECS:  # seed=k seeds=1 variant=v: a sweep of one run
+            alone.update(run_sweep(config, [spec], alone_devices)["runs"])
+        cases = {
+            "six_1": run_sweep(config, SPECS, 1),
+            "six_1_reversed": run_sweep(config, SPECS[::-1], 1),  # same program, other slots
+            "two_4": run_sweep(config, pair, 4),
+        }
+        if width is None:
+            cases["six_4"] = run_sweep(config, SPECS, 4)
+        out["widths"][str(width)] = {**cases, "alone": alone}
+    return out
+
+
+if __name__ == "__main__":
+    args = sys.argv[1:] or ["null"]
+    json.dump(main([None if a == "null" else int(a) for a in args]), sys.stdout)
