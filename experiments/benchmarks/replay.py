@@ -26,6 +26,10 @@ Usage::
     python experiments/benchmarks/replay.py                   # full default run
     python experiments/benchmarks/replay.py --quick           # small, for a 2-core CPU
     python experiments/benchmarks/replay.py --branching 2,8,32,128 --substeps
+    python experiments/benchmarks/replay.py --sizes 1e4,1e6 --batches 32 --patterns all
+
+``--patterns`` times call patterns of fper_jax (``PATTERNS``: parts of the step and the ways a
+caller computes delta), so that a slowdown that depends on the caller's code shows as a row.
 """
 
 from __future__ import annotations

@@ -24,6 +24,8 @@ makes it copy the whole array at every step (O(N): ~130 steps/s at N = 1e6 on a 
 reads the tree only in ops its returned indices depend on, so ``update(state, batch.indices,
 ...)`` stays in place whatever the caller computes delta from. A caller's own reads of the
 state (``state.count[indices]`` for a diagnostic) are safe after the last write of the step.
+Call ``add`` before ``sample`` in a step (Algorithm 1's order): a batch sampled before an ``add``
+and used after it makes XLA copy the tree and the items, since the add cannot depend on it.
 """
 
 from __future__ import annotations
