@@ -20,7 +20,12 @@ def names() -> tuple[str, ...]:
     return ("cartpole", "halfcheetah", "ant", *ALIASES, f"{GYM_PREFIX}<gymnasium id>")
 
 
-def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None) -> Env:
+def make(
+    name: str,
+    host_workers: int = 0,
+    mjx_ls_iterations: int | None = None,
+    mjx_iterations: int | None = None,
+) -> Env:
     """Builds an environment by name.
 
     Each call for a bridged ("gym:...") env creates its own host-side pool, so make one Env for
@@ -32,6 +37,8 @@ def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None)
         see `gym_bridge.make_gym_env`). Must be 0 for the JAX envs.
       mjx_ls_iterations: for the brax envs, the MJX solver's line-search cap
         (`brax.make_brax_env`'s `ls_iterations`; None: the env's own). Must be None otherwise.
+      mjx_iterations: for the brax envs, the MJX solver's Newton-iteration cap
+        (`brax.make_brax_env`'s `iterations`; None: the env's own). Must be None otherwise.
     Returns:
       Env with single-run `reset(key)` and auto-resetting `step(state, action, key)`.
     Raises:
@@ -43,11 +50,12 @@ def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None)
         raise ValueError(
             f"host_workers={host_workers!r} applies to gym:<id> envs only, not {name!r}"
         )
-    if mjx_ls_iterations is not None and name not in BRAX_NAMES:
-        raise ValueError(
-            f"mjx_ls_iterations={mjx_ls_iterations!r} applies to halfcheetah and ant only, "
-            f"not {name!r}"
-        )
+    for key, value in (
+        ("mjx_ls_iterations", mjx_ls_iterations),
+        ("mjx_iterations", mjx_iterations),
+    ):
+        if value is not None and name not in BRAX_NAMES:
+            raise ValueError(f"{key}={value!r} applies to halfcheetah and ant only, not {name!r}")
     if name == "cartpole":
         from fper_jax.envs.cartpole import make_cartpole
 
@@ -55,7 +63,7 @@ def make(name: str, host_workers: int = 0, mjx_ls_iterations: int | None = None)
     if name in BRAX_NAMES:
         from fper_jax.envs.brax import make_brax_env
 
-        return make_brax_env(name, ls_iterations=mjx_ls_iterations)
+        return make_brax_env(name, ls_iterations=mjx_ls_iterations, iterations=mjx_iterations)
     if bridged:
         from fper_jax.envs.gym_bridge import make_gym_env
 

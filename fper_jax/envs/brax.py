@@ -5,20 +5,21 @@ restarts every episode from the same cached state. Here each episode starts from
 `env.reset(key)`, the episode counter lives in the env state, and the true final observation
 is kept in `TimeStep.final_obs`.
 
-Cost note: the fresh reset is computed on every step and selected with `jnp.where` (under the
-loop's vmap a `lax.cond` would compute both branches anyway). It is one `mjx.forward`, small next
-to the `n_frames` physics substeps of a step.
+`step` computes the fresh reset on every step and selects it per run. The training loop instead
+calls `step_no_reset` through `envs.base.step_reset_where_done` with the sweep's runs axis, so the
+reset's `mjx.forward` runs only on steps where some run's episode ended; evaluation never resets.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fper_jax.envs.base import Env, EnvSpec, TimeStep
+from fper_jax.envs.base import Env, EnvSpec, TimeStep, step_reset_where_done
 
 BRAX_NAMES = ("halfcheetah", "ant")
 MAX_EPISODE_STEPS = 1000
@@ -34,6 +35,7 @@ def make_brax_env(
     max_episode_steps: int = MAX_EPISODE_STEPS,
     backend: str = "mjx",
     ls_iterations: int | None = None,
+    iterations: int | None = None,
 ) -> Env:
     """A brax environment behind the `Env` interface.
 
@@ -43,10 +45,11 @@ def make_brax_env(
       backend: brax physics backend.
       ls_iterations: MJX only: cap on the constraint solver's line-search iterations per Newton
         iteration (None: the env's own; brax sets 50 for halfcheetah, 4 for ant). MJX runs the
-        line search as a scan of this fixed length, and under `vmap` every iteration executes,
-        so on a GPU the cap sets most of halfcheetah's step latency. A cap the search never
-        reaches leaves the physics as it was (halfcheetah at 8: float64 trajectories equal to
-        50's; float32 ones differ by the rounding of the differently compiled program).
+        line search as a scan of this fixed length, and under `vmap` every iteration executes.
+        A cap the search never reaches leaves the physics as it was.
+      iterations: MJX only: cap on the solver's Newton iterations per substep (None: the env's
+        own; halfcheetah's XML sets 4, brax's ant 1). A cap the solver never reaches (it stops
+        at its tolerance) leaves the physics as it was.
     Returns:
       Env with obs float32 [observation_size] and actions float32 [action_size] in [-1, 1].
     """
@@ -54,24 +57,24 @@ def make_brax_env(
 
     if name not in BRAX_NAMES:
         raise ValueError(f"unknown brax env {name!r}; known: {', '.join(BRAX_NAMES)}")
-    if ls_iterations is not None:
+    solver = {"opt.ls_iterations": ls_iterations, "opt.iterations": iterations}
+    solver = {key: value for key, value in solver.items() if value is not None}
+    for key, value in solver.items():
+        arg = key.removeprefix("opt.")
         if backend != "mjx":
-            raise ValueError(f"ls_iterations applies to the mjx backend only, not {backend!r}")
-        if (
-            isinstance(ls_iterations, bool)
-            or not isinstance(ls_iterations, int)
-            or ls_iterations < 1
-        ):
-            raise ValueError(f"ls_iterations must be an int >= 1 or None, got {ls_iterations!r}")
+            raise ValueError(f"{arg} applies to the mjx backend only, not {backend!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{arg} must be an int >= 1 or None, got {value!r}")
     brax_env = brax.envs.get_environment(name, backend=backend)
-    if ls_iterations is not None:
-        brax_env.unwrapped.sys = brax_env.sys.tree_replace({"opt.ls_iterations": ls_iterations})
+    if solver:
+        brax_env.unwrapped.sys = brax_env.sys.tree_replace(solver)
     ctrl_range = np.asarray(brax_env.sys.actuator_ctrlrange)
     if not (np.all(ctrl_range[:, 0] == -1.0) and np.all(ctrl_range[:, 1] == 1.0)):
         raise ValueError(f"brax env {name!r} has control range {ctrl_range.tolist()}, not [-1, 1]")
     spec = EnvSpec(
         name=name,
-        obs_shape=(brax_env.observation_size,),
+        # brax's observation_size runs a reset eagerly, op by op (~1000 small compiles)
+        obs_shape=jax.eval_shape(brax_env.reset, jax.random.PRNGKey(0)).obs.shape,
         num_actions=None,
         action_shape=(brax_env.action_size,),
         action_low=-1.0,
@@ -81,28 +84,29 @@ def make_brax_env(
 
     def reset(key: jax.Array) -> tuple[BraxEnvState, jax.Array]:
         brax_state = brax_env.reset(key)
-        return BraxEnvState(brax_state, jnp.zeros((), jnp.int32)), brax_state.obs
+        obs = brax_state.obs.astype(jnp.float32)
+        return BraxEnvState(brax_state, jnp.zeros((), jnp.int32)), obs
 
-    def step(
-        state: BraxEnvState, action: jax.Array, key: jax.Array
-    ) -> tuple[BraxEnvState, TimeStep]:
+    def step_no_reset(state: BraxEnvState, action: jax.Array) -> tuple[BraxEnvState, TimeStep]:
         stepped = brax_env.step(state.brax_state, action)
         terminated = stepped.done > 0.5
         episode_step = state.episode_step + 1
         truncated = (episode_step >= max_episode_steps) & ~terminated
-        done = terminated | truncated
-        fresh = brax_env.reset(key)
-        next_brax_state = jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, stepped)
-        next_state = BraxEnvState(
-            next_brax_state, jnp.where(done, 0, episode_step).astype(jnp.int32)
-        )
+        obs = stepped.obs.astype(jnp.float32)
         timestep = TimeStep(
-            obs=next_brax_state.obs.astype(jnp.float32),
+            obs=obs,
             reward=stepped.reward.astype(jnp.float32),
             terminated=terminated,
             truncated=truncated,
-            final_obs=stepped.obs.astype(jnp.float32),
+            final_obs=obs,
         )
-        return next_state, timestep
+        return BraxEnvState(stepped, episode_step), timestep
 
-    return Env(spec=spec, reset=reset, step=step)
+    env = Env(spec=spec, reset=reset, step=None, step_no_reset=step_no_reset)
+
+    def step(
+        state: BraxEnvState, action: jax.Array, key: jax.Array
+    ) -> tuple[BraxEnvState, TimeStep]:
+        return step_reset_where_done(env, state, action, key)
+
+    return dataclasses.replace(env, step=step)
