@@ -78,6 +78,20 @@ def identical_runs(rows: dict[int, dict]) -> tuple[int, int]:
     return same, compared
 
 
+def report(results: dict, runs: list[int], args) -> str:
+    """The markdown table: steps/s per (W, R) and how many runs k agree across sweeps."""
+    lines = ["# Run width: speed and run k across sweeps", "", *results["machine"], ""]
+    lines.append(f"`--steps {args.steps} --hidden {args.hidden} --devices {args.devices}`; ")
+    lines.append("best aggregate env steps/s (first call: compile + run, s)")
+    lines += ["", "| W | " + " | ".join(f"R={n}" for n in runs) + " | run k same in all |"]
+    lines.append("|---:|" + "---:|" * len(runs) + "---:|")
+    for width, rows in results["widths"].items():
+        same, compared = identical_runs(rows)
+        cells = [f"{r['steps_per_s']:,.0f} ({r['first_call_s']:.0f} s)" for r in rows.values()]
+        lines.append(f"| {width} | " + " | ".join(cells) + f" | {same}/{compared} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", default="1,6", help="comma list of sweep sizes R")
@@ -99,6 +113,7 @@ def main(argv=None) -> int:
     runs = [int(r) for r in args.runs.split(",")]
     widths = [int(w) for w in args.run_widths.split(",")]
     results: dict = {"machine": machine_lines(), "devices": args.devices, "widths": {}}
+    out = pathlib.Path(args.out) if args.out else None
     for width in widths:
         rows = {}
         for n_runs in runs:
@@ -111,22 +126,11 @@ def main(argv=None) -> int:
             )
             print(f"W={width} R={n_runs}: {rows[n_runs]['steps_per_s']:,.0f} steps/s", flush=True)
         results["widths"][width] = rows
-    lines = ["# Run width: speed and run k across sweeps", "", *machine_lines(), ""]
-    lines.append(f"`--steps {args.steps} --hidden {args.hidden} --devices {args.devices}`; ")
-    lines.append("best aggregate env steps/s (first call: compile + run, s)")
-    lines += ["", "| W | " + " | ".join(f"R={n}" for n in runs) + " | run k same in all |"]
-    lines.append("|---:|" + "---:|" * len(runs) + "---:|")
-    for width, rows in results["widths"].items():
-        same, compared = identical_runs(rows)
-        cells = [f"{r['steps_per_s']:,.0f} ({r['first_call_s']:.0f} s)" for r in rows.values()]
-        lines.append(f"| {width} | " + " | ".join(cells) + f" | {same}/{compared} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        out = pathlib.Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "run_width.json").write_text(json.dumps(results, indent=1))
-        (out / "run_width.md").write_text(text + "\n")
+        if out is not None:  # after every width, so a run cut short keeps what it measured
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "run_width.json").write_text(json.dumps(results, indent=1))
+            (out / "run_width.md").write_text(report(results, runs, args) + "\n")
+    print(report(results, runs, args))
     return 0
 
 
