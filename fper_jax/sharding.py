@@ -33,6 +33,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 RUNS_AXIS = "runs"
+BATCH_AXIS = "run_batch"  # the vmap over one device's runs (a group of W, or all at W = 0)
 
 
 def runs_mesh(devices: int | None = None) -> Mesh:
