@@ -25,13 +25,19 @@ from fper_jax.loop import RunSpec, sweep_specs
 
 CONFIG_FILE = "config.yaml"
 # Keys that change how fast a run goes, not what it computes: `resume=` accepts them.
-SPEED_KEYS = ("host_workers",)
+SPEED_KEYS = ("host_workers", "compile_cache")
 PAPER_SEEDS = 5  # the paper reports five seeds (Section 5)
 BUDGETS = ("auto", "quick", "paper")
 # Budgets that fit a laptop CPU: about a minute for `python -m fper_jax.train env=cartpole`.
 QUICK_BUDGETS: dict[str, dict[str, Any]] = {
     "cartpole": dict(total_steps=20_000, seeds=2, variant=["per", "fper_lp"]),
+    # 10k random steps, then 30k of learning: by 40k, 80-85% of the Table 2 halfcheetah runs
+    # (20 seeds per variant) and about half of the ant runs had crossed 500
+    "halfcheetah": dict(total_steps=40_000, seeds=2, variant=["per", "fper"]),
+    "ant": dict(total_steps=40_000, seeds=2, variant=["per", "fper"]),
 }
+# Envs whose budget=auto is quick only where the backend is a CPU (elsewhere the paper's).
+CPU_ONLY_QUICK = ("halfcheetah", "ant")
 
 
 class UsageError(ValueError):
@@ -74,6 +80,7 @@ CliConfig = dataclasses.make_dataclass(
         ("resume", str | None, dataclasses.field(default=None)),
         ("checkpoint_every", int, dataclasses.field(default=0)),
         ("devices", int, dataclasses.field(default=0)),
+        ("compile_cache", str, dataclasses.field(default="auto")),
         *_train_fields(),
     ],
 )
@@ -88,11 +95,14 @@ HELP: dict[str, str] = {
     "mu": "freshness factor(s) in (0, 1] for fper/fper_lp, a list is a grid",
     "seed": "first seed",
     "seeds": "number of seeds: runs seed .. seed+seeds-1",
-    "budget": "auto (quick on cartpole without total_steps, else paper), quick, paper",
+    "budget": "auto (without total_steps: quick on cartpole, and on halfcheetah/ant on a CPU; "
+    "else paper), quick, paper",
     "out": "run folder (default runs/<env>-<YYYYmmdd-HHMMSS>); must not exist",
     "resume": "run folder to continue from its last checkpoint (other keys: host_workers only)",
     "checkpoint_every": "env steps per chunk and checkpoint (0: about a tenth of the run)",
     "devices": "local devices to shard the runs axis over (0: all); bridged envs use one",
+    "compile_cache": "folder of JAX's persistent compilation cache (auto: "
+    "~/.cache/fper_jax/jax, none: off)",
     "agent": "dueling_dqn, ddpg or td3",
     "total_steps": "env steps per run (a multiple of eval_every)",
     "eval_every": "env steps between evaluations",
@@ -109,7 +119,11 @@ HELP: dict[str, str] = {
     "huber_delta": "Huber loss threshold, null for a squared TD loss",
     "threshold": "eval return defining steps to threshold",
     "host_workers": "worker processes stepping a gym: env's host envs (0: in this process)",
-    "mjx_ls_iterations": "MJX line-search cap for halfcheetah/ant (null: the env's own, 50/4)",
+    "mjx_ls_iterations": "MJX line-search cap for halfcheetah/ant (preset: 8 / 4; null: "
+    "brax's own, 50 / 4)",
+    "mjx_iterations": "MJX Newton-iteration cap for halfcheetah/ant (null: brax's own, 4 / 1)",
+    "run_width": "runs vmapped together per device; W>=1: a run's result does not depend on "
+    "its sweep, 0: all in one batch, fastest (null: 1 on CPU, else 0)",
     "lr": "learning rate",
     "gamma": "discount",
     "tau": "soft target update rate (DDPG/TD3)",
@@ -121,6 +135,7 @@ HELP: dict[str, str] = {
     "double": "Double DQN targets (true/false)",
     "alpha": "priority exponent",
     "beta0": "initial importance-sampling exponent, annealed to 1",
+    "anneal_beta": "anneal beta from beta0 to 1 over total_steps (false: fixed at beta0)",
     "priority_eps": "priority epsilon added to |td|",
 }
 KEYS = tuple(f.name for f in dataclasses.fields(CliConfig))
@@ -134,6 +149,8 @@ _TYPE_NAMES = {
     "resume": "a path",
     "huber_delta": "a number or null",
     "mjx_ls_iterations": "an integer or null",
+    "mjx_iterations": "an integer or null",
+    "run_width": "an integer or null",
 }
 _TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "mu"))
 
@@ -213,7 +230,10 @@ def env_preset(env: str) -> tuple[str, TrainConfig]:
         except ValueError as e:
             raise UsageError(str(e).splitlines()[0]) from None
         name = "cartpole" if spec.is_discrete else "halfcheetah"
-        return name, dataclasses.replace(presets.PRESETS[name], env=env)
+        preset = dataclasses.replace(
+            presets.PRESETS[name], env=env, mjx_ls_iterations=None, mjx_iterations=None
+        )
+        return name, preset
     raise UsageError(
         f"unknown env {env!r}; allowed: {', '.join(presets.PRESETS)}, {prefix}<gymnasium id>"
     )
@@ -296,6 +316,10 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
         raise UsageError(f"budget={budget!r} is not allowed; expected one of {', '.join(BUDGETS)}")
     if budget == "auto":
         quick = env in QUICK_BUDGETS and "total_steps" not in overrides
+        if quick and env in CPU_ONLY_QUICK:
+            import jax
+
+            quick = jax.default_backend() == "cpu"
         budget = "quick" if quick else "paper"
     if budget == "quick":
         if env not in QUICK_BUDGETS:
@@ -368,6 +392,15 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
         raise UsageError(
             f"devices={cli.devices} is not allowed; expected 0 (all) to {n_devices} here"
         )
+    from fper_jax import sharding
+
+    try:
+        cli.run_width = sharding.resolve_run_width(cli.run_width, is_bridged(env))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if resume and "run_width" not in overrides:  # a folder from before run_width: one batch
+        cli.run_width = 0
+    config = dataclasses.replace(config, run_width=cli.run_width)
 
     if cli.out is None:
         stamp = (now or datetime.datetime.now()).strftime("%Y%m%d-%H%M%S")
@@ -412,7 +445,9 @@ def help_text(env: str = "cartpole") -> str:
             f"{k}={v}".replace(" ", "").replace("'", "") for k, v in QUICK_BUDGETS[env].items()
         )
         lines += [
-            f"budget=auto on {env} without total_steps is budget=quick: {budget} (shown);",
+            f"budget=auto on {env} without total_steps"
+            + (" on a CPU" if env in CPU_ONLY_QUICK else "")
+            + f" is budget=quick: {budget} (shown);",
             f"budget=paper: total_steps={defaults['total_steps']} seeds={PAPER_SEEDS} "
             f"variant=[{','.join(defaults['variant'])}].",
         ]

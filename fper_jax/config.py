@@ -21,12 +21,17 @@ from fper_jax.replay import ReplayHParams, make_hparams
 AGENTS = ("dueling_dqn", "ddpg", "td3")
 
 # Replay flags per variant. mu is only used by the fper variants; the others run with mu = 1.
-VARIANTS: dict[str, dict[str, bool]] = {
+# pointer_rule (default "td", the paper's): what the lifetime pointer evicts by.
+VARIANTS: dict[str, dict[str, bool | str]] = {
     "uniform": dict(prioritized=False, combined=False, lifetime_pointer=False, fresh=False),
     "per": dict(prioritized=True, combined=False, lifetime_pointer=False, fresh=False),
     "cer": dict(prioritized=True, combined=True, lifetime_pointer=False, fresh=False),
     "fper": dict(prioritized=True, combined=False, lifetime_pointer=False, fresh=True),
     "fper_lp": dict(prioritized=True, combined=False, lifetime_pointer=True, fresh=True),
+    "per_lp": dict(prioritized=True, combined=False, lifetime_pointer=True, fresh=False),
+    "fper_lpp": dict(
+        prioritized=True, combined=False, lifetime_pointer=True, fresh=True, pointer_rule="priority"
+    ),
 }
 
 
@@ -52,12 +57,16 @@ class TrainConfig:
       threshold: eval return whose first crossing defines "steps to threshold".
       host_workers: worker processes stepping a bridged (gym:) env's host envs, for the training
         and the evaluation env each; 0 steps them in this process. Changes speed, not results.
-      mjx_ls_iterations: halfcheetah / ant on MJX: the constraint solver's line-search cap
-        (None: the env's own; see `envs.brax.make_brax_env`). Changes speed and the float32
-        rounding of the physics.
+      mjx_ls_iterations, mjx_iterations: halfcheetah / ant on MJX: the constraint solver's
+        line-search and Newton-iteration caps (None: the env's own, i.e. brax's stock solver;
+        see `envs.brax.make_brax_env`). Caps the solver never reaches change speed and the
+        float32 rounding of the physics only.
+      run_width: runs vmapped together per device in a sweep (`fper_jax.sharding`): W >= 1
+        maps groups of W, so a run's result does not depend on its sweep; 0 vmaps a device's
+        runs in one batch (fastest); None: 1 on CPU, 0 elsewhere and for bridged envs.
     Traced defaults (overridable per run through `HParams`):
       lr, gamma, tau, eps_start, eps_end, noise, policy_noise, noise_clip, double, alpha,
-      beta0, priority_eps, mu.
+      beta0, anneal_beta, priority_eps, mu.
     """
 
     env: str = "cartpole"
@@ -78,6 +87,8 @@ class TrainConfig:
     threshold: float = 300.0
     host_workers: int = 0
     mjx_ls_iterations: int | None = None
+    mjx_iterations: int | None = None
+    run_width: int | None = None
     lr: float = 5e-4
     gamma: float = 0.99
     tau: float = 0.005
@@ -89,6 +100,7 @@ class TrainConfig:
     double: bool = False
     alpha: float = 0.6
     beta0: float = 0.4
+    anneal_beta: bool = True
     priority_eps: float = 1e-6
     mu: float = 0.9
 
@@ -111,14 +123,19 @@ class TrainConfig:
         workers = self.host_workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
             raise ValueError(f"host_workers must be an int >= 0, got {self.host_workers!r}")
-        cap = self.mjx_ls_iterations
-        if cap is not None:
+        for name in ("mjx_ls_iterations", "mjx_iterations"):
+            cap = getattr(self, name)
+            if cap is None:
+                continue
             if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
-                raise ValueError(f"mjx_ls_iterations must be an int >= 1 or None, got {cap!r}")
+                raise ValueError(f"{name} must be an int >= 1 or None, got {cap!r}")
             if self.env not in BRAX_NAMES:
                 raise ValueError(
-                    f"mjx_ls_iterations applies to halfcheetah and ant only, not env={self.env!r}"
+                    f"{name} applies to halfcheetah and ant only, not env={self.env!r}"
                 )
+        width = self.run_width
+        if width is not None and (type(width) is not int or width < 0):
+            raise ValueError(f"run_width must be an int >= 0 or None, got {width!r}")
         if self.learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {self.learning_starts!r}")
         return self
@@ -134,6 +151,7 @@ class HParams:
     replay: ReplayHParams
     agent: AgentHParams
     beta0: jax.Array  # [] float32, IS exponent at step 0, annealed linearly to 1
+    anneal_beta: jax.Array  # [] bool, anneal beta to 1 over total_steps (else fixed at beta0)
 
 
 def make_run_hparams(config: TrainConfig, variant: str, mu: float | None = None) -> HParams:
@@ -161,6 +179,7 @@ def make_run_hparams(config: TrainConfig, variant: str, mu: float | None = None)
         prioritized=flags["prioritized"],
         combined=flags["combined"],
         lifetime_pointer=flags["lifetime_pointer"],
+        pointer_rule=flags.get("pointer_rule", "td"),
     )
     agent_hp = AgentHParams.create(
         lr=config.lr,
@@ -173,7 +192,12 @@ def make_run_hparams(config: TrainConfig, variant: str, mu: float | None = None)
         noise_clip=config.noise_clip,
         double=config.double,
     )
-    return HParams(replay=replay_hp, agent=agent_hp, beta0=jnp.asarray(config.beta0, jnp.float32))
+    return HParams(
+        replay=replay_hp,
+        agent=agent_hp,
+        beta0=jnp.asarray(config.beta0, jnp.float32),
+        anneal_beta=jnp.asarray(config.anneal_beta, bool),
+    )
 
 
 def stack(trees: list) -> object:

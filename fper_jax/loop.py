@@ -21,6 +21,7 @@ from fper_jax import envs, replay, sharding
 from fper_jax.agents import ddpg, dueling_dqn, td3
 from fper_jax.agents.base import Agent, Transition
 from fper_jax.config import VARIANTS, HParams, TrainConfig, make_run_hparams, stack
+from fper_jax.envs.base import step_reset_where_done
 
 
 @struct.dataclass
@@ -46,6 +47,10 @@ class Metrics(NamedTuple):
     )  # [] float32, mean return of training episodes ended since the last row (nan if none)
     loss: jax.Array  # [] float32, mean critic loss of the block's updates (nan if none)
     finite: jax.Array  # [] bool, loss and parameters are finite
+    buffer_age: jax.Array  # [] float32, mean age (env steps since insertion) of the filled slots
+    sampled_age: jax.Array  # [] float32, mean age of the block's replayed transitions (nan: none)
+    newest_mass: jax.Array  # [] float32, sampling mass on the newest 10% of filled slots
+    sampled_count: jax.Array  # [] float32, mean replay count C of the replayed transitions
 
 
 def make_agent(config: TrainConfig, spec: envs.EnvSpec) -> Agent:
@@ -89,15 +94,21 @@ def _example_transition(spec: envs.EnvSpec) -> Transition:
 
 
 def make_train(
-    config: TrainConfig, env: envs.Env | None = None, eval_env: envs.Env | None = None
+    config: TrainConfig,
+    env: envs.Env | None = None,
+    eval_env: envs.Env | None = None,
+    axis_name: str | None = None,
 ) -> tuple[Callable, Callable]:
     """Builds the pure ``init`` and ``run`` functions of one training run.
 
     Args:
       config: static setting (validated here, before anything is traced).
       env: training env (default ``envs.make(config.env)``).
-      eval_env: evaluation env (default: a second ``envs.make(config.env)``, so a bridged
-        env gets its own host pool).
+      eval_env: evaluation env (default: ``env`` itself, or for a bridged env a second
+        ``envs.make(config.env)`` with its own host pool).
+      axis_name: the name of the ``vmap`` over runs that ``run`` will be called under, if any.
+        An env with ``step_no_reset`` (MJX) then resets only on steps where some run's
+        episode ended (`envs.base.step_reset_where_done`).
 
     Returns:
       ``init(key, hp) -> TrainState`` and ``run(train_state, hp, n_steps) -> (TrainState,
@@ -107,10 +118,13 @@ def make_train(
     config.validate()
 
     def make_env() -> envs.Env:
-        return envs.make(config.env, config.host_workers, config.mjx_ls_iterations)
+        return envs.make(
+            config.env, config.host_workers, config.mjx_ls_iterations, config.mjx_iterations
+        )
 
     env = make_env() if env is None else env
-    eval_env = make_env() if eval_env is None else eval_env
+    if eval_env is None:  # pure envs are shared; a bridged env needs a host pool of its own
+        eval_env = make_env() if env.host_stepped else env
     spec = env.spec
     agent = make_agent(config, spec)
     example = _example_transition(spec)
@@ -143,17 +157,23 @@ def make_train(
         action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
         if not spec.is_discrete:
             action = jnp.where(jnp.isfinite(action), action, 0.0)  # a diverged run's NaNs
-        env_state, timestep = env.step(ts.env_state, action, k_env)
+        if env.step_no_reset is None:
+            env_state, timestep = env.step(ts.env_state, action, k_env)
+        else:
+            env_state, timestep = step_reset_where_done(env, ts.env_state, action, k_env, axis_name)
         transition = Transition(
             ts.obs, action, timestep.reward, timestep.terminated, timestep.final_obs
         )
         buffer = replay.add(ts.replay, transition, hp.replay)
         progress = jnp.minimum(ts.step.astype(jnp.float32) / config.total_steps, 1.0)
-        beta = hp.beta0 + (1.0 - hp.beta0) * progress
+        beta = hp.beta0 + (1.0 - hp.beta0) * jnp.where(hp.anneal_beta, progress, 0.0)
         batch = replay.sample(buffer, k_sample, config.batch_size, hp.replay, beta)
         learning = clock + 1 >= config.learning_starts
         agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
         buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
+        # read from the updated state: reading the pre-update one would copy the buffer
+        sampled_age = jnp.mean(replay.ages(buffer, batch.indices).astype(jnp.float32))
+        sampled_count = jnp.mean(buffer.count[batch.indices].astype(jnp.float32))
         done = timestep.terminated | timestep.truncated
         episode_return = ts.episode_return + timestep.reward
         ts = ts.replace(
@@ -165,7 +185,8 @@ def make_train(
             step=ts.step + 1,
             episode_return=jnp.where(done, 0.0, episode_return),
         )
-        return ts, (done, jnp.where(done, episode_return, 0.0), learning, info["loss/critic"])
+        ended_return = jnp.where(done, episode_return, 0.0)
+        return ts, (done, ended_return, learning, info["loss/critic"], sampled_age, sampled_count)
 
     def evaluate(agent_state, hp: HParams, key: jax.Array, step: jax.Array) -> jax.Array:
         """Mean return of ``eval_episodes`` greedy episodes, each up to the env's limit."""
@@ -177,9 +198,12 @@ def make_train(
             t, env_states, obs, done, returns, key = carry
             key, k_act, k_step = jax.random.split(key, 3)
             actions = agent.act(agent_state, obs, k_act, step, hp.agent, explore=False)
-            env_states, ts = jax.vmap(eval_env.step)(
-                env_states, actions, jax.random.split(k_step, n)
-            )
+            if eval_env.step_no_reset is None:
+                env_states, ts = jax.vmap(eval_env.step)(
+                    env_states, actions, jax.random.split(k_step, n)
+                )
+            else:  # one episode per env: nothing to reset
+                env_states, ts = jax.vmap(eval_env.step_no_reset)(env_states, actions)
             returns = returns + jnp.where(done, 0.0, ts.reward)
             done = done | ts.terminated | ts.truncated
             return t + 1, env_states, ts.obs, done, returns, key
@@ -207,8 +231,8 @@ def make_train(
             ts, out = train_step(ts, hp, clock)
             return (ts, clock + 1), out
 
-        (ts, clock), (done, ended_return, learning, loss) = jax.lax.scan(
-            step, (ts, clock), None, length=config.eval_every
+        (ts, clock), (done, ended_return, learning, loss, sampled_age, sampled_count) = (
+            jax.lax.scan(step, (ts, clock), None, length=config.eval_every)
         )
         key, k_eval = jax.random.split(ts.key)
         ts = ts.replace(key=key)
@@ -223,11 +247,13 @@ def make_train(
                 ]
             )
         )
-        mean_loss = jnp.where(
-            n_learning > 0,
-            jnp.sum(jnp.where(learning, loss, 0.0)) / jnp.maximum(n_learning, 1),
-            jnp.nan,
-        )
+
+        def mean_over_updates(x):
+            total = jnp.sum(jnp.where(learning, x, 0.0))
+            return jnp.where(n_learning > 0, total / jnp.maximum(n_learning, 1), jnp.nan)
+
+        mean_loss = mean_over_updates(loss)
+        fresh = replay.freshness(ts.replay, hp.replay)
         row = Metrics(
             step=ts.step,
             eval_return=evaluate(ts.agent, hp, k_eval, ts.step),
@@ -236,6 +262,10 @@ def make_train(
             ),
             loss=mean_loss,
             finite=params_finite & (jnp.isfinite(mean_loss) | (n_learning == 0)),
+            buffer_age=fresh.mean_age,
+            sampled_age=mean_over_updates(sampled_age),
+            newest_mass=fresh.newest_share,
+            sampled_count=mean_over_updates(sampled_count),
         )
         return (ts, clock), row
 
@@ -301,7 +331,12 @@ def sweep_inputs(config: TrainConfig, specs: Sequence[RunSpec]) -> tuple[jax.Arr
 def make_sweep(
     config: TrainConfig, mesh: Mesh | None = None, **env_kwargs
 ) -> tuple[Callable, Callable]:
-    """``jax.jit(jax.vmap(...))`` of ``init`` and ``run`` over a leading runs axis.
+    """``jax.jit`` of ``init`` and ``run`` over a leading runs axis, at ``config.run_width``.
+
+    With run width W >= 1 (default on CPU: 1) each device maps its runs in groups of W
+    (`sharding.map_runs`), so run i of any sweep equals the same run alone, on any device
+    count; W = 0 (default elsewhere) vmaps all of a device's runs together, and a run's floats
+    then depend on how many runs share its device.
 
     Args:
       config: the static setting.
@@ -314,16 +349,27 @@ def make_sweep(
       ``init(keys [R], hps [R]) -> TrainState [R]`` and ``run(states [R], hps [R], n_steps)
       -> (TrainState [R], Metrics [R, n_evals])`` (n_steps static; states are donated).
     """
-    init, run = make_train(config, **env_kwargs)
-    shardings = {}
-    if mesh is not None:
-        runs = sharding.runs_sharding(mesh)
-        shardings = dict(in_shardings=(runs, runs), out_shardings=runs)
+    given = [e for e in env_kwargs.values() if e is not None]
+    host_stepped = (
+        any(e.host_stepped for e in given)
+        if given
+        else envs.ALIASES.get(config.env, config.env).startswith(envs.GYM_PREFIX)
+    )
+    width = sharding.resolve_run_width(config.run_width, host_stepped)
+    axis = None if width == 1 else sharding.BATCH_AXIS  # W = 1 runs unbatched: no vmap
+    init, run = make_train(config, axis_name=axis, **env_kwargs)
+
+    def sweep_init(keys: jax.Array, hps: HParams) -> TrainState:
+        return sharding.map_runs(init, width, keys, hps, axis_name=axis)
 
     def sweep_run(states: TrainState, hps: HParams, n_steps: int):
         clock = states.step[0]  # runs of a sweep step in lockstep
-        return jax.vmap(lambda ts, hp: run(ts, hp, n_steps, clock))(states, hps)
 
-    batched_init = jax.jit(jax.vmap(init), **shardings)
-    batched_run = jax.jit(sweep_run, static_argnums=2, donate_argnums=0, **shardings)
+        def one_run(ts: TrainState, hp: HParams):
+            return run(ts, hp, n_steps, clock)
+
+        return sharding.map_runs(one_run, width, states, hps, axis_name=axis)
+
+    batched_init = sharding.jit_runs(sweep_init, width, mesh)
+    batched_run = sharding.jit_runs(sweep_run, width, mesh, static_argnums=2, donate_argnums=0)
     return batched_init, batched_run

@@ -65,10 +65,14 @@ HALFCHEETAH = TrainConfig(
     learning_starts=10_000,
     alpha=0.6,
     beta0=0.4,
+    # The constraint solver's line search capped at 8 of brax's 50 iterations: the cap is
+    # never reached (float64 trajectories equal to the stock solver's), and under vmap MJX
+    # runs every iteration. mjx_ls_iterations=None restores brax's stock solver.
+    mjx_ls_iterations=8,
 )
 """DDPG on brax/MJX halfcheetah (paper: HalfCheetah-v1, mu .98, threshold 500)."""
 
-ANT = dataclasses.replace(HALFCHEETAH, env="ant", mu=0.95)
+ANT = dataclasses.replace(HALFCHEETAH, env="ant", mu=0.95, mjx_ls_iterations=None)
 """DDPG on brax/MJX ant (paper: Ant-v1, mu .95, threshold 500)."""
 
 PRESETS: dict[str, TrainConfig] = {

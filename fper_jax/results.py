@@ -19,7 +19,12 @@ from typing import Any
 
 import numpy as np
 
-METRICS_COLUMNS = (
+# Freshness diagnostics per evaluation (`fper_jax.loop.Metrics`): buffer_age, the mean age in
+# env steps of the filled slots; sampled_age and sampled_count, the mean age and replay count C
+# of the transitions replayed since the last evaluation; newest_mass, the sampling mass on the
+# newest 10% of filled slots.
+FRESHNESS_COLUMNS = ("buffer_age", "sampled_age", "newest_mass", "sampled_count")
+LEGACY_METRICS_COLUMNS = (
     "variant",
     "mu",
     "seed",
@@ -29,6 +34,8 @@ METRICS_COLUMNS = (
     "loss",
     "status",
 )
+METRICS_COLUMNS = LEGACY_METRICS_COLUMNS[:-1] + FRESHNESS_COLUMNS + ("status",)
+FLOAT_COLUMNS = ("mu", "eval_return", "train_return", "loss", *FRESHNESS_COLUMNS)
 OK, DIVERGED = "ok", "diverged"
 
 
@@ -44,6 +51,7 @@ class RunCurve:
     train_return: np.ndarray  # [E] float32, mean training-episode return (nan if none ended)
     loss: np.ndarray  # [E] float32, mean critic loss (nan if no update)
     finite: np.ndarray  # [E] bool, loss and parameters finite at that evaluation
+    freshness: dict[str, np.ndarray] | None = None  # FRESHNESS_COLUMNS -> [E] float32
 
 
 def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
@@ -52,10 +60,13 @@ def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
     Args:
       specs: R objects with ``variant``, ``mu`` and ``seed`` (e.g. `fper_jax.loop.RunSpec`).
       metrics: anything with ``step, eval_return, train_return, loss, finite`` arrays of shape
-        [R, E] (e.g. `fper_jax.loop.Metrics` from a sweep's ``run``).
+        [R, E] (e.g. `fper_jax.loop.Metrics` from a sweep's ``run``), and optionally the
+        `FRESHNESS_COLUMNS`.
     """
     fields = ("step", "eval_return", "train_return", "loss", "finite")
+    fields += tuple(f for f in FRESHNESS_COLUMNS if hasattr(metrics, f))
     arrays = {f: np.asarray(getattr(metrics, f)) for f in fields}
+    has_freshness = all(f in arrays for f in FRESHNESS_COLUMNS)
     for name, array in arrays.items():
         if array.ndim != 2 or array.shape[0] != len(specs):
             raise ValueError(f"metrics.{name} has shape {array.shape}; expected [{len(specs)}, E]")
@@ -69,6 +80,9 @@ def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
             train_return=arrays["train_return"][i].astype(np.float32),
             loss=arrays["loss"][i].astype(np.float32),
             finite=arrays["finite"][i].astype(bool),
+            freshness={f: arrays[f][i].astype(np.float32) for f in FRESHNESS_COLUMNS}
+            if has_freshness
+            else None,
         )
         for i, spec in enumerate(specs)
     ]
@@ -111,7 +125,7 @@ def run_summary(run: RunCurve, threshold: float) -> dict[str, Any]:
     """
     first_bad = diverged_index(run.finite)
     valid = len(run.step) if first_bad is None else first_bad
-    return {
+    entry = {
         "variant": run.variant,
         "mu": run.mu,
         "seed": run.seed,
@@ -122,6 +136,11 @@ def run_summary(run: RunCurve, threshold: float) -> dict[str, Any]:
         "status": OK if first_bad is None else DIVERGED,
         "diverged_at_step": None if first_bad is None else int(run.step[first_bad]),
     }
+    if run.freshness is not None and len(run.step):
+        entry["final_freshness"] = {
+            name: _finite_or_none(run.freshness[name][-1]) for name in FRESHNESS_COLUMNS
+        }
+    return entry
 
 
 def group_label(variant: str, mu: float, several_mus: bool) -> str:
@@ -209,6 +228,10 @@ def metrics_rows(runs: Iterable[RunCurve]) -> list[dict[str, Any]]:
                     "train_return": float(run.train_return[i]),
                     "loss": float(run.loss[i]),
                     "status": status,
+                    **{
+                        name: float(run.freshness[name][i]) if run.freshness else math.nan
+                        for name in FRESHNESS_COLUMNS
+                    },
                 }
             )
     return rows
@@ -228,8 +251,7 @@ def write_metrics_csv(path: str | os.PathLike, runs: Iterable[RunCurve]) -> None
         cells = []
         for column in METRICS_COLUMNS:
             value = row[column]
-            is_float = column in ("mu", "eval_return", "train_return", "loss")
-            cells.append(_number(value) if is_float else str(value))
+            cells.append(_number(value) if column in FLOAT_COLUMNS else str(value))
         lines.append(",".join(cells))
     _write_atomic(path, "\n".join(lines) + "\n")
 
@@ -238,7 +260,8 @@ def read_metrics_csv(path: str | os.PathLike) -> list[RunCurve]:
     """Reads a ``metrics.csv`` back into runs (in file order of first appearance)."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        if tuple(reader.fieldnames or ()) != METRICS_COLUMNS:
+        columns = tuple(reader.fieldnames or ())
+        if columns not in (METRICS_COLUMNS, LEGACY_METRICS_COLUMNS):  # legacy: before freshness
             raise ValueError(f"{path}: columns {reader.fieldnames}, expected {METRICS_COLUMNS}")
         by_run: dict[tuple[str, float, int], list[dict[str, str]]] = {}
         for row in reader:
@@ -255,6 +278,12 @@ def read_metrics_csv(path: str | os.PathLike) -> list[RunCurve]:
                 train_return=np.array([float(r["train_return"]) for r in rows], np.float32),
                 loss=np.array([float(r["loss"]) for r in rows], np.float32),
                 finite=np.array([r["status"] == OK for r in rows], bool),
+                freshness={
+                    name: np.array([float(r[name]) for r in rows], np.float32)
+                    for name in FRESHNESS_COLUMNS
+                }
+                if columns == METRICS_COLUMNS
+                else None,
             )
         )
     return runs

@@ -97,6 +97,7 @@ def _empty_metrics(n_runs: int, n_evals: int) -> dict[str, np.ndarray]:
         "train_return": np.zeros(shape, np.float32),
         "loss": np.zeros(shape, np.float32),
         "finite": np.zeros(shape, bool),
+        **{name: np.zeros(shape, np.float32) for name in results.FRESHNESS_COLUMNS},
     }
 
 
@@ -165,6 +166,9 @@ def execute(
     mesh = sharding.runs_mesh(_devices(plan))
     n_padded = sharding.padded_size(n_runs, mesh)
     keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
+    width = sharding.resolve_run_width(config.run_width, plan.bridged)
+    if note := sharding.width_note(width, n_runs, mesh.devices.size):
+        print(note, file=sys.stderr)
 
     plan.out.mkdir(parents=True, exist_ok=plan.resume)
     config_path = plan.out / CONFIG_FILE
@@ -297,6 +301,28 @@ def print_table(summary: dict[str, Any], plan: Plan) -> None:
     console.print(f"run folder: {plan.out}")
 
 
+def use_compile_cache(setting: str) -> None:
+    """Turns on JAX's persistent compilation cache in the folder ``setting`` names.
+
+    ``auto`` (the user's cache folder) that cannot be written gives a one-line warning and a
+    run without the cache; a folder named explicitly that cannot be written is a `UsageError`.
+    """
+    from fper_jax import compile_cache
+
+    folder = compile_cache.resolve_dir(setting)
+    if folder is None:
+        return
+    try:
+        compile_cache.check_writable(folder)
+    except OSError as e:
+        reason = f"compile cache folder {str(folder)[:200]!r} is not writable ({e.strerror})"
+        if setting != compile_cache.AUTO:
+            raise UsageError(f"compile_cache: {reason}; pass another folder or none") from None
+        print(f"warning: {reason}; running without it", file=sys.stderr)
+        return
+    compile_cache.enable(folder)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -306,6 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         plan = resolve(argv)
+        use_compile_cache(plan.settings["compile_cache"])
         sweep = build_sweep(plan)
     except UsageError as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)
@@ -316,6 +343,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"interrupted; continue with: resume={plan.out}", file=sys.stderr)
         return 130
     print_table(summary, plan)
+    from fper_jax import compile_cache
+
+    if compile_cache.hits():
+        print(f"compile cache: {compile_cache.hits()} programs loaded", file=sys.stderr)
+    if compile_cache.unreadable():
+        n = compile_cache.unreadable()
+        print(f"compile cache: {n} unreadable entries replaced", file=sys.stderr)
     return 0
 
 

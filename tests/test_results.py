@@ -122,3 +122,26 @@ def test_csv_round_trip_and_plot(tmp_path):
     png = tmp_path / "curves.png"
     plots.save_curves(png, back, threshold=100.0, title="t")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_freshness_columns_round_trip_and_legacy_files_still_read(tmp_path):
+    run = curve("fper", 0.9, 1, [1.0, 2.0])
+    fresh = {
+        name: np.asarray([0.5 + i, np.nan], np.float32)
+        for i, name in enumerate(results.FRESHNESS_COLUMNS)
+    }
+    run = results.RunCurve(**{**run.__dict__, "freshness": fresh})
+    path = tmp_path / "metrics.csv"
+    results.write_metrics_csv(path, [run])
+    header = path.read_text().splitlines()[0].split(",")
+    assert header[-1] == "status" and header[-5:-1] == list(results.FRESHNESS_COLUMNS)
+    (back,) = results.read_metrics_csv(path)
+    for name in results.FRESHNESS_COLUMNS:
+        np.testing.assert_array_equal(back.freshness[name], fresh[name])
+    summary = results.run_summary(back, threshold=1.5)
+    assert summary["final_freshness"] == dict.fromkeys(results.FRESHNESS_COLUMNS)  # NaN: None
+
+    legacy = tmp_path / "legacy.csv"
+    legacy.write_text(",".join(results.LEGACY_METRICS_COLUMNS) + "\nper,1.0,0,100,5.0,nan,0.1,ok\n")
+    (old,) = results.read_metrics_csv(legacy)
+    assert old.freshness is None and "final_freshness" not in results.run_summary(old, 1.0)
