@@ -84,6 +84,13 @@ def make_agent(config: TrainConfig, spec: envs.EnvSpec) -> Agent:
     return td3.make_agent(**common, policy_delay=config.policy_delay)
 
 
+def importance_exponent(hp: HParams, step: jax.Array, total_steps: int) -> jax.Array:
+    """beta of Eq. (11) at env step ``step``: annealed linearly from ``hp.beta0`` to 1 over
+    ``total_steps`` (or held at ``hp.beta0`` where ``hp.anneal_beta`` is False), [] float32."""
+    progress = jnp.minimum(step.astype(jnp.float32) / total_steps, 1.0)
+    return hp.beta0 + (1.0 - hp.beta0) * jnp.where(hp.anneal_beta, progress, 0.0)
+
+
 def _example_transition(spec: envs.EnvSpec) -> Transition:
     obs = jnp.zeros(spec.obs_shape, jnp.float32)
     if spec.is_discrete:
@@ -165,8 +172,7 @@ def make_train(
             ts.obs, action, timestep.reward, timestep.terminated, timestep.final_obs
         )
         buffer = replay.add(ts.replay, transition, hp.replay)
-        progress = jnp.minimum(ts.step.astype(jnp.float32) / config.total_steps, 1.0)
-        beta = hp.beta0 + (1.0 - hp.beta0) * jnp.where(hp.anneal_beta, progress, 0.0)
+        beta = importance_exponent(hp, ts.step, config.total_steps)
         batch = replay.sample(buffer, k_sample, config.batch_size, hp.replay, beta)
         learning = clock + 1 >= config.learning_starts
         agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)

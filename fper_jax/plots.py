@@ -16,13 +16,15 @@ from matplotlib.figure import Figure
 from fper_jax.results import RunCurve, group_runs
 
 
-def group_curve(runs: Sequence[RunCurve]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Steps, mean and std (ddof 0, over runs) of the eval return of one group.
+def group_curve(
+    runs: Sequence[RunCurve], values=lambda run: run.eval_return
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Steps, mean and std (ddof 0, over runs) of ``values(run)`` (the eval return) of a group.
 
-    Runs of different lengths are cut to the shortest; non-finite returns are left out.
+    Runs of different lengths are cut to the shortest; non-finite values are left out.
     """
     n = min(len(run.step) for run in runs)
-    returns = np.stack([run.eval_return[:n].astype(np.float64) for run in runs])
+    returns = np.stack([np.asarray(values(run))[:n].astype(np.float64) for run in runs])
     returns = np.where(np.isfinite(returns), returns, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan column gives nan
@@ -66,3 +68,29 @@ def save_curves(
 ) -> None:
     """Renders `curves_figure` to ``path`` (format from the suffix, e.g. ``curves.png``)."""
     curves_figure(runs, threshold, title).savefig(path, dpi=120)
+
+
+FRESHNESS_PANELS = (
+    ("buffer_age", "mean age of the buffer (env steps)"),
+    ("sampled_age", "mean age of replayed transitions"),
+    ("newest_mass", "sampling mass on the newest 10%"),
+)
+
+
+def save_freshness(path: str | os.PathLike, runs: Sequence[RunCurve], title: str | None = None):
+    """Renders the freshness diagnostics (mean ± std per variant group) to ``path``: one panel
+    each for the buffer's age, the replayed transitions' age and the newest 10%'s mass."""
+    fig = Figure(figsize=(12.0, 3.8), layout="constrained")
+    axes = fig.subplots(1, len(FRESHNESS_PANELS))
+    for ax, (name, ylabel) in zip(axes, FRESHNESS_PANELS, strict=True):
+        for label, group in group_runs(runs).items():
+            steps, mean, std = group_curve(group, lambda run, name=name: run.freshness[name])
+            (line,) = ax.plot(steps, mean, label=label)
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=110)

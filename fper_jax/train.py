@@ -28,6 +28,7 @@ CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
 CURVES_FILE = "curves.png"
+FRESHNESS_FILE = "freshness.png"
 
 
 @functools.lru_cache(maxsize=4)
@@ -122,6 +123,7 @@ def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> 
 
         title = f"{plan.config.env}: {plan.config.agent}, {len(plan.specs)} runs"
         plots.save_curves(plan.out / CURVES_FILE, runs, plan.config.threshold, title)
+        plots.save_freshness(plan.out / FRESHNESS_FILE, runs, title)
     return summary
 
 

@@ -59,6 +59,7 @@ def test_run_folder_schema(reference):
     for name in ("config.yaml", "metrics.csv", "summary.json", "curves.png"):
         assert (folder / name).is_file(), name
     assert (folder / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (folder / "freshness.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "2000" in os.listdir(folder / "checkpoints")
 
     with open(folder / "metrics.csv", newline="") as f:
@@ -87,7 +88,9 @@ def test_run_folder_schema(reference):
             "steps_to_threshold",
             "status",
             "diverged_at_step",
+            "final_freshness",
         }
+        assert set(run["final_freshness"]) == set(results.FRESHNESS_COLUMNS)
         assert run["status"] == "ok" and run["diverged_at_step"] is None
     assert set(summary["variants"]) == {"per", "fper_lp"}
     for v in summary["variants"].values():

@@ -138,3 +138,29 @@ def test_bridged_env_sweep_evaluates_runs_whose_episodes_end_apart():
     eval_return = np.asarray(metrics.eval_return)
     assert eval_return.shape == (4, 2) and np.isfinite(eval_return).all()
     assert len(np.unique(eval_return)) > 1
+
+
+def test_freshness_metrics_follow_the_buffer(tiny_sweep):
+    """Ages count env steps since insertion: at step 200 (buffer of 300 not yet full) the mean
+    age of 200 slots is 99.5; replayed transitions were replayed at least once; under cyclic
+    writing (PER) the full buffer's mean age stays (capacity - 1) / 2."""
+    _, states, metrics = tiny_sweep
+    np.testing.assert_allclose(metrics.buffer_age[:, 0], 99.5)
+    assert (metrics.buffer_age[3, 1:] == 149.5).all()  # per: full, cyclic
+    np.testing.assert_array_equal(metrics.step[0], [200, 400, 600])
+    assert (metrics.sampled_count >= 1).all() and np.isfinite(metrics.sampled_age).all()
+    assert (metrics.sampled_age <= metrics.step).all()
+    assert ((metrics.newest_mass > 0) & (metrics.newest_mass <= 1)).all()
+    # the same number from the replay state itself
+    ages = states.replay.added[3] - states.replay.inserted[3]
+    assert metrics.buffer_age[3, -1] == np.mean(ages)
+
+
+def test_importance_exponent_anneals_to_one_or_stays_fixed():
+    annealed = make_run_hparams(TINY, "per")
+    fixed = make_run_hparams(dataclasses.replace(TINY, anneal_beta=False), "per")
+    steps = jax.numpy.asarray([0, 300, 600, 900])
+    beta = jax.vmap(lambda t: loop.importance_exponent(annealed, t, 600))(steps)
+    np.testing.assert_allclose(beta, [0.4, 0.7, 1.0, 1.0], rtol=1e-6)
+    beta = jax.vmap(lambda t: loop.importance_exponent(fixed, t, 600))(steps)
+    np.testing.assert_array_equal(beta, np.float32(0.4))
