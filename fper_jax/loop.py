@@ -3,7 +3,8 @@
 One step: act, step the env, add the transition, sample, learn, update priorities. Every
 ``eval_every`` steps: the mean return of ``eval_episodes`` greedy episodes. A run is a pure
 function of (key, HParams), so ``jax.vmap`` over a stack of both runs a whole sweep of
-seeds × mu × variants in one program, and run i of a sweep equals the same run alone.
+seeds × mu × variants in one program; at a run width W >= 1 (`make_sweep`,
+`fper_jax.sharding`) run i of a sweep equals the same run alone, bit for bit.
 """
 
 from __future__ import annotations
