@@ -21,6 +21,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from stats import VERDICT_ROWS
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 README = HERE / "README.md"
@@ -82,16 +84,8 @@ EXPERIMENTS = (
     "ablation_freshness",
     "sensitivity_cartpole",
 )
-# the ablation's tasks and the mu of their FPER cells; its verdict rows (name, a, b), as
-# stats.VERDICT_ROWS (kept here so the report reads stats.json alone)
+# the ablation's tasks and the mu of their FPER cells
 ABLATION_TASKS = {"cartpole": 0.90, "lunarlander": 0.90, "halfcheetah": 0.98, "ant": 0.95}
-VERDICT_ROWS = (
-    ("μ", "fper", "per"),
-    ("pointer", "per_lp", "per"),
-    ("pointer with freshness", "fper_lp", "fper"),
-    ("pointer rule", "fper_lpp", "fper_lp"),
-    ("combination", "fper_lp", "per"),
-)
 ALPHA = 0.05
 
 

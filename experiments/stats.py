@@ -49,16 +49,17 @@ from typing import Any
 
 import numpy as np
 
+from fper_jax.results import FRESHNESS_COLUMNS
+
 BOOTSTRAP_SEED = 0
 N_RESAMPLES = 10_000
 CI_LEVEL = 0.95
 ALPHA = 0.05  # significance level used in the sentences of `describe_comparison`
 PAPER_SEEDS = 5  # seeds per cell in the paper, for `crossing_order`
 MEASURES = ("steps_to_threshold", "final_return", "auc_return")
-# metrics.csv columns of the replay's freshness, averaged over a cell's runs at the last
-# evaluation where present: mean age of the buffer's slots, of the sampled transitions (env
-# steps since insertion), sampling mass on the newest 10 % of slots, mean replay count C.
-DIAGNOSTICS = ("buffer_age", "sampled_age", "newest_mass", "sampled_count")
+# metrics.csv columns of the replay's freshness (`fper_jax.results.FRESHNESS_COLUMNS`),
+# averaged over a cell's runs at the last evaluation where present.
+DIAGNOSTICS = FRESHNESS_COLUMNS
 # The ablation's verdict rows: (name, cell a, cell b); a and b are variants, FPER ones at the
 # task's mu. "pointer with freshness" stands in for "pointer" where per_lp was not run.
 VERDICT_ROWS = (
