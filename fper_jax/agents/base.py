@@ -103,9 +103,35 @@ class Agent:
 def select_tree(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
     """Leafwise ``jnp.where(pred, on_true, on_false)`` for two pytrees of one structure.
 
-    Used instead of ``lax.cond`` for periodic updates inside a scanned step (both branches are
-    computed; on GPU a select is far cheaper than a conditional, see PERF_FACTS.md)."""
+    Both trees are read and the result written whatever ``pred`` is: for an update that is
+    cheap to compute (TD3's delayed actor step) but, for a copy due once in many steps, a full
+    read and write of both trees at every step; `copy_when_due` skips that."""
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def copy_when_due(due: jax.Array, source: Any, current: Any, axis_name: str | None = None) -> Any:
+    """``source`` where ``due``, else ``current`` (e.g. DQN's hard target copy), with the copy
+    in a ``lax.cond`` that runs only on steps where some run is due.
+
+    The cond's predicate must be unbatched, or ``vmap`` turns the cond into a select that reads
+    both trees at every step: ``due`` itself when ``learn`` runs unbatched (run width 1), or,
+    with ``axis_name`` (the name of an enclosing ``vmap`` over runs), "some run of the batch is
+    due" (a ``psum``); inside the branch each run still picks by its own ``due``, so runs with
+    different schedules stay exact. Under a ``vmap`` without ``axis_name`` this is a select, as
+    `select_tree` is.
+
+    Args:
+      due: [] bool, this run's copy is due.
+      source, current: pytrees of one structure (online and target params).
+      axis_name: the enclosing ``vmap``'s axis name, or None.
+
+    Returns:
+      The new ``current``: bit-equal to ``source`` where due, to ``current`` elsewhere.
+    """
+    any_due = due
+    if axis_name is not None:
+        any_due = jax.lax.psum(due.astype(jnp.int32), axis_name) > 0
+    return jax.lax.cond(any_due, lambda: select_tree(due, source, current), lambda: current)
 
 
 def soft_update(online: Any, target: Any, tau: jax.Array) -> Any:

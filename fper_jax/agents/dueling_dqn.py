@@ -24,9 +24,9 @@ from fper_jax.agents.base import (
     check_layer_sizes,
     check_obs_shape,
     check_positive_int,
+    copy_when_due,
     loss_step,
     make_optimizer,
-    select_tree,
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
 from fper_jax.agents.networks import DuelingQNetwork
@@ -68,6 +68,7 @@ def make_agent(
     eps_decay_steps: int = 20_000,
     optimizer: str = "rmsprop",
     huber_delta: float | None = None,
+    axis_name: str | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -79,6 +80,9 @@ def make_agent(
       eps_decay_steps: env steps over which ε decays linearly (paper: 20,000).
       optimizer: "rmsprop" (paper; PyTorch defaults, see `base.make_optimizer`) or "adam".
       huber_delta: None for the squared TD loss (default), else the Huber threshold.
+      axis_name: the name of the ``vmap`` over runs that ``learn`` is called under, if any: the
+        target copy then runs only on updates where some run of the batch is due
+        (`base.copy_when_due`), not as a select of both networks at every update.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -164,7 +168,7 @@ def make_agent(
         copy_target = update_count % target_period == 0
         new_state = DQNState(
             params=params,
-            target_params=select_tree(copy_target, params, state.target_params),
+            target_params=copy_when_due(copy_target, params, state.target_params, axis_name),
             opt_state=opt_state,
             update_count=update_count,
         )

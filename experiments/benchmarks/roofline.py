@@ -1,0 +1,484 @@
+"""Roofline of the CartPole DQN train step: FLOPs, bytes and kernels per step, and the bound.
+
+What is measured
+----------------
+The program is the one `fper_jax.loop.make_sweep` compiles for the throughput benchmark's
+CartPole setting (Dueling DQN (512, 128), RMSprop, B 32, N 1e4, ``fper_lp`` mu .9, learning
+from step 1, a null evaluation env), at run widths R in ``--widths`` with ``run_width=0`` (one
+``vmap`` of all R runs: the GPU default). For each R:
+
+* ``step``: the body of the loop's inner ``lax.scan`` (one train step of all R runs: act, env,
+  add, sample, learn, priority update), taken from the sweep's jaxpr and compiled on its own
+  with its carry donated, so it updates the replay buffer in place as the loop does. XLA's cost
+  analysis counts a loop body once, not per iteration, which is why the body is compiled
+  alone; for a ``conditional`` it counts the costlier branch, so the learn-or-skip branch is
+  counted as learning and DQN's target copy (`agents.base.copy_when_due`) as if it were due at
+  every step: ``--target-copy`` and the hand model give the amortized figure.
+* ``learn`` / ``replay`` / ``act+env``: the step's parts alone (as in
+  ``train_throughput.py --profile``), one call of each, vmapped over R.
+* kernels per step: the instructions of the inner scan's ``while`` body in the *whole* sweep
+  program's optimized HLO that launch work (fusions, custom calls such as cuBLAS GEMMs, and
+  unfused ops; parameters, tuples, get-tuple-element, bitcasts and constants are free),
+  counted through nested conditionals and loops but not inside fusions. On the CPU these are
+  XLA:CPU's fusions, not the GPU's kernels: run it on the GPU for those.
+* by hand: parameter counts x 4 bytes x passes (the model below), the activations, and FLOPs
+  2 x MACs of every matmul.
+
+Bounds: bytes / HBM bandwidth (H100 SXM 3.35 TB/s, H200 4.8 TB/s) and FLOPs / FLOP rate
+(dense: ~989 TFLOP/s bf16, ~495 TF32, ~67 fp32 non-tensor; H100 and H200 share the GH100 die
+and its FLOP rates). Units: 1 TB/s = 1e12 B/s, 1 TFLOP/s = 1e12 FLOP/s.
+
+Usage::
+
+    python experiments/benchmarks/roofline.py                      # widths 1,64,1024
+    python experiments/benchmarks/roofline.py --widths 1,64 --target-copy select
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.extend import core as jex_core
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+if _HERE not in sys.path:
+    sys.path.insert(0, _HERE)
+try:
+    from fper_jax import loop
+except ModuleNotFoundError:  # run as a plain script: make the repository root importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(_HERE)))
+    from fper_jax import loop
+import common  # noqa: E402  (this folder's shared timing helpers)
+
+from fper_jax import envs, replay  # noqa: E402
+from fper_jax.agents import base as agent_base  # noqa: E402
+from fper_jax.agents import dueling_dqn  # noqa: E402
+from fper_jax.agents.base import Transition  # noqa: E402
+from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
+from fper_jax.envs.base import Env, EnvSpec, TimeStep  # noqa: E402
+from fper_jax.hparams import HParams  # noqa: E402
+
+BATCH = 32
+CAPACITY = 10_000
+HIDDEN = (512, 128)
+OBS_DIM, NUM_ACTIONS = 4, 2
+VARIANT, MU = "fper_lp", 0.90
+TARGET_PERIOD = 500
+F32 = 4  # bytes
+
+GPUS = {  # bytes/s of HBM; FLOP/s dense
+    "H100 SXM": {"hbm": 3.35e12},
+    "H200": {"hbm": 4.8e12},
+}
+FLOP_RATES = {"bf16 tensor": 989e12, "tf32 tensor": 495e12, "fp32 non-tensor": 67e12}
+
+# Instructions that launch no kernel of their own.
+FREE_OPS = {
+    "parameter",
+    "get-tuple-element",
+    "tuple",
+    "constant",
+    "bitcast",
+    "after-all",
+    "partition-id",
+    "replica-id",
+    "opt-barrier",
+}
+
+
+# ----------------------------------------------------------------------------- the program
+
+
+def cartpole_config(chunk: int) -> TrainConfig:
+    """train_throughput.py's CartPole setting at run width 0 (all runs in one vmap)."""
+    return TrainConfig(
+        env="cartpole",
+        batch_size=BATCH,
+        capacity=CAPACITY,
+        hidden=HIDDEN,
+        target_period=TARGET_PERIOD,
+        eval_every=chunk,
+        total_steps=chunk * 10_000,
+        eval_episodes=1,
+        learning_starts=1,
+        run_width=0,
+    )
+
+
+def null_env(spec: EnvSpec) -> Env:
+    """An env of ``spec`` whose every step ends the episode: evaluation costs one act."""
+
+    def reset(key):
+        del key
+        return jnp.zeros((), jnp.int32), jnp.zeros(spec.obs_shape, jnp.float32)
+
+    def step(state, action, key):
+        del action, key
+        obs = jnp.zeros(spec.obs_shape, jnp.float32)
+        done = jnp.ones((), bool)
+        return state, TimeStep(obs, jnp.zeros(()), done, jnp.zeros((), bool), obs)
+
+    return Env(spec=spec, reset=reset, step=step)
+
+
+def use_target_copy(kind: str) -> None:
+    """``branch``: the library's `copy_when_due`; ``select``: the old per-update select of both
+    networks (for before/after measurements only; patched into the DQN module)."""
+    if kind == "select":
+        dueling_dqn.copy_when_due = lambda due, source, current, axis_name=None: (
+            agent_base.select_tree(due, source, current)
+        )
+    else:
+        dueling_dqn.copy_when_due = agent_base.copy_when_due
+
+
+def sweep_program(runs: int, chunk: int):
+    """(jitted sweep run, abstract states, abstract hps) of ``runs`` CartPole runs."""
+    config = cartpole_config(chunk)
+    env = envs.make("cartpole")
+    init, run = loop.make_sweep(config, env=env, eval_env=null_env(env.spec))
+    traced = TracedConfig()
+    hp = HParams.create(traced, VARIANT, MU)
+    hps = jax.tree.map(lambda x: jnp.broadcast_to(x, (runs, *x.shape)), hp)
+    keys = jax.random.split(jax.random.PRNGKey(0), runs)
+    states = jax.eval_shape(init, keys, hps)
+    return run, states, hps
+
+
+def find_scan_bodies(jaxpr: Any, length: int) -> list[jex_core.ClosedJaxpr]:
+    """Bodies of every ``scan`` of ``length`` iterations in ``jaxpr``, outermost first."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == length:
+            found.append(eqn.params["jaxpr"])
+        for sub in jex_core.jaxprs_in_params(eqn.params):
+            found.extend(find_scan_bodies(sub, length))
+    return found
+
+
+def step_body(run: Callable, states: Any, hps: Any, chunk: int) -> tuple[Callable, list]:
+    """The inner scan's body (one train step of all runs) as a function, and its inputs'
+    abstract values. The run is traced for 2 blocks, so only the inner scan has ``chunk``
+    iterations (chunk must not be 2)."""
+    closed = jax.make_jaxpr(run, static_argnums=2)(states, hps, 2 * chunk)
+    bodies = find_scan_bodies(closed.jaxpr, chunk)
+    if len(bodies) != 1:
+        raise RuntimeError(f"expected one scan of length {chunk}, found {len(bodies)}")
+    body = bodies[0]
+    avals = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in body.jaxpr.invars]
+    return jex_core.jaxpr_as_fun(body), avals
+
+
+# ----------------------------------------------------------------------------- HLO analysis
+
+
+def cost(compiled: Any) -> dict[str, float]:
+    """FLOPs and bytes accessed from XLA's cost analysis (a dict, or a list of one, by version)."""
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, list | tuple):
+        analysis = analysis[0]
+    return {
+        "flops": float(analysis.get("flops", 0.0)),
+        "bytes": float(analysis.get("bytes accessed", 0.0)),
+        "transcendentals": float(analysis.get("transcendentals", 0.0)),
+    }
+
+
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*(.+?)\s+([\w\-]+)\((.*)$")
+
+
+def split_computations(hlo: str) -> dict[str, list[str]]:
+    """HLO module text -> {computation name: its instruction lines}."""
+    computations: dict[str, list[str]] = {}
+    current = None
+    for line in hlo.splitlines():
+        if current is None:
+            match = _COMPUTATION.match(line)
+            if match and "=" not in line.split("{")[0].split("(")[0]:
+                current = match.group(1)
+                computations[current] = []
+        elif line.strip() == "}":
+            current = None
+        else:
+            computations[current].append(line)
+    return computations
+
+
+def parse_instruction(line: str) -> tuple[str, str] | None:
+    """(opcode, rest of the line) of one HLO instruction line, or None."""
+    match = _INSTRUCTION.match(line)
+    if not match:
+        return None
+    return match.group(2), match.group(3)
+
+
+def called(rest: str, *attributes: str) -> list[str]:
+    """The computations an instruction calls through ``attributes`` (body=, to_apply=, ...)."""
+    names = []
+    for attribute in attributes:
+        for match in re.finditer(rf"\b{attribute}=(?:\{{([^}}]*)\}}|%?([\w.\-]+))", rest):
+            listed = match.group(1) if match.group(1) is not None else match.group(2)
+            names += [n.strip().lstrip("%") for n in listed.split(",") if n.strip()]
+    return names
+
+
+def train_step_while_body(computations: dict[str, list[str]], chunk: int) -> str:
+    """The body of the ``while`` with a known trip count of ``chunk`` (the inner scan)."""
+    bodies = []
+    for lines in computations.values():
+        for line in lines:
+            parsed = parse_instruction(line)
+            if parsed and parsed[0] == "while" and f'"n":"{chunk}"' in line:
+                bodies += called(parsed[1], "body")
+    if len(bodies) != 1:
+        raise RuntimeError(f"expected one while loop of {chunk} iterations, found {bodies}")
+    return bodies[0]
+
+
+def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
+    """Kernel-launching instructions of computation ``name`` and the conditionals, loops and
+    calls inside it (not inside fusions), by kind: ``fusion``, ``custom-call`` (e.g. GEMMs),
+    the opcode of other unfused ops, and ``conditional`` / ``while`` themselves."""
+    counts: Counter = Counter()
+    for line in computations.get(name, []):
+        parsed = parse_instruction(line)
+        if parsed is None:
+            continue
+        opcode, rest = parsed
+        if opcode in FREE_OPS:
+            continue
+        counts[opcode] += 1
+        if opcode in ("conditional", "while", "call"):
+            subs = called(
+                rest, "branch_computations", "true_computation", "false_computation", "body",
+                "condition", "to_apply",
+            )
+            for sub in subs:
+                counts.update(count_kernels(computations, sub))
+    return counts
+
+
+# ----------------------------------------------------------------------------- parts alone
+
+
+def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
+    """One call of learn, replay add+sample+update and act+env, vmapped over ``runs``."""
+    config = cartpole_config(500)
+    env = envs.make("cartpole")
+    axis = "run_batch"
+    agent = loop.make_agent(config, env.spec, axis)
+    hp = HParams.create(TracedConfig(), VARIANT, MU)
+    example = Transition(
+        jnp.zeros(OBS_DIM), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), bool),
+        jnp.zeros(OBS_DIM),
+    )
+    key = jax.random.PRNGKey(0)
+    agent_state = jax.eval_shape(agent.init, key, jnp.zeros(OBS_DIM), hp.agent)
+    buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example))
+    env_state, obs = jax.eval_shape(env.reset, key)
+    batch = Transition(
+        jnp.zeros((BATCH, OBS_DIM)), jnp.zeros(BATCH, jnp.int32), jnp.zeros(BATCH),
+        jnp.zeros(BATCH, bool), jnp.zeros((BATCH, OBS_DIM)),
+    )
+
+    def learn(state, batch, weights, hp):
+        return agent.learn(state, batch, weights, hp)[:2]
+
+    def replay_step(buffer, key, t, hp):
+        obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
+        item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
+        buffer = replay.add(buffer, item, hp)
+        sample = replay.sample(buffer, key, BATCH, hp, 0.4)
+        td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
+        return replay.update(buffer, sample.indices, td, hp, apply=True)
+
+    def act_env(agent_state, env_state, obs, key, t, hp):
+        k_act, k_step = jax.random.split(key)
+        action = agent.act(agent_state, obs, k_act, t, hp, explore=True)
+        return env.step(env_state, action, k_step)
+
+    def stack(tree):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct((runs, *x.shape), x.dtype), tree)
+
+    keys = stack(jax.eval_shape(lambda: key))
+    t = jax.ShapeDtypeStruct((runs,), jnp.int32)
+    return {
+        "learn": (
+            jax.jit(jax.vmap(learn, axis_name=axis), donate_argnums=0),
+            (stack(agent_state), stack(batch), stack(jnp.ones(BATCH)), stack(hp.agent)),
+        ),
+        "replay": (
+            jax.jit(jax.vmap(replay_step), donate_argnums=0),
+            (stack(buffer), keys, t, stack(hp.replay)),
+        ),
+        "act+env": (
+            jax.jit(jax.vmap(act_env), donate_argnums=1),
+            (stack(agent_state), stack(env_state), stack(obs), keys, t, stack(hp.agent)),
+        ),
+    }
+
+
+# ----------------------------------------------------------------------------- by hand
+
+
+def dense_shapes() -> list[tuple[int, int]]:
+    """(fan_in, fan_out) of every dense layer of the Dueling network: torso, value, advantage."""
+    widths = (OBS_DIM, *HIDDEN)
+    torso = list(zip(widths[:-1], widths[1:], strict=True))
+    return [*torso, (HIDDEN[-1], 1), (HIDDEN[-1], NUM_ACTIONS)]
+
+
+def by_hand(target_copy: str) -> dict[str, float]:
+    """Bytes and FLOPs of one learner update of one run, from the parameter count.
+
+    Parameter passes (P = 4 bytes x parameters): forward of the online net on s_{t-1} and on
+    s_t (2 reads: two calls), target net on s_t (1), backward (1 read of the weights for the
+    input gradients, 1 write of the gradients), RMSprop (read g, ν, θ; write ν, θ: 5), and the
+    target copy: a select at every update (read both nets, write one: 3) or a branch due every
+    ``TARGET_PERIOD`` updates (3 / period). Activations: every layer's output of B samples is
+    written once and read once per forward (3 forwards) and again in the backward (x2 for the
+    online pass on s_{t-1}). FLOPs: 2 x MACs per sample per forward; backward 2x a forward.
+    """
+    n_params = sum(i * o + o for i, o in dense_shapes())
+    macs = sum(i * o for i, o in dense_shapes())
+    activations = sum(o for _, o in dense_shapes())
+    copy_passes = 3.0 if target_copy == "select" else 3.0 / TARGET_PERIOD
+    passes = {"forwards": 3.0, "backward": 2.0, "optimizer": 5.0, "target copy": copy_passes}
+    param_bytes = n_params * F32
+    activation_bytes = BATCH * activations * F32 * 2 * (3 + 2)
+    flops = BATCH * 2 * macs * (3 + 2)
+    return {
+        "params": n_params,
+        "param_bytes": param_bytes,
+        **{f"bytes {k}": v * param_bytes for k, v in passes.items()},
+        "bytes activations": activation_bytes,
+        "bytes": sum(passes.values()) * param_bytes + activation_bytes,
+        "flops": flops,
+    }
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def bounds_us(bytes_per_step: float, flops_per_step: float) -> dict[str, float]:
+    """Lower bounds in µs on one step: bytes / bandwidth per GPU, FLOPs / rate per precision."""
+    out = {f"mem {gpu}": bytes_per_step / v["hbm"] * 1e6 for gpu, v in GPUS.items()}
+    out.update({f"flop {k}": flops_per_step / rate * 1e6 for k, rate in FLOP_RATES.items()})
+    return out
+
+
+def analyse_width(runs: int, chunk: int, hlo_dir: str | None = None) -> dict[str, Any]:
+    started = time.perf_counter()
+    run, states, hps = sweep_program(runs, chunk)
+    body, avals = step_body(run, states, hps, chunk)
+    step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
+    out: dict[str, Any] = {"runs": runs, "step": cost(step)}
+    full = run.lower(states, hps, chunk).compile()
+    hlo = full.as_text()
+    if hlo_dir:
+        os.makedirs(hlo_dir, exist_ok=True)
+        with open(os.path.join(hlo_dir, f"sweep_R{runs}.hlo.txt"), "w") as f:
+            f.write(hlo)
+    computations = split_computations(hlo)
+    kernels = count_kernels(computations, train_step_while_body(computations, chunk))
+    out["kernels"] = dict(kernels.most_common())
+    out["kernels_total"] = sum(kernels.values())
+    out["parts"] = {}
+    for name, (fn, args) in part_programs(runs).items():
+        out["parts"][name] = cost(fn.lower(*args).compile())
+    out["compile_s"] = time.perf_counter() - started
+    return out
+
+
+def print_width(result: dict[str, Any], hand: dict[str, float]) -> None:
+    runs = result["runs"]
+    step = result["step"]
+    print(f"\n## R = {runs:,} runs (run width 0), {result['compile_s']:.0f} s to compile\n")
+    print("| program | GFLOP per step | MB per step | per run: MFLOP | per run: MB |")
+    print("|---|---:|---:|---:|---:|")
+    rows = [("train step (scan body)", step), *result["parts"].items()]
+    for name, c in rows:
+        print(
+            f"| {name} | {c['flops'] / 1e9:,.3f} | {c['bytes'] / 1e6:,.2f} | "
+            f"{c['flops'] / runs / 1e6:,.2f} | {c['bytes'] / runs / 1e6:,.3f} |"
+        )
+    print(
+        f"| by hand: learn | {hand['flops'] * runs / 1e9:,.3f} | {hand['bytes'] * runs / 1e6:,.2f}"
+        f" | {hand['flops'] / 1e6:,.2f} | {hand['bytes'] / 1e6:,.3f} |"
+    )
+    print("\nBounds on one step from the step's cost analysis (µs; steps/s aggregate):\n")
+    print("| bound | µs per step | aggregate steps/s |")
+    print("|---|---:|---:|")
+    for name, us in bounds_us(step["bytes"], step["flops"]).items():
+        print(f"| {name} | {us:,.2f} | {runs / us * 1e6:,.0f} |")
+    kernels = ", ".join(f"{k} {v}" for k, v in result["kernels"].items())
+    print(f"\nkernels per step (inner scan body): {result['kernels_total']} ({kernels})")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--widths", default="1,64,1024", help="comma list of run counts R")
+    p.add_argument("--chunk", type=int, default=500, help="train steps per block (eval_every)")
+    p.add_argument(
+        "--target-copy",
+        choices=("branch", "select"),
+        default="branch",
+        help="DQN target copy: the library's branch, or the old per-update select",
+    )
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.add_argument("--hlo-dir", default=None, help="write each width's optimized HLO here")
+    args = p.parse_args(argv)
+    if args.chunk == 2:
+        raise SystemExit("--chunk must not be 2 (the outer scan of the traced run has 2 blocks)")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    use_target_copy(args.target_copy)
+    print("# Roofline of the CartPole DQN train step\n")
+    for line in common.machine_lines():
+        print(line)
+    print(
+        f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
+        f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}"
+    )
+    hand = by_hand(args.target_copy)
+    print(
+        f"\nBy hand, one update of one run: {hand['params']:,} parameters "
+        f"({hand['param_bytes'] / 1e3:,.1f} kB fp32); "
+        + ", ".join(
+            f"{k[6:]} {v / 1e6:.3f} MB" for k, v in hand.items() if k.startswith("bytes ")
+        )
+        + f"; total {hand['bytes'] / 1e6:.3f} MB and {hand['flops'] / 1e6:.2f} MFLOP."
+    )
+    results = []
+    for runs in [int(x) for x in args.widths.split(",") if x.strip()]:
+        result = analyse_width(runs, args.chunk, args.hlo_dir)
+        results.append(result)
+        print_width(result, hand)
+        if args.json:
+            payload = {
+                "backend": jax.default_backend(),
+                "devices": [str(d) for d in jax.devices()],
+                "target_copy": args.target_copy,
+                "by_hand_per_run_update": hand,
+                "widths": results,
+            }
+            with open(args.json, "w") as f:
+                json.dump(payload, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

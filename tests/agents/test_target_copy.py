@@ -1,0 +1,137 @@
+"""DQN's hard target copy as a branch (`base.copy_when_due`): exact copies when due, nothing
+otherwise, per run under a named ``vmap``, in the compiled loop at run widths 0 and 1, and a
+real ``conditional`` (not a per-update select) in the compiled vmapped ``learn``."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax import loop
+from fper_jax.agents import dueling_dqn
+from fper_jax.agents.base import AgentHParams, Transition, copy_when_due
+from fper_jax.config import TracedConfig, TrainConfig
+from fper_jax.envs.cartpole import make_cartpole
+
+OBS_SHAPE = (4,)
+BATCH = 8
+PERIOD = 3
+AXIS = "runs_under_test"
+
+
+def random_batch(key):
+    k_obs, k_act, k_rew, k_next = jax.random.split(key, 4)
+    return Transition(
+        obs=jax.random.normal(k_obs, (BATCH, *OBS_SHAPE)),
+        action=jax.random.randint(k_act, (BATCH,), 0, 2, jnp.int32),
+        reward=jax.random.normal(k_rew, (BATCH,)),
+        terminated=jnp.zeros(BATCH, bool),
+        next_obs=jax.random.normal(k_next, (BATCH, *OBS_SHAPE)),
+    )
+
+
+def leaves_equal(a, b) -> np.ndarray:
+    """[R] bool: run r's leaves of ``a`` and ``b`` are bit-equal (leading runs axis)."""
+    per_leaf = [
+        np.all(np.asarray(x).reshape(len(x), -1) == np.asarray(y).reshape(len(y), -1), axis=1)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    ]
+    return np.all(np.stack(per_leaf), axis=0)
+
+
+def stacked_states(agent, n_runs, update_counts):
+    hp = AgentHParams.create(lr=1e-2)
+    keys = jax.random.split(jax.random.key(0), n_runs)
+    states = jax.vmap(lambda k: agent.init(k, jnp.zeros(OBS_SHAPE), hp))(keys)
+    # Make the target differ from the online params, so that a copy is visible.
+    states = states.replace(
+        target_params=jax.tree.map(lambda x: x + 1.0, states.target_params),
+        update_count=jnp.asarray(update_counts, jnp.int32),
+    )
+    hps = jax.tree.map(lambda x: jnp.stack([x] * n_runs), hp)
+    batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), n_runs))
+    return states, hps, batches
+
+
+@pytest.mark.parametrize("axis_name", [AXIS, None])
+def test_runs_of_one_batch_copy_exactly_when_each_is_due(axis_name):
+    agent = dueling_dqn.make_agent(
+        OBS_SHAPE, 2, torso=(16, 8), target_period=PERIOD, axis_name=axis_name
+    )
+    # After this update the counts are 3, 4, 6, 7: runs 0 and 2 are due, 1 and 3 are not.
+    states, hps, batches = stacked_states(agent, 4, [2, 3, 5, 6])
+    weights = jnp.ones((4, BATCH))
+    learn = jax.jit(jax.vmap(agent.learn, axis_name=axis_name))
+    new, _, _ = learn(states, batches, weights, hps)
+    np.testing.assert_array_equal(new.update_count, [3, 4, 6, 7])
+    np.testing.assert_array_equal(leaves_equal(new.target_params, new.params), [1, 0, 1, 0])
+    np.testing.assert_array_equal(
+        leaves_equal(new.target_params, states.target_params), [0, 1, 0, 1]
+    )
+    # No run due: every target stays as it was.
+    states, hps, batches = stacked_states(agent, 4, [0, 3, 4, 6])
+    new, _, _ = learn(states, batches, weights, hps)
+    assert leaves_equal(new.target_params, states.target_params).all()
+    assert not leaves_equal(new.target_params, new.params).any()
+
+
+def test_copy_when_due_unbatched_takes_the_branch_it_says():
+    source, current = {"w": jnp.arange(3.0)}, {"w": jnp.full(3, 7.0)}
+    copy = jax.jit(copy_when_due)
+    np.testing.assert_array_equal(copy(jnp.bool_(True), source, current)["w"], [0, 1, 2])
+    np.testing.assert_array_equal(copy(jnp.bool_(False), source, current)["w"], [7, 7, 7])
+
+
+def hlo_of_vmapped_learn(axis_name):
+    agent = dueling_dqn.make_agent(
+        OBS_SHAPE, 2, torso=(16, 8), target_period=PERIOD, axis_name=axis_name
+    )
+    states, hps, batches = stacked_states(agent, 4, [0, 0, 0, 0])
+    learn = jax.jit(jax.vmap(agent.learn, axis_name=axis_name))
+    return learn.lower(states, batches, jnp.ones((4, BATCH)), hps).compile().as_text()
+
+
+def test_named_vmap_compiles_the_copy_as_a_branch_not_a_select():
+    # With the axis name the predicate is unbatched: XLA keeps a conditional, and the
+    # per-update program has no select over the [4, 16, 8] torso kernel.
+    assert " conditional(" in hlo_of_vmapped_learn(AXIS)
+    # Without it the cond is batched and becomes a select (the old, every-update copy).
+    assert " conditional(" not in hlo_of_vmapped_learn(None)
+
+
+@pytest.mark.parametrize("run_width", [0, 1])
+def test_sweep_target_equals_online_at_due_updates_and_holds_otherwise(run_width):
+    config = TrainConfig(
+        env="cartpole",
+        hidden=(16, 8),
+        batch_size=BATCH,
+        capacity=32,
+        learning_starts=3,
+        target_period=PERIOD,
+        total_steps=20,
+        eval_every=1,
+        eval_episodes=1,
+        run_width=run_width,
+    )
+    env = make_cartpole()
+    init, run = loop.make_sweep(config, env=env, eval_env=env)
+    specs = [loop.RunSpec("per", 1.0, seed) for seed in (0, 1, 2)]
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    states = init(keys, hps)
+    previous = jax.device_get(states.agent)
+    assert leaves_equal(previous.target_params, previous.params).all()
+    copies = 0
+    for _ in range(12):
+        states, _ = run(states, hps, 1)
+        agent = jax.device_get(states.agent)
+        count = int(agent.update_count[0])
+        np.testing.assert_array_equal(agent.update_count, count)  # lockstep
+        if count > 0 and count % PERIOD == 0 and count != previous.update_count[0]:
+            copies += 1
+            assert leaves_equal(agent.target_params, agent.params).all()
+        else:
+            assert leaves_equal(agent.target_params, previous.target_params).all()
+        if count > 0:  # the online net has moved since the last copy
+            assert not leaves_equal(agent.params, previous.params).any()
+        previous = agent
+    assert copies == 3  # updates 3, 6 and 9 of the 10 done by step 12
