@@ -288,8 +288,11 @@ def _restore_step(
     metrics = {k: np.asarray(v) for k, v in restored["metrics"].items()}
     if jax.process_count() == 1:
         state = _place(restored["state"], shapes, n_runs, mesh)
-    else:
+    else:  # restored as global arrays; the zero-size leaves, not stored, are placed too
         state = unstorable(restored["state"], shapes)
+        state = jax.tree.map(
+            lambda x: x if isinstance(x, jax.Array) else sharding.put_runs(x, mesh), state
+        )
     return Restored(step, state, metrics)
 
 

@@ -103,6 +103,9 @@ def hold(folder: Path, create: bool, primary: bool = True) -> Iterator[None]:
     if create:
         try:
             folder.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise _os_error(key, folder, e) from None
+        try:
             folder.mkdir()
         except FileExistsError:
             raise _taken(folder, lock_path) from None
