@@ -2,8 +2,9 @@
 
 A compiled program is written to a folder on disk (JAX's ``jax_compilation_cache_dir``) and
 a later process that compiles the same program on the same backend and jax version loads it
-instead of compiling. Tracing and lowering still run. A cache entry that cannot be read (a
-corrupt or truncated file) never stops a run: JAX compiles the program anew, and `enable`
+instead of compiling. Tracing and lowering still run (`fper_jax.program_cache` keeps the
+sweep's compiled programs in a subfolder, which skips them too). A cache entry that cannot
+be read (a corrupt or truncated file) never stops a run: JAX compiles the program anew, and `enable`
 makes the process remove the unreadable entry so that the fresh one replaces it (JAX itself
 would keep the bad file and warn on every launch).
 """
@@ -88,6 +89,11 @@ def disable() -> None:
 
     jax.config.update("jax_compilation_cache_dir", None)
     _state["folder"] = None
+
+
+def folder() -> Path | None:
+    """The folder `enable` turned on, or None while the cache is off."""
+    return _state["folder"]
 
 
 def hits() -> int:

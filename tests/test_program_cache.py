@@ -1,0 +1,98 @@
+"""The staged sweep (train block and evaluation as programs of their own, compiled in parallel)
+gives the fused ``run``'s metrics bit for bit, and the program cache's keys and damaged entries
+behave. The two-launch CLI test (no tracing on the second) is in test_compile_cache.py."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax import compile_cache, loop, program_cache, programs, sharding
+from fper_jax.config import TracedConfig, TrainConfig, sweep_specs
+from fper_jax.hparams import sweep_inputs
+
+TINY = TrainConfig(
+    env="cartpole",
+    total_steps=200,
+    eval_every=100,
+    eval_episodes=2,
+    hidden=(8,),
+    capacity=100,
+    learning_starts=50,
+)
+
+
+def _inputs(config, mesh):
+    specs = sweep_specs(["per", "fper_lp"], [0.9], [0, 1])[:3]  # 3 runs
+    keys, hps = sweep_inputs(TracedConfig(), specs)
+    n_padded = sharding.padded_size(len(specs), mesh)
+    return sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh), n_padded
+
+
+@pytest.mark.parametrize("run_width", [1, 2])
+def test_staged_run_equals_the_fused_run(run_width):
+    config = TrainConfig(**{**TINY.__dict__, "run_width": run_width})
+    mesh = sharding.runs_mesh(1)
+    (keys, hps), n_padded = _inputs(config, mesh)
+    fused_init, fused_run = loop.make_sweep(config, mesh=mesh)
+    fused_state, fused_metrics = fused_run(fused_init(keys, hps), hps, 200)
+
+    built = []
+
+    def build():
+        built.append(1)
+        return loop.make_sweep_parts(config, mesh=mesh)
+
+    init, run = programs.staged_sweep(config, mesh, n_padded, build)
+    assert built == [1]  # the program cache is off here: the env and programs are built
+    shapes = jax.eval_shape(init, keys, hps)
+    assert jax.tree.structure(shapes) == jax.tree.structure(fused_state)
+    assert [s.shape for s in jax.tree.leaves(shapes)] == [
+        x.shape for x in jax.tree.leaves(fused_state)
+    ]
+    moved = []
+    state, metrics = run(init(keys, hps), hps, 200, moved.append)
+    assert moved == [100, 200]
+    for name in loop.Metrics._fields:
+        np.testing.assert_array_equal(
+            np.asarray(getattr(metrics, name)), np.asarray(getattr(fused_metrics, name)), name
+        )
+    assert metrics.eval_return.shape == (3, 2) and np.all(np.isfinite(metrics.eval_return))
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(fused_state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="n_steps=150 must be a multiple of eval_every=100"):
+        run(state, hps, 150)
+
+
+def test_program_key_covers_config_runs_and_name():
+    devices = jax.devices()[:1]
+    key = program_cache.program_key("init", TINY, 4, devices)
+    assert key == program_cache.program_key("init", TrainConfig(**TINY.__dict__), 4, devices)
+    assert key != program_cache.program_key("train_block", TINY, 4, devices)
+    assert key != program_cache.program_key("init", TINY, 5, devices)
+    other = TrainConfig(**{**TINY.__dict__, "capacity": 101})
+    assert key != program_cache.program_key("init", other, 4, devices)
+
+
+def test_a_damaged_entry_is_removed_and_the_program_compiled_anew(tmp_path):
+    compile_cache.enable(tmp_path)
+    try:
+        compiled = jax.jit(lambda x: {"y": x * 2}).lower(jnp.ones(3)).compile()
+        devices = jax.devices()[:1]
+        assert program_cache.store("k", compiled)
+        entry = tmp_path / "programs" / "k.bin"
+        loaded = program_cache.load("k", devices)
+        np.testing.assert_array_equal(loaded(jnp.arange(3.0))["y"], [0.0, 2.0, 4.0])
+
+        before = program_cache.counts()["unreadable"]
+        data = entry.read_bytes()
+        entry.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))  # one flipped bit
+        assert program_cache.load("k", devices) is None and not entry.exists()
+        assert program_cache.store("k", compiled)
+        entry.write_bytes(entry.read_bytes()[:100])  # truncated
+        assert program_cache.load("k", devices) is None and not entry.exists()
+        assert program_cache.counts()["unreadable"] == before + 2
+        assert program_cache.load("missing", devices) is None
+    finally:
+        compile_cache.disable()
+    assert program_cache.folder() is None and not program_cache.store("k", compiled)
