@@ -1,10 +1,12 @@
-"""Seconds from launching ``python -m fper_jax.train ...`` to its first finished chunk.
+"""Seconds from launching ``python -m fper_jax.train ...`` to its first progress line.
 
-The CLI rewrites ``metrics.csv`` after every chunk, at the moment its progress bar first shows a
-nonzero step count, so the time until that file appears is the time a user waits for the first
-progress line. Each launch is a fresh process with its own run folder; ``--launches 2`` runs the
-same command twice against one compilation-cache folder (cold, then warm). The process is
-stopped once the first chunk is in (``--finish`` lets it run to the end).
+The CLI runs under a pseudo-terminal, so its progress bar renders live as a user sees it; the
+time until the bar first shows a nonzero step count (``   1,000/2,000 steps``) is the time a
+user waits for the first progress line. Also timed: the first ``metrics.csv``, written once the
+first chunk's training *and* evaluation are done. Each launch is a fresh process with its own
+run folder; ``--launches 2`` runs the same command twice against one compilation-cache folder
+(cold, then warm: the second loads the compiled programs). The process is stopped once both
+moments have passed (``--finish`` lets it run to the end).
 
 Usage::
 
@@ -16,36 +18,63 @@ from __future__ import annotations
 
 import argparse
 import os
+import pty
+import re
+import select
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+PROGRESS = re.compile(rb"(\d[\d,]*)/[\d,]+ steps")
 
-def first_chunk_seconds(argv: list[str], out: Path, finish: bool, limit: float) -> float | None:
+
+def first_progress_seconds(
+    argv: list[str], out: Path, finish: bool, limit: float
+) -> tuple[float | None, float | None, str]:
+    """(seconds to the first nonzero progress line, seconds to the first metrics.csv, the
+    output's tail) of one launch."""
+    leader, follower = pty.openpty()
     start = time.perf_counter()
     proc = subprocess.Popen(
         [sys.executable, "-m", "fper_jax.train", *argv, f"out={out}"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+        stdout=follower,
+        stderr=follower,
+        env=dict(os.environ, COLUMNS="120"),
     )
-    seconds = None
+    os.close(follower)
+    progress = metrics = None
+    output = b""
     try:
-        while time.perf_counter() - start < limit and proc.poll() is None:
-            if (out / "metrics.csv").exists():
-                seconds = time.perf_counter() - start
+        while time.perf_counter() - start < limit:
+            ready, _, _ = select.select([leader], [], [], 0.05)
+            if ready:
+                try:
+                    chunk = os.read(leader, 65536)
+                except OSError:  # the process closed the terminal
+                    chunk = b""
+                if not chunk and proc.poll() is not None:
+                    break
+                output = (output + chunk)[-20000:]
+                if progress is None and any(
+                    int(m.group(1).replace(b",", b"")) > 0 for m in PROGRESS.finditer(output)
+                ):
+                    progress = time.perf_counter() - start
+            if metrics is None and (out / "metrics.csv").exists():
+                metrics = time.perf_counter() - start
+            if progress is not None and metrics is not None and not finish:
                 break
-            time.sleep(0.2)
-        if seconds is None and (out / "metrics.csv").exists():
-            seconds = time.perf_counter() - start
-        if finish:
-            proc.wait()
+            if proc.poll() is not None and not ready:
+                break
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.wait()
-    return seconds
+        proc.wait()
+        os.close(leader)
+    tail = re.sub(rb"\x1b\[[0-9;?]*[A-Za-z]", b"", output).decode(errors="replace")
+    return progress, metrics, tail[-600:]
 
 
 def main() -> None:
@@ -62,11 +91,17 @@ def main() -> None:
     print(f"load before: {os.getloadavg()[0]:.2f}")
     for i in range(args.launches):
         argv = [*args.argv, f"compile_cache={cache}"]
-        seconds = first_chunk_seconds(argv, root / f"run{i}", args.finish, args.limit)
-        shown = "did not finish a chunk" if seconds is None else f"{seconds:.1f} s"
-        print(
-            f"launch {i + 1}: first chunk after {shown} (load {os.getloadavg()[0]:.2f})", flush=True
+        progress, metrics, tail = first_progress_seconds(
+            argv, root / f"run{i}", args.finish, args.limit
         )
+        shown = ["none" if s is None else f"{s:.1f} s" for s in (progress, metrics)]
+        print(
+            f"launch {i + 1}: first progress line after {shown[0]}, first chunk with its "
+            f"evaluation (metrics.csv) after {shown[1]} (load {os.getloadavg()[0]:.2f})",
+            flush=True,
+        )
+        if progress is None:
+            print(tail, flush=True)
 
 
 if __name__ == "__main__":
