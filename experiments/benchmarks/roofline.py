@@ -131,15 +131,41 @@ def null_env(spec: EnvSpec) -> Env:
     return Env(spec=spec, reset=reset, step=step)
 
 
-def use_target_copy(kind: str) -> None:
-    """``branch``: the library's `copy_when_due`; ``select``: the old per-update select of both
-    networks (for before/after measurements only; patched into the DQN module)."""
-    if kind == "select":
+def use_dqn_paths(target_copy: str = "branch", online_forward: str = "when-double") -> None:
+    """Which DQN code paths to compile, for before/after measurements (patched into the DQN
+    module; the library's paths are the defaults).
+
+    ``target_copy``: ``branch`` (`agents.base.copy_when_due`) or ``select``: the old select of
+    both networks at every update. ``online_forward``: ``when-double``
+    (`agents.base.computed_where_any`: the online net's forward on s_t only where some run is
+    Double DQN) or ``always``: the old forward at every update.
+    """
+    if target_copy == "select":
         dueling_dqn.copy_when_due = lambda due, source, current, axis_name=None: (
             agent_base.select_tree(due, source, current)
         )
     else:
         dueling_dqn.copy_when_due = agent_base.copy_when_due
+    if online_forward == "always":
+        dueling_dqn.computed_where_any = lambda pred, compute, axis_name=None: compute()
+    else:
+        dueling_dqn.computed_where_any = agent_base.computed_where_any
+
+
+def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
+    """``--target-copy`` and ``--online-forward`` (see `use_dqn_paths`)."""
+    parser.add_argument(
+        "--target-copy",
+        choices=("branch", "select"),
+        default="branch",
+        help="DQN target copy: the library's branch, or the old per-update select",
+    )
+    parser.add_argument(
+        "--online-forward",
+        choices=("when-double", "always"),
+        default="when-double",
+        help="DQN online forward on s_t: only where some run is Double DQN, or the old always",
+    )
 
 
 def sweep_program(runs: int, chunk: int):
@@ -261,8 +287,13 @@ def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
         counts[opcode] += 1
         if opcode in ("conditional", "while", "call"):
             subs = called(
-                rest, "branch_computations", "true_computation", "false_computation", "body",
-                "condition", "to_apply",
+                rest,
+                "branch_computations",
+                "true_computation",
+                "false_computation",
+                "body",
+                "condition",
+                "to_apply",
             )
             for sub in subs:
                 counts.update(count_kernels(computations, sub))
@@ -280,7 +311,10 @@ def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
     agent = loop.make_agent(config, env.spec, axis)
     hp = HParams.create(TracedConfig(), VARIANT, MU)
     example = Transition(
-        jnp.zeros(OBS_DIM), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), bool),
+        jnp.zeros(OBS_DIM),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros(()),
+        jnp.zeros((), bool),
         jnp.zeros(OBS_DIM),
     )
     key = jax.random.PRNGKey(0)
@@ -288,8 +322,11 @@ def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
     buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example))
     env_state, obs = jax.eval_shape(env.reset, key)
     batch = Transition(
-        jnp.zeros((BATCH, OBS_DIM)), jnp.zeros(BATCH, jnp.int32), jnp.zeros(BATCH),
-        jnp.zeros(BATCH, bool), jnp.zeros((BATCH, OBS_DIM)),
+        jnp.zeros((BATCH, OBS_DIM)),
+        jnp.zeros(BATCH, jnp.int32),
+        jnp.zeros(BATCH),
+        jnp.zeros(BATCH, bool),
+        jnp.zeros((BATCH, OBS_DIM)),
     )
 
     def learn(state, batch, weights, hp):
@@ -339,25 +376,27 @@ def dense_shapes() -> list[tuple[int, int]]:
     return [*torso, (HIDDEN[-1], 1), (HIDDEN[-1], NUM_ACTIONS)]
 
 
-def by_hand(target_copy: str) -> dict[str, float]:
+def by_hand(target_copy: str, online_forward: str) -> dict[str, float]:
     """Bytes and FLOPs of one learner update of one run, from the parameter count.
 
-    Parameter passes (P = 4 bytes x parameters): forward of the online net on s_{t-1} and on
-    s_t (2 reads: two calls), target net on s_t (1), backward (1 read of the weights for the
-    input gradients, 1 write of the gradients), RMSprop (read g, ν, θ; write ν, θ: 5), and the
-    target copy: a select at every update (read both nets, write one: 3) or a branch due every
-    ``TARGET_PERIOD`` updates (3 / period). Activations: every layer's output of B samples is
-    written once and read once per forward (3 forwards) and again in the backward (x2 for the
-    online pass on s_{t-1}). FLOPs: 2 x MACs per sample per forward; backward 2x a forward.
+    Parameter passes (P = 4 bytes x parameters): forward of the online net on s_{t-1} (1 read)
+    and, unless skipped (no Double DQN run), on s_t (1), target net on s_t (1), backward (1
+    read of the weights for the input gradients, 1 write of the gradients), RMSprop (read g,
+    ν, θ; write ν, θ: 5), and the target copy: a select at every update (read both nets, write
+    one: 3) or a branch due every ``TARGET_PERIOD`` updates (3 / period). Activations: every
+    layer's output of B samples is written once and read once per forward (2 or 3) and again in
+    the backward (counted as two forwards). FLOPs: 2 x MACs per sample per forward; the
+    backward is 2x a forward.
     """
     n_params = sum(i * o + o for i, o in dense_shapes())
     macs = sum(i * o for i, o in dense_shapes())
     activations = sum(o for _, o in dense_shapes())
     copy_passes = 3.0 if target_copy == "select" else 3.0 / TARGET_PERIOD
-    passes = {"forwards": 3.0, "backward": 2.0, "optimizer": 5.0, "target copy": copy_passes}
+    forwards = 3.0 if online_forward == "always" else 2.0
+    passes = {"forwards": forwards, "backward": 2.0, "optimizer": 5.0, "target copy": copy_passes}
     param_bytes = n_params * F32
-    activation_bytes = BATCH * activations * F32 * 2 * (3 + 2)
-    flops = BATCH * 2 * macs * (3 + 2)
+    activation_bytes = BATCH * activations * F32 * 2 * (forwards + 2)
+    flops = BATCH * 2 * macs * (forwards + 2)
     return {
         "params": n_params,
         "param_bytes": param_bytes,
@@ -430,12 +469,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--widths", default="1,64,1024", help="comma list of run counts R")
     p.add_argument("--chunk", type=int, default=500, help="train steps per block (eval_every)")
-    p.add_argument(
-        "--target-copy",
-        choices=("branch", "select"),
-        default="branch",
-        help="DQN target copy: the library's branch, or the old per-update select",
-    )
+    add_dqn_path_args(p)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--hlo-dir", default=None, help="write each width's optimized HLO here")
     args = p.parse_args(argv)
@@ -446,21 +480,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    use_target_copy(args.target_copy)
+    use_dqn_paths(args.target_copy, args.online_forward)
     print("# Roofline of the CartPole DQN train step\n")
     for line in common.machine_lines():
         print(line)
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
-        f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}"
+        f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
+        f"{args.online_forward}"
     )
-    hand = by_hand(args.target_copy)
+    hand = by_hand(args.target_copy, args.online_forward)
     print(
         f"\nBy hand, one update of one run: {hand['params']:,} parameters "
         f"({hand['param_bytes'] / 1e3:,.1f} kB fp32); "
-        + ", ".join(
-            f"{k[6:]} {v / 1e6:.3f} MB" for k, v in hand.items() if k.startswith("bytes ")
-        )
+        + ", ".join(f"{k[6:]} {v / 1e6:.3f} MB" for k, v in hand.items() if k.startswith("bytes "))
         + f"; total {hand['bytes'] / 1e6:.3f} MB and {hand['flops'] / 1e6:.2f} MFLOP."
     )
     results = []
@@ -473,6 +506,7 @@ def main(argv: list[str] | None = None) -> None:
                 "backend": jax.default_backend(),
                 "devices": [str(d) for d in jax.devices()],
                 "target_copy": args.target_copy,
+                "online_forward": args.online_forward,
                 "by_hand_per_run_update": hand,
                 "widths": results,
             }

@@ -109,16 +109,24 @@ def select_tree(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
 
+def any_run(pred: jax.Array, axis_name: str | None = None) -> jax.Array:
+    """[] bool ``pred`` or, with ``axis_name`` (the name of an enclosing ``vmap`` over runs),
+    "``pred`` holds for some run of the batch" (a ``psum``): unbatched either way where ``pred``
+    is, so a ``lax.cond`` on it stays a branch under the ``vmap`` instead of a select."""
+    if axis_name is None:
+        return pred
+    return jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
+
+
 def copy_when_due(due: jax.Array, source: Any, current: Any, axis_name: str | None = None) -> Any:
     """``source`` where ``due``, else ``current`` (e.g. DQN's hard target copy), with the copy
     in a ``lax.cond`` that runs only on steps where some run is due.
 
     The cond's predicate must be unbatched, or ``vmap`` turns the cond into a select that reads
     both trees at every step: ``due`` itself when ``learn`` runs unbatched (run width 1), or,
-    with ``axis_name`` (the name of an enclosing ``vmap`` over runs), "some run of the batch is
-    due" (a ``psum``); inside the branch each run still picks by its own ``due``, so runs with
-    different schedules stay exact. Under a ``vmap`` without ``axis_name`` this is a select, as
-    `select_tree` is.
+    with ``axis_name`` (the name of an enclosing ``vmap`` over runs), `any_run`; inside the
+    branch each run still picks by its own ``due``, so runs with different schedules stay
+    exact. Under a ``vmap`` without ``axis_name`` this is a select, as `select_tree` is.
 
     Args:
       due: [] bool, this run's copy is due.
@@ -128,10 +136,22 @@ def copy_when_due(due: jax.Array, source: Any, current: Any, axis_name: str | No
     Returns:
       The new ``current``: bit-equal to ``source`` where due, to ``current`` elsewhere.
     """
-    any_due = due
-    if axis_name is not None:
-        any_due = jax.lax.psum(due.astype(jnp.int32), axis_name) > 0
-    return jax.lax.cond(any_due, lambda: select_tree(due, source, current), lambda: current)
+    return jax.lax.cond(
+        any_run(due, axis_name), lambda: select_tree(due, source, current), lambda: current
+    )
+
+
+def computed_where_any(
+    pred: jax.Array, compute: Callable[[], Any], axis_name: str | None = None
+) -> Any:
+    """``compute()`` where some run of the batch has ``pred`` (`any_run`), else zeros of its
+    shapes: for a value only the runs with ``pred`` use (Double DQN's online argmax on s_t), so a
+    sweep with no such run skips it. Values are bit-equal to ``compute()`` wherever used."""
+
+    def zeros():
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
+
+    return jax.lax.cond(any_run(pred, axis_name), compute, zeros)
 
 
 def soft_update(online: Any, target: Any, tau: jax.Array) -> Any:

@@ -24,6 +24,7 @@ from fper_jax.agents.base import (
     check_layer_sizes,
     check_obs_shape,
     check_positive_int,
+    computed_where_any,
     copy_when_due,
     loss_step,
     make_optimizer,
@@ -82,7 +83,9 @@ def make_agent(
       huber_delta: None for the squared TD loss (default), else the Huber threshold.
       axis_name: the name of the ``vmap`` over runs that ``learn`` is called under, if any: the
         target copy then runs only on updates where some run of the batch is due
-        (`base.copy_when_due`), not as a select of both networks at every update.
+        (`base.copy_when_due`), not as a select of both networks at every update, and the
+        online net's forward pass on s_t only where some run uses Double DQN
+        (`base.computed_where_any`).
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -132,10 +135,8 @@ def make_agent(
         take_random = jax.random.uniform(k_coin, batch_shape) < epsilon
         return jnp.where(take_random, random_action, greedy)
 
-    def loss_fn(params, target_params, batch: Transition, weights, hp: AgentHParams):
+    def loss_fn(params, batch: Transition, weights, q_t_target, q_t_online, hp: AgentHParams):
         q_tm1 = network.apply(params, batch.obs)
-        q_t_online = jax.lax.stop_gradient(network.apply(params, batch.next_obs))
-        q_t_target = network.apply(target_params, batch.next_obs)
         td_error = jax.vmap(dqn_td_error, in_axes=(0, 0, 0, 0, 0, 0, None))(
             q_tm1,
             batch.action,
@@ -153,15 +154,22 @@ def make_agent(
     ) -> tuple[DQNState, jax.Array, dict[str, jax.Array]]:
         chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
         tx = make_optimizer(optimizer, hp.lr)
+        # The bootstrap side of Eq. (8) carries no gradient: computed outside the loss, and the
+        # online net's Q(s_t, ·) only where some run of the batch uses Double DQN's argmax.
+        q_t_target = network.apply(state.target_params, batch.next_obs)
+        q_t_online = computed_where_any(
+            hp.double, lambda: network.apply(state.params, batch.next_obs), axis_name
+        )
         params, opt_state, loss, (td_error, q_taken) = loss_step(
             tx,
             loss_fn,
             state.params,
             state.opt_state,
             hp.lr,
-            state.target_params,
             batch,
             weights,
+            q_t_target,
+            q_t_online,
             hp,
         )
         update_count = state.update_count + 1

@@ -135,3 +135,42 @@ def test_sweep_target_equals_online_at_due_updates_and_holds_otherwise(run_width
             assert not leaves_equal(agent.params, previous.params).any()
         previous = agent
     assert copies == 3  # updates 3, 6 and 9 of the 10 done by step 12
+
+
+@pytest.mark.parametrize("doubles", [(True, False, True), (False, False, False)])
+def test_double_dqn_branch_gives_equation_8_per_run_under_a_named_vmap(doubles):
+    """The online forward pass on s_t runs only where some run of the batch is Double DQN
+    (`base.computed_where_any`); each run's δ is still its own Eq. (8), plain or Double."""
+    agent = dueling_dqn.make_agent(
+        OBS_SHAPE, 2, torso=(16, 8), target_period=PERIOD, axis_name=AXIS
+    )
+    n_runs = len(doubles)
+    states, hps, batches = stacked_states(agent, n_runs, [0] * n_runs)
+    # Target nets unlike the online nets (scaled, not shifted, so argmaxes differ).
+    states = states.replace(target_params=jax.tree.map(lambda x: -2.0 * x, states.params))
+    hps = hps.replace(double=jnp.asarray(doubles), gamma=jnp.full(n_runs, 0.9))
+    learn = jax.jit(jax.vmap(agent.learn, axis_name=AXIS))
+    _, td, _ = learn(states, batches, jnp.ones((n_runs, BATCH)), hps)
+    net = dueling_dqn.DuelingQNetwork((16, 8), 2, 1)
+    rows = np.arange(BATCH)
+    for r, double in enumerate(doubles):
+        params = jax.tree.map(lambda x, r=r: x[r], states.params)
+        target = jax.tree.map(lambda x, r=r: x[r], states.target_params)
+        obs, next_obs = batches.obs[r], batches.next_obs[r]
+        q_tm1 = np.asarray(net.apply(params, obs))
+        q_t_target = np.asarray(net.apply(target, next_obs))
+        pick = np.asarray(net.apply(params if double else target, next_obs)).argmax(-1)
+        expected = (
+            np.asarray(batches.reward[r])
+            + 0.9 * q_t_target[rows, pick]
+            - q_tm1[rows, np.asarray(batches.action[r])]
+        )
+        np.testing.assert_allclose(td[r], expected, rtol=1e-5, atol=1e-6)
+    if any(doubles):  # the Double and plain targets differ on this batch
+        plain = np.asarray(net.apply(target, next_obs)).max(-1)
+        assert not np.allclose(q_t_target[rows, pick], plain)
+
+
+def test_no_double_run_skips_the_online_forward_on_s_t():
+    # Two conditionals under the named vmap: the target copy and the Double DQN forward.
+    assert hlo_of_vmapped_learn(AXIS).count(" conditional(") == 2
