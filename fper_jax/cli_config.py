@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import math
 import re
 import typing
 from collections.abc import Mapping, Sequence
@@ -20,8 +19,15 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from fper_jax import envs, presets
-from fper_jax.config import VARIANTS, TrainConfig
-from fper_jax.loop import RunSpec, sweep_specs
+from fper_jax.config import (
+    VARIANTS,
+    RunSpec,
+    TracedConfig,
+    TrainConfig,
+    help_of,
+    setting,
+    sweep_specs,
+)
 
 CONFIG_FILE = "config.yaml"
 # Keys that change how fast a run goes, not what it computes: `resume=` accepts them.
@@ -44,120 +50,113 @@ class UsageError(ValueError):
     """Bad command-line input: a one-line message for the user, exit status 2."""
 
 
-def _train_fields() -> list[tuple[str, Any, dataclasses.Field]]:
-    """`TrainConfig`'s fields as command-line keys (tuples become lists for OmegaConf)."""
-    hints = typing.get_type_hints(TrainConfig)
-    fields = []
-    for f in dataclasses.fields(TrainConfig):
-        if f.name in ("env", "mu"):  # the CLI's own env and mu (a grid) come first
-            continue
-        kind, default = hints[f.name], f.default
-        if typing.get_origin(kind) is tuple:
-            kind, default = list[typing.get_args(kind)[0]], list(default)
-        value = (
-            dataclasses.field(default_factory=lambda d=default: list(d))
-            if isinstance(default, list)
-            else dataclasses.field(default=default)
-        )
-        fields.append((f.name, kind, value))
-    return fields
+def _field(cls: type, name: str) -> dataclasses.Field:
+    return next(f for f in dataclasses.fields(cls) if f.name == name)
 
 
-CliConfig = dataclasses.make_dataclass(
-    "CliConfig",
-    [
-        ("env", str, dataclasses.field(default="cartpole")),
-        (
-            "variant",
-            list[str],
-            dataclasses.field(default_factory=lambda: ["per", "cer", "fper_lp"]),
+_MU_TYPE = "a number or a list of numbers [a,b]"
+
+
+_OWN = (  # the command line's own keys; the training settings follow (`fields`)
+    ("env", str, setting("cartpole", help_of(_field(TrainConfig, "env")))),
+    (
+        "variant",
+        list[str],
+        setting(
+            ["per", "cer", "fper_lp"],
+            "replay variant(s), a list is a grid: " + ", ".join(VARIANTS),
+            "a variant name or a list [a,b]",
         ),
-        ("mu", list[float], dataclasses.field(default_factory=lambda: [0.9])),
-        ("seed", int, dataclasses.field(default=0)),
-        ("seeds", int, dataclasses.field(default=PAPER_SEEDS)),
-        ("budget", str, dataclasses.field(default="auto")),
-        ("out", str | None, dataclasses.field(default=None)),
-        ("resume", str | None, dataclasses.field(default=None)),
-        ("checkpoint_every", int, dataclasses.field(default=0)),
-        ("devices", int, dataclasses.field(default=0)),
-        ("compile_cache", str, dataclasses.field(default="auto")),
-        *_train_fields(),
-    ],
+    ),
+    ("mu", list[float], setting([0.9], help_of(_field(TracedConfig, "mu")), _MU_TYPE)),
+    ("seed", int, setting(0, "first seed")),
+    ("seeds", int, setting(PAPER_SEEDS, "number of seeds: runs seed .. seed+seeds-1")),
+    (
+        "budget",
+        str,
+        setting(
+            "auto",
+            "auto (without total_steps: quick on cartpole, and on halfcheetah/ant on a CPU; "
+            "else paper), quick, paper",
+        ),
+    ),
+    (
+        "out",
+        str | None,
+        setting(
+            None, "run folder (default runs/<env>-<YYYYmmdd-HHMMSS>); must not exist", "a path"
+        ),
+    ),
+    (
+        "resume",
+        str | None,
+        setting(
+            None,
+            "run folder to continue from its last checkpoint (other keys: host_workers only)",
+            "a path",
+        ),
+    ),
+    (
+        "checkpoint_every",
+        int,
+        setting(0, "env steps per chunk and checkpoint (0: about a tenth of the run)"),
+    ),
+    (
+        "devices",
+        int,
+        setting(0, "local devices to shard the runs axis over (0: all); bridged envs use one"),
+    ),
+    (
+        "compile_cache",
+        str,
+        setting(
+            "auto",
+            "folder of JAX's persistent compilation cache (auto: ~/.cache/fper_jax/jax, none: off)",
+        ),
+    ),
 )
-CliConfig.__doc__ = """Every command-line key: the CLI's own, then every `TrainConfig` field (so
-a new training setting is a key at once). Defaults are CartPole's; the chosen preset's replace
-them."""
+_TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "env")
+_TRACED_KEYS = tuple(f.name for f in dataclasses.fields(TracedConfig) if f.name != "mu")
 
 
-HELP: dict[str, str] = {
-    "env": "preset (cartpole, lunarlander, halfcheetah, ant) or gym:<gymnasium id>",
-    "variant": "replay variant(s), a list is a grid: " + ", ".join(VARIANTS),
-    "mu": "freshness factor(s) in (0, 1] for fper/fper_lp, a list is a grid",
-    "seed": "first seed",
-    "seeds": "number of seeds: runs seed .. seed+seeds-1",
-    "budget": "auto (without total_steps: quick on cartpole, and on halfcheetah/ant on a CPU; "
-    "else paper), quick, paper",
-    "out": "run folder (default runs/<env>-<YYYYmmdd-HHMMSS>); must not exist",
-    "resume": "run folder to continue from its last checkpoint (other keys: host_workers only)",
-    "checkpoint_every": "env steps per chunk and checkpoint (0: about a tenth of the run)",
-    "devices": "local devices to shard the runs axis over (0: all); bridged envs use one",
-    "compile_cache": "folder of JAX's persistent compilation cache (auto: "
-    "~/.cache/fper_jax/jax, none: off)",
-    "agent": "dueling_dqn, ddpg or td3",
-    "total_steps": "env steps per run (a multiple of eval_every)",
-    "eval_every": "env steps between evaluations",
-    "eval_episodes": "greedy episodes per evaluation",
-    "batch_size": "replay batch size (<= capacity)",
-    "capacity": "replay buffer size",
-    "learning_starts": "env steps before the first gradient update",
-    "hidden": "layer widths, e.g. [512,128]",
-    "target_period": "learner updates between target copies (DQN)",
-    "eps_decay_steps": "env steps of the linear epsilon decay (DQN)",
-    "random_steps": "env steps of uniform random actions (DDPG/TD3)",
-    "policy_delay": "TD3 learner updates per actor update",
-    "optimizer": "rmsprop or adam",
-    "huber_delta": "Huber loss threshold, null for a squared TD loss",
-    "threshold": "eval return defining steps to threshold",
-    "host_workers": "worker processes stepping a gym: env's host envs (0: in this process)",
-    "mjx_ls_iterations": "MJX line-search cap for halfcheetah/ant (preset: 8 / 4; null: "
-    "brax's own, 50 / 4)",
-    "mjx_iterations": "MJX Newton-iteration cap for halfcheetah/ant (null: brax's own, 4 / 1)",
-    "run_width": "runs vmapped together per device; W>=1: a run's result does not depend on "
-    "its sweep, 0: all in one batch, fastest (null: 1 on CPU, else 0)",
-    "lr": "learning rate",
-    "gamma": "discount",
-    "tau": "soft target update rate (DDPG/TD3)",
-    "eps_start": "initial exploration epsilon (DQN)",
-    "eps_end": "final exploration epsilon (DQN)",
-    "noise": "Gaussian exploration noise (DDPG/TD3)",
-    "policy_noise": "TD3 target policy noise",
-    "noise_clip": "TD3 target noise clip",
-    "double": "Double DQN targets (true/false)",
-    "alpha": "priority exponent",
-    "beta0": "initial importance-sampling exponent, annealed to 1",
-    "anneal_beta": "anneal beta from beta0 to 1 over total_steps (false: fixed at beta0)",
-    "priority_eps": "priority epsilon added to |td|",
-}
+def _schema_fields() -> list[tuple[str, Any, dataclasses.Field]]:
+    """The settings' fields as command-line keys, help included (tuples become lists)."""
+    rows = list(_OWN)
+    for cls, names in ((TrainConfig, _TRAIN_KEYS), (TracedConfig, _TRACED_KEYS)):
+        hints = typing.get_type_hints(cls)
+        for name in names:
+            f, kind = _field(cls, name), hints[name]
+            default = f.default
+            if typing.get_origin(kind) is tuple:
+                kind, default = list[typing.get_args(kind)[0]], list(default)
+            rows.append((name, kind, dataclasses.field(default=default, metadata=f.metadata)))
+    # list defaults need factories in a dataclass
+    return [
+        (name, kind, _with_factory(f)) if isinstance(f.default, list) else (name, kind, f)
+        for name, kind, f in rows
+    ]
+
+
+def _with_factory(f: dataclasses.Field) -> dataclasses.Field:
+    default = f.default
+    return dataclasses.field(default_factory=lambda: list(default), metadata=f.metadata)
+
+
+CliConfig = dataclasses.make_dataclass("CliConfig", _schema_fields())
+CliConfig.__doc__ = """Every command-line key: the CLI's own, then every `TrainConfig` and
+`TracedConfig` field (so a new setting is a key at once). Defaults are CartPole's; the chosen
+preset's replace them."""
+
 KEYS = tuple(f.name for f in dataclasses.fields(CliConfig))
-assert set(HELP) == set(KEYS), f"keys without help: {set(KEYS) ^ set(HELP)}"
+HELP: dict[str, str] = {f.name: help_of(f) for f in dataclasses.fields(CliConfig)}
 LIST_KEYS = ("variant", "mu", "hidden")
-_TYPE_NAMES = {
-    "variant": "a variant name or a list [a,b]",
-    "mu": "a number or a list of numbers [a,b]",
-    "hidden": "an integer or a list of integers [a,b]",
-    "out": "a path",
-    "resume": "a path",
-    "huber_delta": "a number or null",
-    "mjx_ls_iterations": "an integer or null",
-    "mjx_iterations": "an integer or null",
-    "run_width": "an integer or null",
-}
-_TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "mu"))
+_FIELDS = {f.name: f for f in dataclasses.fields(CliConfig)}
 
 
 def _type_name(key: str) -> str:
-    if key in _TYPE_NAMES:
-        return _TYPE_NAMES[key]
+    type_name = _FIELDS[key].metadata.get("type_name")
+    if type_name is not None:
+        return type_name
     value = getattr(CliConfig(), key)
     if isinstance(value, bool):
         return "true or false"
@@ -170,6 +169,7 @@ class Plan:
 
     settings: Mapping[str, Any]  # every key of CliConfig, resolved; written to config.yaml
     config: TrainConfig
+    traced: TracedConfig  # the traced defaults; each run's mu comes from its spec
     specs: tuple[RunSpec, ...]
     chunk_steps: int  # env steps per compiled call, checkpoint and progress update
     out: Path
@@ -219,7 +219,7 @@ def _typed(key: str, value: Any, raw: Any = None) -> Any:
         raise UsageError(f"bad value {shown!r} for {key}; expected {_type_name(key)}") from None
 
 
-def env_preset(env: str) -> tuple[str, TrainConfig]:
+def env_preset(env: str) -> tuple[str, presets.Preset]:
     """(preset name, preset) for an env argument; ``gym:<id>`` picks by its action space."""
     if env in presets.PRESETS:
         return env, presets.PRESETS[env]
@@ -230,10 +230,11 @@ def env_preset(env: str) -> tuple[str, TrainConfig]:
         except ValueError as e:
             raise UsageError(str(e).splitlines()[0]) from None
         name = "cartpole" if spec.is_discrete else "halfcheetah"
-        preset = dataclasses.replace(
-            presets.PRESETS[name], env=env, mjx_ls_iterations=None, mjx_iterations=None
+        base = presets.PRESETS[name]
+        config = dataclasses.replace(
+            base.config, env=env, mjx_ls_iterations=None, mjx_iterations=None
         )
-        return name, preset
+        return name, dataclasses.replace(base, config=config)
     raise UsageError(
         f"unknown env {env!r}; allowed: {', '.join(presets.PRESETS)}, {prefix}<gymnasium id>"
     )
@@ -241,30 +242,23 @@ def env_preset(env: str) -> tuple[str, TrainConfig]:
 
 def preset_defaults(env: str) -> dict[str, Any]:
     """The CliConfig defaults for ``env``: its preset, paper variants, five seeds."""
-    name, preset = env_preset(env)
-    train = {k: getattr(preset, k) for k in _TRAIN_KEYS}
-    train["hidden"] = list(preset.hidden)
+    _, preset = env_preset(env)
+    values = {k: getattr(preset.config, k) for k in _TRAIN_KEYS}
+    values.update({k: getattr(preset.traced, k) for k in _TRACED_KEYS})
+    values["hidden"] = list(preset.config.hidden)
     base = dataclasses.asdict(CliConfig())
     return {
         **base,
-        **train,
+        **values,
         "env": env,
-        "variant": list(presets.PAPER_VARIANTS[name]),
-        "mu": [preset.mu],
+        "variant": list(preset.variants),
+        "mu": [preset.traced.mu],
     }
 
 
 def is_bridged(env: str) -> bool:
     """Whether ``env`` runs through the host-side gymnasium bridge."""
     return envs.ALIASES.get(env, env).startswith(envs.GYM_PREFIX)
-
-
-def _check_positive(name: str, value: float, upper: float | None = None, zero_ok=False) -> None:
-    low_ok = value >= 0 if zero_ok else value > 0
-    if not (math.isfinite(value) and low_ok and (upper is None or value <= upper)):
-        low = "[0" if zero_ok else "(0"
-        allowed = f"{low}, {upper}]" if upper is not None else f"{low}, inf)"
-        raise UsageError(f"{name}={value!r} is not allowed; expected a number in {allowed}")
 
 
 def _slug(env: str) -> str:
@@ -293,7 +287,16 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
     Nothing is written and nothing is compiled here. With ``resume=<folder>`` the settings
     come from ``<folder>/config.yaml`` and no other key may be given.
     """
-    overrides = parse_overrides(argv)
+    return plan_of(parse_overrides(argv), now)
+
+
+def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) -> Plan:
+    """`resolve` for ``{key: value}`` settings already parsed (Python values: lists, numbers,
+    strings, None); the same checks and errors as the command line's."""
+    unknown = [k for k in overrides if k not in KEYS]
+    if unknown:
+        raise UsageError(f"unknown key {unknown[0]!r}; known keys: {', '.join(KEYS)}")
+    overrides = dict(overrides)
     resume = "resume" in overrides
     if resume:
         others = [k for k in overrides if k not in ("resume", *SPEED_KEYS)]
@@ -337,35 +340,12 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
         raise UsageError(f"seeds={cli.seeds} is not allowed; expected an integer >= 1")
     if cli.seed < 0 or cli.seed + cli.seeds > 2**31:
         raise UsageError(f"seed={cli.seed} is not allowed; expected 0 <= seed < 2**31 - seeds")
-    if not cli.variant or len(set(cli.variant)) != len(cli.variant):
-        raise UsageError(f"variant={cli.variant} must be a non-empty list without repeats")
-    for variant in cli.variant:
-        if variant not in VARIANTS:
-            raise UsageError(f"unknown variant {variant!r}; allowed: {', '.join(VARIANTS)}")
-    if not cli.mu or len(set(cli.mu)) != len(cli.mu):
-        raise UsageError(f"mu={cli.mu} must be a non-empty list without repeats")
-    for mu in cli.mu:
-        if not (math.isfinite(mu) and 0.0 < mu <= 1.0):
-            raise UsageError(f"mu={mu!r} is not allowed; expected a number in (0, 1]")
-    _check_positive("lr", cli.lr)
-    _check_positive("gamma", cli.gamma, 1.0, zero_ok=True)
-    _check_positive("tau", cli.tau, 1.0)
-    _check_positive("alpha", cli.alpha, zero_ok=True)
-    _check_positive("beta0", cli.beta0, 1.0, zero_ok=True)
-    _check_positive("priority_eps", cli.priority_eps)
-    _check_positive("eps_start", cli.eps_start, 1.0, zero_ok=True)
-    _check_positive("eps_end", cli.eps_end, 1.0, zero_ok=True)
-    for name in ("noise", "policy_noise", "noise_clip"):
-        _check_positive(name, getattr(cli, name), zero_ok=True)
-    if not cli.hidden or any(h < 1 for h in cli.hidden):
-        raise UsageError(f"hidden={cli.hidden} is not allowed; expected a list of integers >= 1")
-    if cli.optimizer not in ("rmsprop", "adam"):
-        raise UsageError(f"optimizer={cli.optimizer!r} is not allowed; expected rmsprop or adam")
-
-    train = {k: getattr(cli, k) for k in _TRAIN_KEYS}
-    train["hidden"] = tuple(cli.hidden)
+    seeds = range(cli.seed, cli.seed + cli.seeds)
     try:
-        config = TrainConfig(env=env, mu=cli.mu[0], **train).validate()
+        specs = tuple(sweep_specs(cli.variant, cli.mu, seeds))
+        traced = TracedConfig(mu=cli.mu[0], **{k: getattr(cli, k) for k in _TRACED_KEYS})
+        train = {k: getattr(cli, k) for k in _TRAIN_KEYS}
+        config = TrainConfig(env=env, **{**train, "hidden": tuple(cli.hidden)})
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -410,13 +390,12 @@ def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
         raise UsageError(
             f"out={cli.out!r} already exists; pass resume={cli.out} to continue it, or another out"
         )
-    seeds = range(cli.seed, cli.seed + cli.seeds)
-    specs = tuple(sweep_specs(cli.variant, cli.mu, seeds))
     settings = dataclasses.asdict(cli)
     settings["resume"] = None
     return Plan(
         settings=settings,
         config=config,
+        traced=traced,
         specs=specs,
         chunk_steps=chunk,
         out=out,

@@ -1,27 +1,32 @@
-"""Static training configuration and traced hyperparameters.
+"""Every setting of a training run, in one place, in plain Python (nothing here imports jax).
 
-`TrainConfig` fixes shapes and code structure (env, networks, capacity, batch, step counts):
-changing one recompiles. `HParams` holds everything a user may sweep as traced arrays, so a
-stack of them is ``vmap``ped over runs in one program. `VARIANTS` names the paper's replay
-settings as values of those traced flags.
+- `TrainConfig`: the static setting (env, agent, shapes, step counts); changing one recompiles.
+- `TracedConfig`: the traced hyperparameters' values (learning rate, γ, α, β0, μ, ...); a sweep
+  stacks one `fper_jax.hparams.HParams` per run from them, so they vary across runs of one
+  compiled program.
+- `VARIANTS`: the paper's replay settings as values of the buffer's traced flags.
+- `RunSpec` / `sweep_specs`: the runs of a sweep (variant × μ × seeds).
+
+Each field carries its help text (``metadata["help"]``); the command line's schema, ``--help``
+and its OmegaConf structured config are generated from these dataclasses
+(`fper_jax.cli_config`). Each dataclass checks itself when it is made and raises
+``ValueError`` with one line naming the value and what is allowed.
 """
 
 from __future__ import annotations
 
 import dataclasses
-
-import jax
-import jax.numpy as jnp
-from flax import struct
-
-from fper_jax.agents.base import AgentHParams
-from fper_jax.envs.brax import BRAX_NAMES
-from fper_jax.replay import ReplayHParams, make_hparams
+import math
+from collections.abc import Sequence
+from typing import Any
 
 AGENTS = ("dueling_dqn", "ddpg", "td3")
+OPTIMIZERS = ("rmsprop", "adam")
+MJX_ENVS = ("halfcheetah", "ant")  # the envs the mjx_* solver caps apply to
 
-# Replay flags per variant. mu is only used by the fper variants; the others run with mu = 1.
-# pointer_rule (default "td", the paper's): what the lifetime pointer evicts by.
+# Replay flags per variant: the paper's five settings and two of ours. mu is used by the
+# "fresh" variants only; the others run with mu = 1 (`variant_mu`). pointer_rule (default
+# "td", the paper's): what the lifetime pointer evicts by.
 VARIANTS: dict[str, dict[str, bool | str]] = {
     "uniform": dict(prioritized=False, combined=False, lifetime_pointer=False, fresh=False),
     "per": dict(prioritized=True, combined=False, lifetime_pointer=False, fresh=False),
@@ -35,171 +40,203 @@ VARIANTS: dict[str, dict[str, bool | str]] = {
 }
 
 
+def setting(default: Any, help: str, type_name: str | None = None) -> Any:
+    """A dataclass field with its help text (and, optionally, how errors name its type)."""
+    metadata = {"help": help} if type_name is None else {"help": help, "type_name": type_name}
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def help_of(field: dataclasses.Field) -> str:
+    return field.metadata["help"]
+
+
+def _check_int(name: str, value: Any, low: int, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(
+            f"{name} must be an int >= {low}{' or None' if none_ok else ''}, got {value!r}"
+        )
+
+
+def check_number(
+    name: str, value: float, upper: float | None = None, zero_ok: bool = False
+) -> None:
+    """``value`` finite, in (0, upper] ((0 or [0, upper] with ``zero_ok``); else ValueError."""
+    low_ok = value >= 0 if zero_ok else value > 0
+    if not (math.isfinite(value) and low_ok and (upper is None or value <= upper)):
+        low = "[0" if zero_ok else "(0"
+        allowed = f"{low}, {upper:g}]" if upper is not None else f"{low}, inf)"
+        raise ValueError(f"{name}={value!r} is not allowed; expected a number in {allowed}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """One training setting. Static fields shape the program; the rest are traced defaults.
+    """The static setting of a run: it shapes the compiled program. Defaults: CartPole, the
+    paper's Section 5.1 where it says, ours (commented) where it does not."""
 
-    Static:
-      env: environment name (`fper_jax.envs.names()`).
-      agent: one of `AGENTS`.
-      total_steps: env steps per run; beta anneals to 1 over them.
-      eval_every: env steps between evaluations (total_steps must be a multiple of it).
-      eval_episodes: greedy episodes per evaluation (paper: 10).
-      batch_size, capacity: replay batch B and buffer size N.
-      learning_starts: env steps before the first gradient update.
-      hidden: layer widths (DQN torso; DDPG/TD3 actor and critic).
-      target_period: learner updates between hard target copies (DQN).
-      eps_decay_steps: env steps of the linear epsilon decay (DQN).
-      random_steps: env steps of uniform random actions (DDPG/TD3).
-      policy_delay: TD3's learner updates per actor update.
-      optimizer: "rmsprop" or "adam".
-      huber_delta: None for a squared TD loss, else the Huber threshold.
-      threshold: eval return whose first crossing defines "steps to threshold".
-      host_workers: worker processes stepping a bridged (gym:) env's host envs, for the training
-        and the evaluation env each; 0 steps them in this process. Changes speed, not results.
-      mjx_ls_iterations, mjx_iterations: halfcheetah / ant on MJX: the constraint solver's
-        line-search and Newton-iteration caps (None: the env's own, i.e. brax's stock solver;
-        see `envs.brax.make_brax_env`). Caps the solver never reaches change speed and the
-        float32 rounding of the physics only.
-      run_width: runs vmapped together per device in a sweep (`fper_jax.sharding`): W >= 1
-        maps groups of W, so a run's result does not depend on its sweep; 0 vmaps a device's
-        runs in one batch (fastest); None: 1 on CPU, 0 elsewhere and for bridged envs.
-    Traced defaults (overridable per run through `HParams`):
-      lr, gamma, tau, eps_start, eps_end, noise, policy_noise, noise_clip, double, alpha,
-      beta0, anneal_beta, priority_eps, mu.
-    """
+    env: str = setting(
+        "cartpole", "preset (cartpole, lunarlander, halfcheetah, ant) or gym:<gymnasium id>"
+    )
+    agent: str = setting("dueling_dqn", "dueling_dqn, ddpg or td3")
+    total_steps: int = setting(50_000, "env steps per run (a multiple of eval_every)")
+    eval_every: int = setting(1_000, "env steps between evaluations")
+    eval_episodes: int = setting(10, "greedy episodes per evaluation")
+    batch_size: int = setting(32, "replay batch size (<= capacity)")
+    capacity: int = setting(10_000, "replay buffer size")
+    # Not in the paper: learning from step 1,000 rather than from a full buffer (Algorithm 1's
+    # "t > N"), because with N = 1e4 and a 50k budget a full-buffer start leaves CartPole too
+    # few updates.
+    learning_starts: int = setting(1_000, "env steps before the first gradient update")
+    hidden: tuple[int, ...] = setting(
+        (512, 128), "layer widths, e.g. [512,128]", "an integer or a list of integers [a,b]"
+    )
+    # Not in the paper: a hard target copy every 500 updates, the common CartPole choice.
+    target_period: int = setting(500, "learner updates between target copies (DQN)")
+    eps_decay_steps: int = setting(20_000, "env steps of the linear epsilon decay (DQN)")
+    random_steps: int = setting(10_000, "env steps of uniform random actions (DDPG/TD3)")
+    policy_delay: int = setting(2, "TD3 learner updates per actor update")
+    optimizer: str = setting("rmsprop", "rmsprop or adam")
+    huber_delta: float | None = setting(
+        None, "Huber loss threshold, null for a squared TD loss", "a number or null"
+    )
+    threshold: float = setting(300.0, "eval return defining steps to threshold")
+    host_workers: int = setting(
+        0, "worker processes stepping a gym: env's host envs (0: in this process)"
+    )
+    mjx_ls_iterations: int | None = setting(
+        None,
+        "MJX line-search cap for halfcheetah/ant (preset: 8 / 4; null: brax's own, 50 / 4)",
+        "an integer or null",
+    )
+    mjx_iterations: int | None = setting(
+        None,
+        "MJX Newton-iteration cap for halfcheetah/ant (null: brax's own, 4 / 1)",
+        "an integer or null",
+    )
+    run_width: int | None = setting(
+        None,
+        "runs vmapped together per device; W>=1: a run's result does not depend on its sweep, "
+        "0: all in one batch, fastest (null: 1 on CPU, else 0)",
+        "an integer or null",
+    )
 
-    env: str = "cartpole"
-    agent: str = "dueling_dqn"
-    total_steps: int = 50_000
-    eval_every: int = 1_000
-    eval_episodes: int = 10
-    batch_size: int = 32
-    capacity: int = 10_000
-    learning_starts: int = 1_000
-    hidden: tuple[int, ...] = (512, 128)
-    target_period: int = 500
-    eps_decay_steps: int = 20_000
-    random_steps: int = 10_000
-    policy_delay: int = 2
-    optimizer: str = "rmsprop"
-    huber_delta: float | None = None
-    threshold: float = 300.0
-    host_workers: int = 0
-    mjx_ls_iterations: int | None = None
-    mjx_iterations: int | None = None
-    run_width: int | None = None
-    lr: float = 5e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    eps_start: float = 1.0
-    eps_end: float = 0.1
-    noise: float = 0.1
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    double: bool = False
-    alpha: float = 0.6
-    beta0: float = 0.4
-    anneal_beta: bool = True
-    priority_eps: float = 1e-6
-    mu: float = 0.9
-
-    def validate(self) -> TrainConfig:
-        """Checks the static fields in plain Python; returns self or raises ValueError."""
+    def __post_init__(self) -> None:
         if self.agent not in AGENTS:
             raise ValueError(f"agent must be one of {AGENTS}, got {self.agent!r}")
         for name in ("total_steps", "eval_every", "eval_episodes", "batch_size", "capacity"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+            _check_int(name, getattr(self, name), 1)
         if self.batch_size > self.capacity:
             raise ValueError(f"batch_size={self.batch_size} must be <= capacity={self.capacity}")
         if self.total_steps % self.eval_every:
             raise ValueError(
                 f"total_steps={self.total_steps} must be a multiple of eval_every={self.eval_every}"
             )
-        if not 0.0 < self.mu <= 1.0:
-            raise ValueError(f"mu must be in (0, 1], got {self.mu!r}")
-        workers = self.host_workers
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-            raise ValueError(f"host_workers must be an int >= 0, got {self.host_workers!r}")
+        _check_int("host_workers", self.host_workers, 0)
         for name in ("mjx_ls_iterations", "mjx_iterations"):
-            cap = getattr(self, name)
-            if cap is None:
-                continue
-            if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
-                raise ValueError(f"{name} must be an int >= 1 or None, got {cap!r}")
-            if self.env not in BRAX_NAMES:
+            _check_int(name, getattr(self, name), 1, none_ok=True)
+            if getattr(self, name) is not None and self.env not in MJX_ENVS:
                 raise ValueError(
                     f"{name} applies to halfcheetah and ant only, not env={self.env!r}"
                 )
-        width = self.run_width
-        if width is not None and (type(width) is not int or width < 0):
-            raise ValueError(f"run_width must be an int >= 0 or None, got {width!r}")
+        _check_int("run_width", self.run_width, 0, none_ok=True)
         if self.learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {self.learning_starts!r}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"hidden={list(self.hidden)} is not allowed; expected a list of integers >= 1"
+            )
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(
+                f"optimizer={self.optimizer!r} is not allowed; expected rmsprop or adam"
+            )
+
+    def validate(self) -> TrainConfig:
+        """Returns self: a `TrainConfig` is checked when it is made (kept for old callers)."""
         return self
 
 
-@struct.dataclass
-class HParams:
-    """Everything traced in a run: replay and agent hyperparameters and the IS schedule start.
+@dataclasses.dataclass(frozen=True)
+class TracedConfig:
+    """The traced hyperparameters of a run, as Python numbers (one run's values, or a
+    preset's defaults). `fper_jax.hparams.HParams.create` turns one into arrays."""
 
-    Every leaf is a scalar array ([R] when stacked for a sweep of R runs).
-    """
+    lr: float = setting(5e-4, "learning rate")
+    gamma: float = setting(0.99, "discount")
+    tau: float = setting(0.005, "soft target update rate (DDPG/TD3)")
+    eps_start: float = setting(1.0, "initial exploration epsilon (DQN)")
+    eps_end: float = setting(0.1, "final exploration epsilon (DQN)")
+    noise: float = setting(0.1, "Gaussian exploration noise (DDPG/TD3)")
+    policy_noise: float = setting(0.2, "TD3 target policy noise")
+    noise_clip: float = setting(0.5, "TD3 target noise clip")
+    double: bool = setting(False, "Double DQN targets (true/false)")
+    # alpha, beta0: Schaul et al.'s proportional-PER values; the paper gives none.
+    alpha: float = setting(0.6, "priority exponent")
+    beta0: float = setting(0.4, "initial importance-sampling exponent, annealed to 1")
+    anneal_beta: bool = setting(
+        True, "anneal beta from beta0 to 1 over total_steps (false: fixed at beta0)"
+    )
+    priority_eps: float = setting(1e-6, "priority epsilon added to |td|")
+    mu: float = setting(0.9, "freshness factor(s) in (0, 1] for fper/fper_lp, a list is a grid")
 
-    replay: ReplayHParams
-    agent: AgentHParams
-    beta0: jax.Array  # [] float32, IS exponent at step 0, annealed linearly to 1
-    anneal_beta: jax.Array  # [] bool, anneal beta to 1 over total_steps (else fixed at beta0)
+    def __post_init__(self) -> None:
+        check_number("lr", self.lr)
+        check_number("gamma", self.gamma, 1.0, zero_ok=True)
+        check_number("tau", self.tau, 1.0)
+        check_number("alpha", self.alpha, zero_ok=True)
+        check_number("beta0", self.beta0, 1.0, zero_ok=True)
+        check_number("priority_eps", self.priority_eps)
+        check_number("eps_start", self.eps_start, 1.0, zero_ok=True)
+        check_number("eps_end", self.eps_end, 1.0, zero_ok=True)
+        for name in ("noise", "policy_noise", "noise_clip"):
+            check_number(name, getattr(self, name), zero_ok=True)
+        check_number("mu", self.mu, 1.0)
 
 
-def make_run_hparams(config: TrainConfig, variant: str, mu: float | None = None) -> HParams:
-    """Traced hyperparameters of one run of ``variant`` (one of `VARIANTS`).
-
-    Args:
-      config: the training setting (traced defaults come from it).
-      variant: replay variant name.
-      mu: freshness factor for the fper variants (default ``config.mu``); ignored (1.0) for
-        the others, so PER is exactly Eq. (9).
-
-    Returns:
-      ``HParams`` with scalar leaves.
-    """
+def variant_flags(variant: str) -> dict[str, bool | str]:
+    """The replay flags of ``variant``; ValueError naming the known ones."""
     if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
-    flags = VARIANTS[variant]
-    mu = config.mu if mu is None else mu
-    if not 0.0 < mu <= 1.0:
-        raise ValueError(f"mu must be in (0, 1], got {mu!r}")
-    replay_hp = make_hparams(
-        mu=mu if flags["fresh"] else 1.0,
-        alpha=config.alpha,
-        eps=config.priority_eps,
-        prioritized=flags["prioritized"],
-        combined=flags["combined"],
-        lifetime_pointer=flags["lifetime_pointer"],
-        pointer_rule=flags.get("pointer_rule", "td"),
-    )
-    agent_hp = AgentHParams.create(
-        lr=config.lr,
-        gamma=config.gamma,
-        tau=config.tau,
-        eps_start=config.eps_start,
-        eps_end=config.eps_end,
-        noise=config.noise,
-        policy_noise=config.policy_noise,
-        noise_clip=config.noise_clip,
-        double=config.double,
-    )
-    return HParams(
-        replay=replay_hp,
-        agent=agent_hp,
-        beta0=jnp.asarray(config.beta0, jnp.float32),
-        anneal_beta=jnp.asarray(config.anneal_beta, bool),
-    )
+        raise ValueError(f"unknown variant {variant!r}; allowed: {', '.join(VARIANTS)}")
+    return VARIANTS[variant]
 
 
-def stack(trees: list) -> object:
-    """Stacks a list of same-structure pytrees along a new leading runs axis."""
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+def variant_mu(variant: str, mu: float) -> float:
+    """The μ a run of ``variant`` uses: ``mu`` for the fresh variants, 1 for the others (so
+    PER is exactly Eq. 9)."""
+    return float(mu) if variant_flags(variant)["fresh"] else 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Which run of a sweep: replay variant, freshness factor and seed."""
+
+    variant: str
+    mu: float
+    seed: int
+
+
+def sweep_specs(
+    variants: Sequence[str], mus: Sequence[float], seeds: Sequence[int]
+) -> list[RunSpec]:
+    """The flat runs axis: variants × mu × seeds, in that order.
+
+    Variants that do not use mu (uniform, per, cer, per_lp) appear once per seed with mu = 1,
+    so a grid over mu does not repeat identical runs. Raises ValueError for an empty or
+    repeating list, an unknown variant or a mu outside (0, 1].
+    """
+    variants, mus = list(variants), list(mus)
+    if not variants or len(set(variants)) != len(variants):
+        raise ValueError(f"variant={variants} must be a non-empty list without repeats")
+    for variant in variants:
+        variant_flags(variant)
+    if not mus or len(set(mus)) != len(mus):
+        raise ValueError(f"mu={mus} must be a non-empty list without repeats")
+    for mu in mus:
+        if not (math.isfinite(mu) and 0.0 < mu <= 1.0):
+            raise ValueError(f"mu={mu!r} is not allowed; expected a number in (0, 1]")
+    specs = []
+    for variant in variants:
+        variant_mus = mus if VARIANTS[variant]["fresh"] else (1.0,)
+        for mu in variant_mus:
+            specs.extend(RunSpec(variant, variant_mu(variant, mu), int(seed)) for seed in seeds)
+    return specs

@@ -9,8 +9,7 @@ seeds × mu × variants in one program; at a run width W >= 1 (`make_sweep`,
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -21,8 +20,12 @@ from jax.sharding import Mesh
 from fper_jax import envs, replay, sharding
 from fper_jax.agents import ddpg, dueling_dqn, td3
 from fper_jax.agents.base import Agent, Transition
-from fper_jax.config import VARIANTS, HParams, TrainConfig, make_run_hparams, stack
+from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (RunSpec, sweep_specs)
 from fper_jax.envs.base import step_reset_where_done
+from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (sweep_inputs)
+
+# RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
+# imports above keep them importable from here.
 
 
 @struct.dataclass
@@ -299,40 +302,6 @@ def make_train(
         return ts, rows
 
     return init, run
-
-
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-    """Which run of a sweep: replay variant, freshness factor and seed."""
-
-    variant: str
-    mu: float
-    seed: int
-
-
-def sweep_specs(
-    variants: Sequence[str], mus: Sequence[float], seeds: Sequence[int]
-) -> list[RunSpec]:
-    """The flat runs axis: variants × mu × seeds, in that order.
-
-    Variants that do not use mu (uniform, per, cer) appear once per seed with mu = 1.0, so a
-    grid over mu does not repeat identical runs.
-    """
-    specs = []
-    for variant in variants:
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
-        variant_mus = mus if VARIANTS[variant]["fresh"] else (1.0,)
-        for mu in variant_mus:
-            specs.extend(RunSpec(variant, float(mu), int(seed)) for seed in seeds)
-    return specs
-
-
-def sweep_inputs(config: TrainConfig, specs: Sequence[RunSpec]) -> tuple[jax.Array, HParams]:
-    """Stacked [R] keys and HParams of a sweep; run i's key depends on its seed alone."""
-    keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in specs])
-    hps = stack([make_run_hparams(config, s.variant, s.mu) for s in specs])
-    return keys, hps
 
 
 def make_sweep(

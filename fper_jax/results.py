@@ -292,3 +292,32 @@ def read_metrics_csv(path: str | os.PathLike) -> list[RunCurve]:
 def write_summary(path: str | os.PathLike, summary: dict[str, Any]) -> None:
     """Writes ``summary.json`` (atomically; non-finite numbers must already be None)."""
     _write_atomic(Path(path), json.dumps(summary, indent=2, allow_nan=False) + "\n")
+
+
+@dataclasses.dataclass(frozen=True)
+class Results:
+    """A finished (or partly run) sweep as Python objects: what `fper_jax.train.run` returns.
+
+    ``runs``: one `RunCurve` per run, in the sweep's order (variant × mu × seed);
+    ``summary``: the ``summary.json`` dict (per-run and per-variant results);
+    ``settings``: every key of the run, as in ``config.yaml``; ``out``: the run folder, or None
+    where none was kept.
+    """
+
+    runs: list[RunCurve]
+    summary: dict[str, Any]
+    settings: dict[str, Any]
+    out: Path | None
+
+
+def load(folder: str | os.PathLike) -> Results:
+    """The `Results` of a run folder (``metrics.csv``, ``summary.json``, ``config.yaml``)."""
+    import yaml
+
+    folder = Path(folder)
+    return Results(
+        runs=read_metrics_csv(folder / "metrics.csv"),
+        summary=json.loads((folder / "summary.json").read_text()),
+        settings=yaml.safe_load((folder / "config.yaml").read_text()),
+        out=folder,
+    )

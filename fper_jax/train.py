@@ -11,18 +11,22 @@ keys (``--help``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fper_jax import results
 from fper_jax.cli_config import CONFIG_FILE, Plan, UsageError, help_text, resolve
-from fper_jax.config import HParams, TrainConfig
+from fper_jax.config import TrainConfig
+
+if TYPE_CHECKING:
+    from fper_jax.hparams import HParams
 
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.csv"
@@ -157,11 +161,12 @@ def execute(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from fper_jax import loop, sharding
+    from fper_jax import sharding
+    from fper_jax.hparams import sweep_inputs
 
     config, chunk = plan.config, plan.chunk_steps
     init, run = build_sweep(plan) if sweep is None else sweep
-    keys, hps = loop.sweep_inputs(config, plan.specs)
+    keys, hps = sweep_inputs(plan.traced, plan.specs)
     if transform_hparams is not None:
         hps = transform_hparams(hps)
     n_runs = len(plan.specs)
@@ -240,6 +245,43 @@ def execute(
     if manager is not None:
         manager.close()
     return _write_outputs(plan, metrics, curves=True)
+
+
+def run(*, progress: bool = False, **settings: Any) -> results.Results:
+    """Trains a sweep from Python and returns its results: the CLI's keys as keyword arguments.
+
+    ``run(env="cartpole", variant=["per", "fper"], seeds=5, total_steps=20_000)`` is
+    ``python -m fper_jax.train env=cartpole variant=[per,fper] seeds=5 total_steps=20000``:
+    the same defaults, validation and outputs. Lists (or tuples) form the grid as on the command
+    line. With ``out=<folder>`` (or ``resume=<folder>``) the run folder is written and kept;
+    without, it is written to a temporary folder that is removed (``Results.out`` is None).
+
+    Raises:
+      ValueError (`fper_jax.cli_config.UsageError`): a bad setting, with the CLI's message.
+    """
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from fper_jax.cli_config import plan_of
+
+    values = {
+        k: list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Path) else v
+        for k, v in settings.items()
+    }
+    keep = values.get("out") is not None or values.get("resume") is not None
+    scratch = None if keep else Path(tempfile.mkdtemp(prefix="fper_jax-"))
+    try:
+        if scratch is not None:
+            values["out"] = str(scratch / "run")
+        plan = plan_of(values)
+        use_compile_cache(plan.settings["compile_cache"])
+        execute(plan, build_sweep(plan), progress=progress)
+        loaded = results.load(plan.out)
+        return dataclasses.replace(loaded, out=plan.out if keep else None)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
 
 
 def restart_host_episodes(init: Callable, state, keys, hps, step: int):

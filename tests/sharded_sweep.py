@@ -16,7 +16,7 @@ import numpy as np
 from fper_jax import loop, presets, sharding
 
 BASE = dataclasses.replace(
-    presets.CARTPOLE,
+    presets.CARTPOLE.config,
     hidden=(64, 64),  # at this width XLA:CPU's bias-gradient sum depends on the vmap width
     total_steps=300,
     eval_every=150,
@@ -40,7 +40,7 @@ def run_sweep(config, specs, n_devices: int) -> dict:
     mesh = sharding.runs_mesh(n_devices)
     n_padded = sharding.padded_size(len(specs), mesh)
     init, run = sweep_fns(config, n_devices)
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.CARTPOLE.traced, specs)
     keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
     states, metrics = run(init(keys, hps), hps, config.total_steps)
     leaf = jax.tree.leaves(states.replay)[0]

@@ -18,7 +18,7 @@ ENVS = {"halfcheetah": make_brax_env, "Pendulum-v1": make_gym_env}
 @pytest.mark.parametrize(("agent", "env_name"), [("ddpg", "halfcheetah"), ("td3", "Pendulum-v1")])
 def test_short_continuous_run_is_finite_and_learns_on_its_batches(agent, env_name):
     config = dataclasses.replace(
-        presets.HALFCHEETAH,
+        presets.HALFCHEETAH.config,
         agent=agent,
         hidden=(32, 32),
         total_steps=600,
@@ -29,7 +29,7 @@ def test_short_continuous_run_is_finite_and_learns_on_its_batches(agent, env_nam
         learning_starts=100,
     )
     specs = loop.sweep_specs(["per", "fper"], [0.98], [0])
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.HALFCHEETAH.traced, specs)
     short = dict(max_episode_steps=150)  # episodes end (truncated) inside the run
     env, eval_env = ENVS[env_name](env_name, **short), ENVS[env_name](env_name, **short)
     init, run = loop.make_sweep(config, env=env, eval_env=eval_env)
@@ -45,5 +45,6 @@ def test_short_continuous_run_is_finite_and_learns_on_its_batches(agent, env_nam
         buffer = jax.tree.map(lambda x, i=run_index: x[i], states.replay)
         replayed = buffer.count > 0
         assert replayed.sum() > 500
-        expected = mu ** buffer.count[replayed] * buffer.td_abs[replayed] + config.priority_eps
+        eps = presets.HALFCHEETAH.traced.priority_eps
+        expected = mu ** buffer.count[replayed] * buffer.td_abs[replayed] + eps
         np.testing.assert_allclose(buffer.priority[replayed], expected, rtol=1e-5)

@@ -7,9 +7,9 @@ from fper_jax import loop, presets
 
 
 def test_fper_pointer_reaches_300_on_cartpole_within_50k_steps_for_4_of_5_seeds():
-    config = presets.CARTPOLE  # paper settings: 512-128 torso, RMSprop 5e-4, B 32, N 1e4
+    config = presets.CARTPOLE.config  # paper settings: 512-128 torso, RMSprop 5e-4, B 32, N 1e4
     specs = loop.sweep_specs(["fper_lp"], [0.9], range(5))
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.CARTPOLE.traced, specs)
     init, run = loop.make_sweep(config)
     states = init(keys, hps)
     reached = np.zeros(len(specs), bool)

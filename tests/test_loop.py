@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from fper_jax import loop, presets
-from fper_jax.config import make_run_hparams
+from fper_jax.config import TracedConfig
+from fper_jax.hparams import make_run_hparams
 
 TINY = dataclasses.replace(
-    presets.CARTPOLE,
+    presets.CARTPOLE.config,
     hidden=(128, 128),  # widths at which XLA:CPU's batched reductions are run-count exact
     total_steps=600,
     eval_every=200,
@@ -30,7 +31,7 @@ def tiny_sweep():
         loop.RunSpec("fper_lp", 0.9, 0),
         loop.RunSpec("per", 1.0, 1),
     ]
-    keys, hps = loop.sweep_inputs(TINY, specs)
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
     init, run = loop.make_sweep(TINY)
     states, metrics = run(init(keys, hps), hps, TINY.total_steps)
     return specs, jax.device_get(states), jax.device_get(metrics)
@@ -58,7 +59,7 @@ def test_same_seed_same_run_and_different_seeds_differ(tiny_sweep):
 
 def test_run_in_sweep_equals_run_alone(tiny_sweep):
     specs, states, metrics = tiny_sweep
-    keys, hps = loop.sweep_inputs(TINY, specs[1:2])
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs[1:2])
     init, run = loop.make_sweep(TINY)
     state, alone = jax.device_get(run(init(keys, hps), hps, TINY.total_steps))
     np.testing.assert_array_equal(alone.eval_return[0], metrics.eval_return[1])
@@ -66,7 +67,7 @@ def test_run_in_sweep_equals_run_alone(tiny_sweep):
     np.testing.assert_array_equal(state.replay.items.action[0], states.replay.items.action[1])
     # unbatched, the same run follows the same trajectory up to float rounding
     init_one, run_one = loop.make_train(TINY)
-    hp = make_run_hparams(TINY, specs[1].variant, specs[1].mu)
+    hp = make_run_hparams(TracedConfig(), specs[1].variant, specs[1].mu)
     one = jax.jit(init_one)(jax.random.PRNGKey(specs[1].seed), hp)
     _, unbatched = jax.jit(run_one, static_argnums=2)(one, hp, TINY.eval_every)
     np.testing.assert_allclose(unbatched.loss[0], metrics.loss[1, 0], rtol=1e-4)
@@ -123,7 +124,7 @@ def test_sweep_specs_do_not_repeat_mu_free_variants():
 def test_bridged_env_sweep_evaluates_runs_whose_episodes_end_apart():
     """Bridged envs step every row each call, so evaluation cannot stop rows early."""
     config = dataclasses.replace(
-        presets.LUNARLANDER,
+        presets.LUNARLANDER.config,
         hidden=(32, 32),
         total_steps=200,
         eval_every=100,
@@ -132,7 +133,7 @@ def test_bridged_env_sweep_evaluates_runs_whose_episodes_end_apart():
         learning_starts=50,
     )
     specs = loop.sweep_specs(["per", "fper_lp"], [0.9], range(2))
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.LUNARLANDER.traced, specs)
     init, run = loop.make_sweep(config)
     _, metrics = run(init(keys, hps), hps, config.total_steps)
     eval_return = np.asarray(metrics.eval_return)
@@ -157,8 +158,8 @@ def test_freshness_metrics_follow_the_buffer(tiny_sweep):
 
 
 def test_importance_exponent_anneals_to_one_or_stays_fixed():
-    annealed = make_run_hparams(TINY, "per")
-    fixed = make_run_hparams(dataclasses.replace(TINY, anneal_beta=False), "per")
+    annealed = make_run_hparams(TracedConfig(), "per")
+    fixed = make_run_hparams(TracedConfig(anneal_beta=False), "per")
     steps = jax.numpy.asarray([0, 300, 600, 900])
     beta = jax.vmap(lambda t: loop.importance_exponent(annealed, t, 600))(steps)
     np.testing.assert_allclose(beta, [0.4, 0.7, 1.0, 1.0], rtol=1e-6)

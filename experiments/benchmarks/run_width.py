@@ -47,7 +47,7 @@ def measure(config, n_runs: int, steps: int, devices: int, seconds: float) -> di
     """First call (compile) seconds, best steps/s of later calls, and run hashes."""
     mesh = sharding.runs_mesh(devices)
     specs = loop.sweep_specs(["fper_lp"], [0.9], range(n_runs))
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.CARTPOLE.traced, specs)
     n_padded = sharding.padded_size(n_runs, mesh)
     keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
     init, run = loop.make_sweep(config, mesh=mesh)
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="folder for run_width.json / .md")
     args = parser.parse_args(argv)
     config = dataclasses.replace(
-        presets.CARTPOLE,
+        presets.CARTPOLE.config,
         hidden=tuple(int(h) for h in args.hidden.split(",")),
         learning_starts=1,
         eval_every=args.steps,

@@ -28,7 +28,7 @@ from fper_jax import loop, presets, sharding  # noqa: E402
 def time_sweep(config, n_runs: int, mesh, args) -> float:
     """Aggregate env steps/s of an ``n_runs`` sweep on ``mesh`` (None: plain vmap)."""
     specs = loop.sweep_specs(["fper_lp"], [0.9], range(n_runs))
-    keys, hps = loop.sweep_inputs(config, specs)
+    keys, hps = loop.sweep_inputs(presets.CARTPOLE.traced, specs)
     if mesh is not None:
         n_padded = sharding.padded_size(n_runs, mesh)
         keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=1.0, help="min length of a timing")
     args = parser.parse_args(argv)
     config = dataclasses.replace(
-        presets.CARTPOLE, learning_starts=1, eval_every=args.chunk, eval_episodes=1
+        presets.CARTPOLE.config, learning_starts=1, eval_every=args.chunk, eval_episodes=1
     )
     print("\n".join(["# Sharded vs plain vmap", "", *machine_lines(), ""]))
     print("| runs | plain vmap | sharded, 1 device | sharded, all devices | devices |")

@@ -67,8 +67,9 @@ import common  # noqa: E402  (this folder's shared timing helpers)
 
 from fper_jax import envs, presets, replay  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
-from fper_jax.config import TrainConfig, make_run_hparams  # noqa: E402
+from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.envs.base import Env, EnvSpec, TimeStep  # noqa: E402
+from fper_jax.hparams import make_run_hparams  # noqa: E402
 
 BATCH = 32
 CAPACITY = 10_000
@@ -100,7 +101,7 @@ class Row(NamedTuple):
 def cartpole_config(chunk: int) -> TrainConfig:
     """The paper's CartPole setting, learning from step 1, one block of ``chunk`` steps."""
     return dataclasses.replace(
-        presets.CARTPOLE,
+        presets.CARTPOLE.config,
         batch_size=BATCH,
         capacity=CAPACITY,
         eval_every=chunk,
@@ -110,10 +111,15 @@ def cartpole_config(chunk: int) -> TrainConfig:
     )
 
 
+def traced_of(config: TrainConfig) -> TracedConfig:
+    """The traced defaults of the preset ``config`` came from (CartPole's DQN or DDPG's)."""
+    return (presets.CARTPOLE if config.agent == "dueling_dqn" else presets.HALFCHEETAH).traced
+
+
 def cheetah_config(env_name: str, chunk: int) -> TrainConfig:
     """The paper's HalfCheetah DDPG setting on ``env_name``, learning from step 1."""
     return dataclasses.replace(
-        presets.HALFCHEETAH,
+        presets.HALFCHEETAH.config,
         env=env_name,
         batch_size=BATCH,
         capacity=CAPACITY,
@@ -158,7 +164,8 @@ def bench_train(
     """Steps/s of one run in a ``make_sweep`` of ``runs`` runs, ``steps`` train steps a call."""
     env = envs.make(config.env)
     init, run = loop.make_sweep(config, env=env, eval_env=null_env(env.spec))
-    keys, hps = loop.sweep_inputs(config, [loop.RunSpec(variant, mu, seed) for seed in range(runs)])
+    specs = [loop.RunSpec(variant, mu, seed) for seed in range(runs)]
+    keys, hps = loop.sweep_inputs(traced_of(config), specs)
     states = init(keys, hps)
     timing = common.time_calls(
         lambda s: run(s, hps, steps)[0], states, steps, args.seconds, repeats
@@ -207,7 +214,8 @@ def bench_baseline(task: str, args) -> float:
         config, gym_id = cheetah_config("halfcheetah", args.cheetah_steps), "HalfCheetah-v5"
         spec = envs.make("gym:HalfCheetah-v5").spec
     agent = loop.make_agent(config, spec)
-    hp = make_run_hparams(config, "per").agent  # cpprb is plain PER; learn is the same code
+    traced = traced_of(config)
+    hp = make_run_hparams(traced, "per").agent  # cpprb is plain PER; learn is the same code
     env = gym.make(gym_id)
     obs_dim = spec.obs_shape[0]
     act_spec = {"dtype": np.int32} if spec.is_discrete else {"shape": spec.action_shape[0]}
@@ -220,8 +228,8 @@ def bench_baseline(task: str, args) -> float:
             "next_obs": {"shape": obs_dim, "dtype": np.float32},
             "done": {"dtype": np.float32},
         },
-        alpha=config.alpha,
-        eps=config.priority_eps,
+        alpha=traced_of(config).alpha,
+        eps=traced_of(config).priority_eps,
     )
 
     @jax.jit
@@ -240,7 +248,7 @@ def bench_baseline(task: str, args) -> float:
     obs = np.asarray(obs, np.float32)
     agent_state = agent.init(key, jnp.asarray(obs), hp)
     state = {"agent": agent_state, "obs": obs, "key": key}
-    beta = float(config.beta0)
+    beta = float(traced_of(config).beta0)
 
     def step(i: int) -> None:
         action, state["key"] = act(state["agent"], state["obs"], state["key"], i)
@@ -262,7 +270,7 @@ def bench_baseline(task: str, args) -> float:
             s["next_obs"],
             s["weights"].astype(np.float32),
         )
-        rb.update_priorities(s["indexes"], np.abs(np.asarray(td_error)) + config.priority_eps)
+        rb.update_priorities(s["indexes"], np.abs(np.asarray(td_error)) + traced.priority_eps)
 
     return common.time_python_steps(step, args.seconds, args.repeats, calibrate=100)
 
@@ -276,7 +284,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     env = envs.make("cartpole")
     spec = env.spec
     agent = loop.make_agent(config, spec)
-    hp = make_run_hparams(config, CARTPOLE_VARIANT, CARTPOLE_MU)
+    hp = make_run_hparams(traced_of(config), CARTPOLE_VARIANT, CARTPOLE_MU)
     steps = args.chunk
     key = jax.random.PRNGKey(0)
     k_obs, k_next, k_act = jax.random.split(key, 3)

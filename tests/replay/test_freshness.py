@@ -167,10 +167,11 @@ def test_default_rule_is_the_papers():
 
 
 def test_variants_pass_the_rule():
-    from fper_jax.config import TrainConfig, make_run_hparams
+    from fper_jax.config import TracedConfig
+    from fper_jax.hparams import HParams
 
-    config = TrainConfig(env="cartpole", mu=0.9)
-    got = {v: make_run_hparams(config, v).replay for v in ("per_lp", "fper_lp", "fper_lpp")}
+    traced = TracedConfig(mu=0.9)
+    got = {v: HParams.create(traced, v).replay for v in ("per_lp", "fper_lp", "fper_lpp")}
     assert float(got["per_lp"].mu) == 1.0 and bool(got["per_lp"].lifetime_pointer)
     assert int(got["per_lp"].pointer_rule) == int(got["fper_lp"].pointer_rule) == 0
     assert float(got["fper_lpp"].mu) == pytest.approx(0.9)
