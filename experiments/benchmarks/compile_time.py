@@ -1,21 +1,28 @@
 """Where a sweep's start-up time goes: tracing + lowering vs XLA compile, per compiled program.
 
 For a CLI command (same ``key=value`` arguments as ``python -m fper_jax.train``) this builds the
-sweep exactly as the CLI does and times, for each program the CLI compiles (``init`` and one
-training chunk, which holds the training steps and the evaluation), ``jax.jit(...).lower`` and
-``.compile()`` separately, counts the optimized HLO's instructions, then runs the first chunk.
-Pass ``--no-cache`` to keep JAX's persistent compilation cache out of the measurement.
+sweep's programs as the CLI does (`fper_jax.loop.make_sweep_parts`) and times, for each program
+the CLI compiles (``init``, ``train_block``: ``eval_every`` training steps, ``evaluate``: the
+greedy evaluation after them), ``jax.jit(...).lower`` and ``.compile()`` separately, one after
+the other, and counts the optimized HLO's instructions; then the three compiled again at once in
+threads as the CLI does (`fper_jax.programs`: lowered in turn, each compiled in a thread of its
+own), with the persistent cache off. ``--fused`` also times the one-program chunk
+(``make_sweep``'s ``run``: training blocks and evaluations in one ``lax.scan``) the CLI
+compiled before. Pass ``--no-cache`` to keep JAX's persistent compilation cache out of the
+sequential measurement.
 
 Usage::
 
-    python experiments/benchmarks/compile_time.py env=halfcheetah total_steps=2000 seeds=1 \
-        eval_every=1000 variant=fper
+    python experiments/benchmarks/compile_time.py --no-cache env=halfcheetah total_steps=2000 \
+        seeds=1 eval_every=1000 variant=fper
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
+import os
 import platform
 import sys
 import time
@@ -30,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("overrides", nargs="*", help="CLI key=value arguments")
     parser.add_argument("--no-cache", action="store_true", help="disable the persistent cache")
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--fused", action="store_true", help="also time the one-program chunk")
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -41,16 +49,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from fper_jax import loop, sharding
     from fper_jax.cli_config import resolve
-    from fper_jax.train import build_sweep
 
     overrides = [*args.overrides, "out=/tmp/fper_jax-compile-time-unused"]
     plan = resolve(overrides)
     t_import = time.perf_counter() - t0
+    mesh = sharding.runs_mesh(1 if plan.bridged else int(plan.settings.get("devices", 0)))
     start = time.perf_counter()
-    init, run = build_sweep(plan)
+    parts = loop.make_sweep_parts(plan.config, mesh=mesh)
     t_build = time.perf_counter() - start
     keys, hps = loop.sweep_inputs(plan.traced, plan.specs)
-    mesh = sharding.runs_mesh(1 if plan.bridged else int(plan.settings.get("devices", 0)))
     n_padded = sharding.padded_size(len(plan.specs), mesh)
     keys, hps = sharding.put_runs(sharding.pad_runs((keys, hps), n_padded), mesh)
 
@@ -67,30 +74,60 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(dict(program=name, lower_s=t_lower, compile_s=t_compile, hlo_ops=n_ops))
         return compiled
 
-    init_c = timed("init", init, keys, hps)
+    init_c = timed("init", parts.init, keys, hps)
     start = time.perf_counter()
     states = jax.block_until_ready(init_c(keys, hps))
     t_init_run = time.perf_counter() - start
-    run_c = timed(
-        f"train chunk ({plan.chunk_steps} steps + eval)", run, states, hps, plan.chunk_steps
+    every = plan.config.eval_every
+    state_avals = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), states
     )
+    block_c = timed(f"train_block ({every} steps)", parts.train_block, states, hps)
     start = time.perf_counter()
-    jax.block_until_ready(run_c(states, hps))
-    t_chunk = time.perf_counter() - start
+    after, row, eval_inputs = jax.block_until_ready(block_c(states, hps))
+    t_block = time.perf_counter() - start
+    eval_c = timed("evaluate", parts.evaluate, eval_inputs, hps)
+    start = time.perf_counter()
+    jax.block_until_ready(eval_c(eval_inputs, hps))
+    t_eval = time.perf_counter() - start
+    if args.fused:
+        timed(
+            f"fused chunk ({plan.chunk_steps} steps + evals)",
+            parts.run,
+            after,
+            hps,
+            plan.chunk_steps,
+        )
+
+    compile_cache.disable()  # the parallel compile must not read what was just compiled
+    parts = loop.make_sweep_parts(plan.config, mesh=mesh)  # fresh jit objects, nothing cached
+    start = time.perf_counter()
+    lowered = [parts.init.lower(keys, hps)]
+    lowered.append(parts.train_block.lower(state_avals, hps))
+    lowered.append(parts.evaluate.lower(eval_inputs, hps))
+    t_lower_all = time.perf_counter() - start
+    start = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        list(pool.map(lambda low: low.compile(), lowered))
+    t_parallel = time.perf_counter() - start
 
     print(f"command: {' '.join(args.overrides)}")
     print(
         f"jax {jax.__version__}, {jax.devices()[0].device_kind}, python "
-        f"{platform.python_version()}, cache {'off' if args.no_cache else 'on'}"
+        f"{platform.python_version()}, cache {'off' if args.no_cache else 'on'}, "
+        f"load {os.getloadavg()[0]:.1f}"
     )
-    print(f"imports + resolve: {t_import:.1f} s; make_sweep (host setup): {t_build:.1f} s")
+    print(f"imports + resolve: {t_import:.1f} s; make_sweep_parts (host setup): {t_build:.1f} s")
     print("| program | trace + lower s | XLA compile s | optimized HLO instructions |")
     print("|---|---:|---:|---:|")
     for r in rows:
         print(f"| {r['program']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | {r['hlo_ops']:,} |")
-    print(f"init run: {t_init_run:.2f} s; first chunk run: {t_chunk:.1f} s")
-    total = t_import + t_build + sum(r["lower_s"] + r["compile_s"] for r in rows)
-    print(f"launch to first chunk started: {total + t_init_run:.1f} s")
+    print(f"runs: init {t_init_run:.2f} s, train block {t_block:.1f} s, evaluate {t_eval:.1f} s")
+    sequential = sum(r["compile_s"] for r in rows[:3])
+    print(
+        f"the three XLA compiles: {sequential:.1f} s one after the other, {t_parallel:.1f} s "
+        f"in three threads (after {t_lower_all:.1f} s lowering them again)"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
@@ -99,7 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                     import_s=t_import,
                     build_s=t_build,
                     init_run_s=t_init_run,
-                    chunk_s=t_chunk,
+                    block_s=t_block,
+                    eval_s=t_eval,
+                    parallel_compile_s=t_parallel,
                 ),
                 f,
                 indent=1,
