@@ -14,6 +14,7 @@ from fper_jax.envs.gym_bridge import make_gym_env
 ENVS = {"halfcheetah": make_brax_env, "Pendulum-v1": make_gym_env}
 
 
+@pytest.mark.slow  # MJX compiles for minutes on 2 cores
 @pytest.mark.usefixtures("fast_compile")
 @pytest.mark.parametrize(("agent", "env_name"), [("ddpg", "halfcheetah"), ("td3", "Pendulum-v1")])
 def test_short_continuous_run_is_finite_and_learns_on_its_batches(agent, env_name):

@@ -2,10 +2,12 @@
 
 import jax
 import numpy as np
+import pytest
 
 from fper_jax import loop, presets
 
 
+@pytest.mark.slow  # ~7 min on 2 cores; CI runs it, `-m 'not slow'` skips it locally
 def test_fper_pointer_reaches_300_on_cartpole_within_50k_steps_for_4_of_5_seeds():
     config = presets.CARTPOLE.config  # paper settings: 512-128 torso, RMSprop 5e-4, B 32, N 1e4
     specs = loop.sweep_specs(["fper_lp"], [0.9], range(5))

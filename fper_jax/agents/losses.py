@@ -11,6 +11,7 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+import optax
 
 
 def discount(gamma: jax.Array, terminated: jax.Array) -> jax.Array:
@@ -161,7 +162,5 @@ def weighted_td_loss(
     if huber_delta is None:
         per_sample = 0.5 * jnp.square(td_error)
     else:
-        abs_td = jnp.abs(td_error)
-        quadratic = jnp.minimum(abs_td, huber_delta)
-        per_sample = 0.5 * jnp.square(quadratic) + huber_delta * (abs_td - quadratic)
+        per_sample = optax.losses.huber_loss(td_error, delta=huber_delta)
     return jnp.mean(jax.lax.stop_gradient(weights) * per_sample)
