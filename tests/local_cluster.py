@@ -3,8 +3,9 @@
 Each process is ``python -m fper_jax.train <argv>`` with the standard
 ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID`` variables, a coordinator
 on a free port of 127.0.0.1 and its own forced host devices. Every process is the leader of its
-own process group; at the deadline, when one process fails, or if the caller is interrupted,
-every group still alive is killed, so no process is left behind.
+own process group; at the deadline, when one process fails, when the caller's ``stop_when``
+says so, or if the caller is interrupted, every group still alive is killed, so no process is
+left behind.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,6 +73,7 @@ def launch(
     process_ids: Sequence[int] | None = None,
     extra_env: Mapping[str, str] | None = None,
     argv_of: Mapping[int, Sequence[str]] | None = None,
+    stop_when: Callable[[], bool] | None = None,
 ) -> tuple[list[Finished], list[int]]:
     """Runs the CLI as an ``n_processes``-process job on localhost; returns each launched
     process's `Finished` (by process id) and their process-group ids (for `group_alive`).
@@ -85,6 +87,8 @@ def launch(
         peer never comes.
       extra_env: more environment variables for every process.
       argv_of: other arguments for some process ids (e.g. to make one fail).
+      stop_when: polled every 0.2 s while the job runs; once it returns True every process
+        still alive is killed (e.g. "the first checkpoint is on disk", for a resume test).
     """
     port = free_port()
     process_ids = range(n_processes) if process_ids is None else process_ids
@@ -116,7 +120,7 @@ def launch(
             deadline = time.monotonic() + timeout_s
             while any(p.poll() is None for p in processes.values()):
                 failed = any(p.poll() not in (None, 0) for p in processes.values())
-                if failed or time.monotonic() > deadline:
+                if failed or time.monotonic() > deadline or (stop_when and stop_when()):
                     break
                 time.sleep(0.2)
         finally:  # deadline, a failed process, or the caller interrupted: kill what is left

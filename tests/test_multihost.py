@@ -27,21 +27,24 @@ from tests import local_cluster
 # the CLI's tiny CartPole sweep: 2 variants x 3 seeds = 6 runs, learning from step 100
 SWEEP = [
     "env=cartpole",
-    "hidden=[32,32]",
+    "variant=[per,fper]",
+    "mu=[0.9]",
+    "seeds=3",
     "total_steps=600",
     "eval_every=200",
     "checkpoint_every=200",
+    "hidden=[32,32]",
     "capacity=300",
     "learning_starts=100",
     "eval_episodes=2",
-    "seeds=3",
-    "variant=[per,fper]",
-    "mu=[0.9]",
     "compile_cache=none",
 ]
 N_RUNS, N_EVALS = 6, 3
-# lower XLA optimisation halves the compile time; every process of every case uses it
-FAST = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PLATFORMS": "cpu"}
+# Not JAX_DISABLE_MOST_OPTIMIZATIONS, though it would halve the compile time: with it, the
+# 2-process job's losses differed from the 1-process run's in the 3rd significant digit at the
+# first evaluation after learning began (jax 0.10.2, XLA:CPU); at the default level they are
+# identical.
+FAST = {"JAX_PLATFORMS": "cpu"}
 DEADLINE_S = 600
 
 
@@ -64,6 +67,13 @@ def run_cli(argv, env_changes, timeout_s=DEADLINE_S):
         local_cluster.kill_group(process)
     assert process.returncode == 0, err[-3000:]
     return out, err
+
+
+def test_readme_shows_the_command_this_test_runs():
+    readme = " ".join((local_cluster.REPO / "README.md").read_text().replace("\\\n", " ").split())
+    command = " ".join(["python -m fper_jax.train", *SWEEP, "out=runs/two_processes"])
+    assert command in readme
+    assert "XLA_FLAGS=--xla_force_host_platform_device_count=2 " + command in readme
 
 
 @pytest.fixture(scope="module")
@@ -140,6 +150,25 @@ def test_a_missing_coordinator_is_killed_at_the_deadline(tmp_path):
     assert [(f.process_id, f.killed) for f in finished] == [(1, True)]
     assert not any(local_cluster.group_alive(g) for g in groups)
     assert not (tmp_path / "run").exists()
+
+
+def test_stop_when_kills_a_running_job(tmp_path):
+    """The hook a kill-and-resume test uses: both processes are killed, groups and all."""
+    polls = []
+    finished, groups = local_cluster.launch(
+        [*SWEEP, f"out={tmp_path / 'run'}"],
+        2,
+        2,
+        DEADLINE_S,
+        extra_env=FAST,
+        stop_when=lambda: polls.append(1) or len(polls) >= 3,
+    )
+    assert len(polls) == 3
+    assert [(f.process_id, f.killed, f.returncode) for f in finished] == [
+        (0, True, -9),
+        (1, True, -9),
+    ]
+    assert not any(local_cluster.group_alive(g) for g in groups)
 
 
 def test_a_failing_coordinator_ends_the_job(tmp_path):
