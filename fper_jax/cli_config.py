@@ -18,8 +18,10 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from fper_jax import envs, presets
+from fper_jax import presets
 from fper_jax.config import (
+    ENV_ALIASES,
+    GYM_PREFIX,
     VARIANTS,
     RunSpec,
     TracedConfig,
@@ -223,9 +225,11 @@ def env_preset(env: str) -> tuple[str, presets.Preset]:
     """(preset name, preset) for an env argument; ``gym:<id>`` picks by its action space."""
     if env in presets.PRESETS:
         return env, presets.PRESETS[env]
-    prefix = envs.GYM_PREFIX
+    prefix = GYM_PREFIX
     if env.startswith(prefix) and len(env) > len(prefix):
         try:
+            from fper_jax import envs  # builds the env: imports gymnasium and jax
+
             spec = envs.make(env).spec
         except ValueError as e:
             raise UsageError(str(e).splitlines()[0]) from None
@@ -258,7 +262,35 @@ def preset_defaults(env: str) -> dict[str, Any]:
 
 def is_bridged(env: str) -> bool:
     """Whether ``env`` runs through the host-side gymnasium bridge."""
-    return envs.ALIASES.get(env, env).startswith(envs.GYM_PREFIX)
+    return ENV_ALIASES.get(env, env).startswith(GYM_PREFIX)
+
+
+def shorten(text: str, limit: int = 120) -> str:
+    """``text`` cut to ``limit`` characters (a value echoed in a one-line error)."""
+    return text if len(text) <= limit else text[: limit - 15] + f"... ({len(text)} chars)"
+
+
+def one_line(message: str, limit: int = 120) -> str:
+    """An error message on one line, each word (e.g. an echoed value) cut to ``limit``."""
+    return " ".join(shorten(word, limit) for word in message.split())
+
+
+def _os_error(key: str, path: Path, e: OSError) -> UsageError:
+    return UsageError(f"{key}={shorten(str(path))!r}: {e.strerror or e}")
+
+
+def _exists(path: Path, key: str) -> bool:
+    try:
+        return path.exists()
+    except OSError as e:  # e.g. a name too long for the file system
+        raise _os_error(key, path, e) from None
+
+
+def _is_dir(path: Path, key: str) -> bool:
+    try:
+        return path.is_dir()
+    except OSError as e:
+        raise _os_error(key, path, e) from None
 
 
 def _slug(env: str) -> str:
@@ -305,8 +337,8 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
                 f"resume= takes no other key but {', '.join(SPEED_KEYS)} (got "
                 f"{', '.join(others)}); the run continues with its {CONFIG_FILE}"
             )
-        folder = Path(str(_typed("resume", overrides["resume"])))
-        if not folder.is_dir():
+        folder = Path(str(_typed("resume", overrides["resume"]))).expanduser()
+        if not _is_dir(folder, "resume"):
             raise UsageError(f"resume={str(folder)!r}: no such run folder")
         speed = {k: overrides[k] for k in SPEED_KEYS if k in overrides}
         overrides = _load_saved(folder)
@@ -385,8 +417,9 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
     if cli.out is None:
         stamp = (now or datetime.datetime.now()).strftime("%Y%m%d-%H%M%S")
         cli.out = str(Path("runs") / f"{_slug(env)}-{stamp}")
+    cli.out = str(Path(cli.out).expanduser())
     out = Path(cli.out)
-    if not resume and out.exists():
+    if not resume and _exists(out, "out"):
         raise UsageError(
             f"out={cli.out!r} already exists; pass resume={cli.out} to continue it, or another out"
         )

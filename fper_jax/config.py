@@ -23,6 +23,8 @@ from typing import Any
 AGENTS = ("dueling_dqn", "ddpg", "td3")
 OPTIMIZERS = ("rmsprop", "adam")
 MJX_ENVS = ("halfcheetah", "ant")  # the envs the mjx_* solver caps apply to
+GYM_PREFIX = "gym:"  # env="gym:<gymnasium id>": any gymnasium env through the host bridge
+ENV_ALIASES = {"lunarlander": "gym:LunarLander-v3"}
 
 # Replay flags per variant: the paper's five settings and two of ours. mu is used by the
 # "fresh" variants only; the others run with mu = 1 (`variant_mu`). pointer_rule (default
@@ -50,6 +52,9 @@ def help_of(field: dataclasses.Field) -> str:
     return field.metadata["help"]
 
 
+INT32_MAX = 2**31 - 1  # step counters, slots and episode counts are int32 on the device
+
+
 def _check_int(name: str, value: Any, low: int, none_ok: bool = False) -> None:
     if value is None and none_ok:
         return
@@ -57,6 +62,8 @@ def _check_int(name: str, value: Any, low: int, none_ok: bool = False) -> None:
         raise ValueError(
             f"{name} must be an int >= {low}{' or None' if none_ok else ''}, got {value!r}"
         )
+    if value > INT32_MAX:
+        raise ValueError(f"{name}={value} is not allowed; expected at most 2**31 - 1 (int32)")
 
 
 def check_number(
@@ -140,9 +147,16 @@ class TrainConfig:
                     f"{name} applies to halfcheetah and ant only, not env={self.env!r}"
                 )
         _check_int("run_width", self.run_width, 0, none_ok=True)
-        if self.learning_starts < 1:
-            raise ValueError(f"learning_starts must be >= 1, got {self.learning_starts!r}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
+        for name in ("learning_starts", "target_period", "eps_decay_steps", "policy_delay"):
+            _check_int(name, getattr(self, name), 1)
+        _check_int("random_steps", self.random_steps, 0)
+        if not math.isfinite(self.threshold):
+            raise ValueError(
+                f"threshold={self.threshold!r} is not allowed; expected a finite number"
+            )
+        if self.huber_delta is not None:
+            check_number("huber_delta", self.huber_delta)
+        if not self.hidden or any(not 1 <= h <= INT32_MAX for h in self.hidden):
             raise ValueError(
                 f"hidden={list(self.hidden)} is not allowed; expected a list of integers >= 1"
             )
@@ -183,7 +197,7 @@ class TracedConfig:
         check_number("lr", self.lr)
         check_number("gamma", self.gamma, 1.0, zero_ok=True)
         check_number("tau", self.tau, 1.0)
-        check_number("alpha", self.alpha, zero_ok=True)
+        check_number("alpha", self.alpha, 1.0, zero_ok=True)  # 0: uniform, 1: fully by |δ|
         check_number("beta0", self.beta0, 1.0, zero_ok=True)
         check_number("priority_eps", self.priority_eps)
         check_number("eps_start", self.eps_start, 1.0, zero_ok=True)

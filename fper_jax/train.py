@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from fper_jax import results
-from fper_jax.cli_config import CONFIG_FILE, Plan, UsageError, help_text, resolve
+from fper_jax.cli_config import CONFIG_FILE, Plan, UsageError, help_text, one_line, resolve
 from fper_jax.config import TrainConfig
 
 if TYPE_CHECKING:
@@ -379,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         use_compile_cache(plan.settings["compile_cache"])
         sweep = build_sweep(plan)
     except UsageError as e:
-        print("error: " + " ".join(str(e).split()), file=sys.stderr)
+        print("error: " + one_line(str(e)), file=sys.stderr)
         return 2
     try:
         summary = execute(plan, sweep)

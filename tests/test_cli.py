@@ -172,6 +172,13 @@ BAD = {
     "mjx_ls_iterations on cartpole": ["mjx_ls_iterations=8"],
     "zero mjx_ls_iterations": ["env=halfcheetah", "mjx_ls_iterations=0"],
     "resume missing folder": ["resume=does-not-exist"],
+    "total_steps above int32": ["total_steps=3000000000", "eval_every=1000000000"],
+    "capacity above int32": ["capacity=2147483648"],
+    "threshold nan": ["threshold=nan"],
+    "alpha above one": ["alpha=1e30"],
+    "negative huber_delta": ["huber_delta=-1"],
+    "out name too long": ["out=" + "x" * 300],
+    "resume name too long": ["resume=" + "y" * 300],
 }
 
 
@@ -195,6 +202,14 @@ def test_bad_input_names_value_and_allowed(tmp_path, monkeypatch):
     assert "pong" in err and "cartpole" in err and "gym:<gymnasium id>" in err
     err = run_main(["variant=nope"])[2]
     assert "nope" in err and "fper_lp" in err
+
+
+def test_long_values_are_cut_and_home_is_expanded(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    err = run_main(["variant=" + "v" * 100_000])[2]
+    assert len(err) < 400 and "... (100003 chars)" in err  # the word is the quoted value + ";"
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert str(resolve(["out=~/runs/a"]).out) == str(tmp_path / "runs" / "a")
 
 
 def test_existing_out_without_resume(tmp_path):

@@ -6,11 +6,10 @@ Names: "cartpole" (native JAX CartPole-v1), "halfcheetah" and "ant" (brax, MJX b
 
 from __future__ import annotations
 
+from fper_jax.config import ENV_ALIASES as ALIASES
+from fper_jax.config import GYM_PREFIX
 from fper_jax.envs.base import Env, EnvSpec, TimeStep
 from fper_jax.envs.brax import BRAX_NAMES
-
-ALIASES = {"lunarlander": "gym:LunarLander-v3"}
-GYM_PREFIX = "gym:"
 
 __all__ = ["Env", "EnvSpec", "TimeStep", "make", "names"]
 
