@@ -177,6 +177,25 @@ class Plan:
     out: Path
     resume: bool
     bridged: bool  # host-side gymnasium env: one device; resume starts new episodes
+    header: str = ""  # what was chosen for the env, for the progress display
+
+
+_AGENT_NAMES = {"dueling_dqn": "Dueling DQN", "ddpg": "DDPG", "td3": "TD3"}
+
+
+def _header(env: str, preset_name: str, config: TrainConfig, threshold_given: bool) -> str:
+    """E.g. "gym:Acrobot-v1: discrete, Dueling DQN preset, threshold -100 from the env spec"."""
+    gym = env.startswith(GYM_PREFIX)
+    kind = ("discrete, " if preset_name == "cartpole" else "continuous, ") if gym else ""
+    preset = f"{_AGENT_NAMES[presets.PRESETS[preset_name].config.agent]} preset"
+    if config.agent != presets.PRESETS[preset_name].config.agent:
+        preset += f", agent {_AGENT_NAMES[config.agent]}"
+    if config.threshold is None:
+        threshold = "no threshold" + ("" if threshold_given else " (the env spec has none)")
+    else:
+        source = "" if threshold_given or not gym else " from the env spec"
+        threshold = f"threshold {config.threshold:g}{source}"
+    return f"{env}: {kind}{preset}, {threshold}"
 
 
 def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
@@ -233,10 +252,17 @@ def env_preset(env: str) -> tuple[str, presets.Preset]:
             spec = envs.make(env).spec
         except ValueError as e:
             raise UsageError(str(e).splitlines()[0]) from None
+        import gymnasium
+
         name = "cartpole" if spec.is_discrete else "halfcheetah"
         base = presets.PRESETS[name]
+        threshold = gymnasium.spec(env[len(prefix) :]).reward_threshold
         config = dataclasses.replace(
-            base.config, env=env, mjx_ls_iterations=None, mjx_iterations=None
+            base.config,
+            env=env,
+            mjx_ls_iterations=None,
+            mjx_iterations=None,
+            threshold=None if threshold is None else float(threshold),
         )
         return name, dataclasses.replace(base, config=config)
     raise UsageError(
@@ -434,6 +460,7 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
         out=out,
         resume=resume,
         bridged=is_bridged(env),
+        header=_header(env, env_preset(env)[0], config, "threshold" in overrides),
     )
 
 

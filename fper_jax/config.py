@@ -107,7 +107,12 @@ class TrainConfig:
     huber_delta: float | None = setting(
         None, "Huber loss threshold, null for a squared TD loss", "a number or null"
     )
-    threshold: float = setting(300.0, "eval return defining steps to threshold")
+    threshold: float | None = setting(
+        300.0,
+        "eval return defining steps to threshold (gym: ids: the env spec's reward_threshold; "
+        "null: none)",
+        "a number or null",
+    )
     host_workers: int = setting(
         0, "worker processes stepping a gym: env's host envs (0: in this process)"
     )
@@ -150,7 +155,7 @@ class TrainConfig:
         for name in ("learning_starts", "target_period", "eps_decay_steps", "policy_delay"):
             _check_int(name, getattr(self, name), 1)
         _check_int("random_steps", self.random_steps, 0)
-        if not math.isfinite(self.threshold):
+        if self.threshold is not None and not math.isfinite(self.threshold):
             raise ValueError(
                 f"threshold={self.threshold!r} is not allowed; expected a finite number"
             )

@@ -102,9 +102,12 @@ def statuses(run: RunCurve) -> list[str]:
 
 
 def steps_to_threshold(
-    steps: Sequence[int], returns: Sequence[float], threshold: float
+    steps: Sequence[int], returns: Sequence[float], threshold: float | None
 ) -> int | None:
-    """Env steps of the first evaluation at or above ``threshold``, or None if none is."""
+    """Env steps of the first evaluation at or above ``threshold``, or None if none is (or
+    there is no threshold)."""
+    if threshold is None:
+        return None
     for step, value in zip(steps, returns, strict=True):
         if value >= threshold:
             return int(step)
@@ -116,7 +119,7 @@ def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def run_summary(run: RunCurve, threshold: float) -> dict[str, Any]:
+def run_summary(run: RunCurve, threshold: float | None) -> dict[str, Any]:
     """One run's entry of ``summary.json``.
 
     ``final_return`` is the last evaluation's return (None if not finite), also for a diverged
@@ -192,7 +195,7 @@ def variant_summary(run_summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def summarize(env: str, threshold: float, runs: Sequence[RunCurve]) -> dict[str, Any]:
+def summarize(env: str, threshold: float | None, runs: Sequence[RunCurve]) -> dict[str, Any]:
     """The ``summary.json`` dict of a list of runs.
 
     ``{"env", "threshold", "runs": [run_summary ...], "variants": {label: variant_summary}}``.
@@ -200,7 +203,7 @@ def summarize(env: str, threshold: float, runs: Sequence[RunCurve]) -> dict[str,
     per_run = {id(run): run_summary(run, threshold) for run in runs}
     return {
         "env": env,
-        "threshold": float(threshold),
+        "threshold": None if threshold is None else float(threshold),
         "runs": [per_run[id(run)] for run in runs],
         "variants": {
             label: variant_summary([per_run[id(run)] for run in group])

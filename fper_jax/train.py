@@ -319,11 +319,9 @@ def print_table(summary: dict[str, Any], plan: Plan) -> None:
     from rich.table import Table
 
     config = plan.config
-    table = Table(
-        title=(
-            f"{config.env}: {config.total_steps:,} steps per run, threshold {config.threshold:g}"
-        )
-    )
+    judged = config.threshold is not None
+    threshold = f"threshold {config.threshold:g}" if judged else "no threshold"
+    table = Table(title=f"{config.env}: {config.total_steps:,} steps per run, {threshold}")
     for column in ("variant", "mu", "runs", "final return", "median steps to thr.", "reached"):
         table.add_column(column, justify="left" if column == "variant" else "right")
     table.add_column("diverged", justify="right")
@@ -336,8 +334,8 @@ def print_table(summary: dict[str, Any], plan: Plan) -> None:
             f"{v['mu']:g}",
             str(v["n"]),
             final,
-            "-" if median is None else f"{median:,.0f}",
-            f"{v['n_reached']}/{v['n']}",
+            "n/a" if not judged else "-" if median is None else f"{median:,.0f}",
+            f"{v['n_reached']}/{v['n']}" if judged else "n/a",
             str(v["n_diverged"]),
         )
     console = Console()
@@ -376,6 +374,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         plan = resolve(argv)
+        print(plan.header, file=sys.stderr)
         use_compile_cache(plan.settings["compile_cache"])
         sweep = build_sweep(plan)
     except UsageError as e:
