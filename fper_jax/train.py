@@ -374,9 +374,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         plan = resolve(argv)
-        print(plan.header, file=sys.stderr)
         use_compile_cache(plan.settings["compile_cache"])
         sweep = build_sweep(plan)
+        print(plan.header, file=sys.stderr)  # after the last UsageError of the setup
     except UsageError as e:
         print("error: " + one_line(str(e)), file=sys.stderr)
         return 2
