@@ -280,6 +280,7 @@ def _restore_step(
     except _DamagedError:
         raise
     except Exception as e:  # orbax / tensorstore errors of a truncated or missing file
+        _quiet_closed_loop()
         if jax.process_count() > 1:
             _all_agree(False)
         raise _DamagedError(_reason(e)) from None
@@ -406,6 +407,25 @@ def _set_aside(manager, steps: list[int]) -> None:
             shutil.move(str(folder / str(step)), str(target))
     _sync("fper_jax: damaged checkpoints moved")
     manager.reload()
+
+
+def _quiet_closed_loop() -> None:
+    """After a failed orbax restore, its event loop is closed while tensorstore callbacks are
+    still pending; each later prints "Exception ignored ... RuntimeError: Event loop is
+    closed" with a traceback (through `sys.unraisablehook`, at any moment up to the exit).
+    This installs a hook that drops exactly that error and passes every other one on."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_fper_jax_quiet", False):
+        return
+
+    def hook(unraisable) -> None:
+        error = unraisable.exc_value
+        if isinstance(error, RuntimeError) and str(error) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._fper_jax_quiet = True
+    sys.unraisablehook = hook
 
 
 def _print_err(message: str) -> None:

@@ -3,6 +3,8 @@ fallback to the newest intact one, the config and process-count checks, old-form
 
 import json
 import shutil
+import sys
+import types
 from pathlib import Path
 
 import jax
@@ -267,3 +269,17 @@ def test_old_format_restores(tmp_path, mesh):
     warnings = []
     assert_restored(restore(tmp_path, mesh, warnings=warnings), 100)
     assert "300" not in warnings[0] and "200: " in warnings[0]
+
+
+def test_closed_loop_noise_is_dropped_and_other_errors_pass(monkeypatch):
+    """After a failed restore, orbax's late callbacks on its closed event loop would print a
+    traceback; only that one error is dropped."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    checkpoints._quiet_closed_loop()
+    checkpoints._quiet_closed_loop()  # installed once
+    closed = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
+    other = types.SimpleNamespace(exc_value=RuntimeError("something else"))
+    sys.unraisablehook(closed)
+    sys.unraisablehook(other)
+    assert seen == [other]

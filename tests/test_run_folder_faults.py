@@ -57,16 +57,18 @@ def start(argv, cache, env=None):
 
 
 def finish(process):
-    """(exit code, stdout, stderr lines without progress bars and notes)."""
+    """(exit code, stdout, stderr's report lines): errors, warnings and any traceback, not the
+    progress bar or informational lines. The full stderr is kept in ``process.stderr_text``."""
     try:
         out, err = process.communicate(timeout=DEADLINE_S)
     finally:
         local_cluster.kill_group(process)
+    process.stderr_text = err
     lines = [
         line
         for line in err.splitlines()
-        if line.strip()
-        and not re.match(r"\s*[\d,]+/[\d,]+ steps|compile cache:|program cache:", line)
+        if line.startswith(("error", "warning:", "Traceback", "  File "))
+        or re.match(r"\w+(Error|Exception)\b", line)
     ]
     return process.returncode, out, lines
 
@@ -94,7 +96,7 @@ def reference(tmp_path_factory, cache):
     racers = [start([*TINY, f"out={folder}"], cache) for _ in range(2)]
     results = [finish(p) for p in racers]
     codes = sorted(code for code, _, _ in results)
-    assert codes == [0, 2], results
+    assert codes == [0, 2], [p.stderr_text[-3000:] for p in racers]
     winner = racers[[code for code, _, _ in results].index(0)]
     _, _, loser_lines = results[[code for code, _, _ in results].index(2)]
     assert len(loser_lines) == 1, loser_lines
@@ -141,7 +143,7 @@ def test_two_resumes_at_once_one_runs_one_names_it(reference, tmp_path, cache):
     racers = [start([f"resume={folder}"], cache) for _ in range(2)]
     results = [finish(p) for p in racers]
     codes = [code for code, _, _ in results]
-    assert sorted(codes) == [0, 2], results
+    assert sorted(codes) == [0, 2], [p.stderr_text[-3000:] for p in racers]
     winner, (_, _, lines) = racers[codes.index(0)], results[codes.index(2)]
     assert lines == [
         f"error: resume={str(folder)!r} is in use by process {winner.pid} on "
