@@ -7,6 +7,9 @@
   it calls ``jax.distributed.initialize`` with them, so the same command runs on every host.
   On CPU the processes' collectives go through gloo (``jax_cpu_collectives_implementation``,
   the default in jax 0.10 and 0.11; set here so that a changed default does not break it).
+  JAX aborts a process whose coordinator does not answer within 300 s, and the other
+  processes when one is lost (at once for process 0, after a 100 s heartbeat timeout for the
+  others); `exit_job` lets a process that stops on bad input go without waiting for them.
 - **The CPU's cores**: the program's CPU backend gets one host device per core
   (``jax_num_cpu_devices``, which only the CPU backend reads), so that ``devices=0`` (all, the
   default) splits the runs over the cores. A user's own ``--xla_force_host_platform_device_count``
