@@ -172,8 +172,9 @@ def test_stop_when_kills_a_running_job(tmp_path):
 
 
 def test_a_failing_coordinator_ends_the_job(tmp_path):
-    """Process 0 stops on bad input right after joining: it exits 2 at once (no shutdown
-    barrier) and the job ends long before the deadline, no process left behind."""
+    """Process 0 stops on bad input: it exits 2 at once, one line (no shutdown barrier after
+    joining, if it joined), and the job ends long before the deadline, no process left
+    behind."""
     argv = [*SWEEP, f"out={tmp_path / 'run'}"]
     bad = [*(a for a in argv if not a.startswith("mu=")), "mu=[1.5]"]
     finished, groups = local_cluster.launch(
