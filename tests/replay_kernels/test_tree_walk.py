@@ -1,0 +1,67 @@
+"""The Pallas sample walk (interpret mode) against the pure-JAX `sum_tree.find_prefix_sum`:
+the same leaf for every target, bit for bit, on random trees of several shapes, and the
+sampling law of a numpy prefix-sum search."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fper_jax.replay import sum_tree
+from fper_jax.replay_kernels import find_prefix_sum
+
+BATCH = 64
+
+
+def random_tree(capacity, branching, seed, fill):
+    """A tree with a random ``fill`` share of its slots holding positive masses."""
+    rng = np.random.default_rng(seed)
+    tree_layout = sum_tree.layout(capacity, branching)
+    filled = np.flatnonzero(rng.random(capacity) < fill)
+    if filled.size == 0:
+        filled = np.array([rng.integers(capacity)])
+    masses = rng.lognormal(0.0, 2.0, filled.size).astype(np.float32)
+    tree = sum_tree.update(
+        sum_tree.init(tree_layout),
+        tree_layout,
+        jnp.asarray(filled, jnp.int32),
+        jnp.asarray(masses),
+        jnp.asarray(masses),
+    )
+    return tree, tree_layout, filled, masses
+
+
+def targets_of(tree, seed):
+    """BATCH targets: uniform in [0, total), plus 0, the total itself and just below it."""
+    total = float(sum_tree.root(tree)[sum_tree.SUM])
+    uniform = np.random.default_rng(seed + 1).random(BATCH - 3) * total
+    edges = [0.0, total, np.nextafter(np.float32(total), np.float32(0))]
+    return jnp.asarray(np.concatenate([uniform, edges]), jnp.float32)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    capacity=st.sampled_from([1, 5, 37, 1000, 10_000]),
+    branching=st.sampled_from([2, 4, 32]),
+    fill=st.sampled_from([0.02, 0.5, 1.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_kernel_walk_equals_the_reference_walk(capacity, branching, fill, seed):
+    tree, tree_layout, filled, _ = random_tree(capacity, branching, seed, fill)
+    target = targets_of(tree, seed)
+    expected = jax.jit(sum_tree.find_prefix_sum, static_argnums=1)(tree, tree_layout, target)
+    got = find_prefix_sum(tree, tree_layout, target)
+    assert got.dtype == jnp.int32 and got.shape == (BATCH,)
+    np.testing.assert_array_equal(got, expected)
+    assert np.isin(np.asarray(got), filled).all()  # never an empty slot, even at the total
+
+
+def test_kernel_walk_follows_the_prefix_sums():
+    # Targets at the midpoints of each filled leaf's interval [S(i-1), S(i)) land on leaf i.
+    tree, tree_layout, filled, masses = random_tree(300, 4, 3, 0.3)
+    leaf_sums = np.asarray(sum_tree.leaves(tree, tree_layout)[:, sum_tree.SUM], np.float64)
+    inclusive = np.cumsum(leaf_sums)
+    mid = inclusive[filled] - 0.5 * leaf_sums[filled]
+    got = find_prefix_sum(tree, tree_layout, jnp.asarray(mid, jnp.float32))
+    np.testing.assert_array_equal(got, filled)
