@@ -2,11 +2,12 @@
 
 For a CLI command (same ``key=value`` arguments as ``python -m fper_jax.train``) this builds the
 sweep's programs as the CLI does (`fper_jax.loop.make_sweep_parts`) and times, for each program
-the CLI compiles (``init``, ``train_block``: ``eval_every`` training steps, ``evaluate``: the
-greedy evaluation after them), ``jax.jit(...).lower`` and ``.compile()`` separately, one after
-the other, and counts the optimized HLO's instructions; then the three compiled again at once in
-threads as the CLI does (`fper_jax.programs`: lowered in turn, each compiled in a thread of its
-own), with the persistent cache off. ``--fused`` also times the one-program chunk
+the CLI compiles (``init``; ``train_steps``: a tenth of ``eval_every`` training steps;
+``finish_block``: the metrics row of ``eval_every`` steps; ``evaluate``: the greedy evaluation),
+``jax.jit(...).lower`` and ``.compile()`` separately, one after the other, and counts the
+optimized HLO's instructions; then the four compiled again at once in threads as the CLI does
+(`fper_jax.programs`: lowered in turn, each compiled in a thread of its own), with the
+persistent cache off. ``--fused`` also times the one-program chunk
 (``make_sweep``'s ``run``: training blocks and evaluations in one ``lax.scan``) the CLI
 compiled before. Pass ``--no-cache`` to keep JAX's persistent compilation cache out of the
 sequential measurement.
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         compile_cache.disable()
     import jax
 
-    from fper_jax import loop, sharding
+    from fper_jax import loop, programs, sharding
     from fper_jax.cli_config import resolve
 
     overrides = [*args.overrides, "out=/tmp/fper_jax-compile-time-unused"]
@@ -79,13 +80,24 @@ def main(argv: list[str] | None = None) -> int:
     states = jax.block_until_ready(init_c(keys, hps))
     t_init_run = time.perf_counter() - start
     every = plan.config.eval_every
+    piece = programs.progress_steps(every)
     state_avals = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), states
     )
-    block_c = timed(f"train_block ({every} steps)", parts.train_block, states, hps)
+    steps_c = timed(f"train_steps ({piece} steps)", parts.train_steps, states, hps, piece)
     start = time.perf_counter()
-    after, row, eval_inputs = jax.block_until_ready(block_c(states, hps))
+    pieces = []
+    for _ in range(every // piece):
+        states, outputs = steps_c(states, hps)
+        pieces.append(outputs)
+    jax.block_until_ready(states)
     t_block = time.perf_counter() - start
+    pieces = tuple(pieces)
+    piece_avals = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), pieces
+    )
+    finish_c = timed("finish_block", parts.finish_block, states, hps, pieces)
+    after, row, eval_inputs = jax.block_until_ready(finish_c(states, hps, pieces))
     eval_c = timed("evaluate", parts.evaluate, eval_inputs, hps)
     start = time.perf_counter()
     jax.block_until_ready(eval_c(eval_inputs, hps))
@@ -103,11 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     parts = loop.make_sweep_parts(plan.config, mesh=mesh)  # fresh jit objects, nothing cached
     start = time.perf_counter()
     lowered = [parts.init.lower(keys, hps)]
-    lowered.append(parts.train_block.lower(state_avals, hps))
+    lowered.append(parts.train_steps.lower(state_avals, hps, piece))
+    lowered.append(parts.finish_block.lower(state_avals, hps, piece_avals))
     lowered.append(parts.evaluate.lower(eval_inputs, hps))
     t_lower_all = time.perf_counter() - start
     start = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+    with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
         list(pool.map(lambda low: low.compile(), lowered))
     t_parallel = time.perf_counter() - start
 
@@ -122,11 +135,14 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|")
     for r in rows:
         print(f"| {r['program']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | {r['hlo_ops']:,} |")
-    print(f"runs: init {t_init_run:.2f} s, train block {t_block:.1f} s, evaluate {t_eval:.1f} s")
-    sequential = sum(r["compile_s"] for r in rows[:3])
     print(
-        f"the three XLA compiles: {sequential:.1f} s one after the other, {t_parallel:.1f} s "
-        f"in three threads (after {t_lower_all:.1f} s lowering them again)"
+        f"runs: init {t_init_run:.2f} s, {every} training steps {t_block:.1f} s, "
+        f"evaluate {t_eval:.1f} s"
+    )
+    sequential = sum(r["compile_s"] for r in rows[:4])
+    print(
+        f"the four XLA compiles: {sequential:.1f} s one after the other, {t_parallel:.1f} s "
+        f"in four threads (after {t_lower_all:.1f} s lowering them again)"
     )
     if args.json:
         with open(args.json, "w") as f:

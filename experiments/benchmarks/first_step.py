@@ -1,8 +1,9 @@
 """Seconds from launching ``python -m fper_jax.train ...`` to its first progress line.
 
 The CLI runs under a pseudo-terminal, so its progress bar renders live as a user sees it; the
-time until the bar first shows a nonzero step count (``   1,000/2,000 steps``) is the time a
-user waits for the first progress line. Also timed: the first ``metrics.csv``, written once the
+time until the bar first shows a nonzero step count (e.g. ``    100/2,000 steps``) is the time a
+user waits for the first progress line (and the CPU seconds the launch had used by then, a
+measure less sensitive to other load). Also timed: the first ``metrics.csv``, written once the
 first chunk's training *and* evaluation are done. Each launch is a fresh process with its own
 run folder; ``--launches 2`` runs the same command twice against one compilation-cache folder
 (cold, then warm: the second loads the compiled programs). The process is stopped once both
@@ -30,11 +31,20 @@ from pathlib import Path
 PROGRESS = re.compile(rb"(\d[\d,]*)/[\d,]+ steps")
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far, all its threads (Linux), or None."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def first_progress_seconds(
     argv: list[str], out: Path, finish: bool, limit: float
-) -> tuple[float | None, float | None, str]:
+) -> tuple[float | None, float | None, float | None, str]:
     """(seconds to the first nonzero progress line, seconds to the first metrics.csv, the
-    output's tail) of one launch."""
+    launch's CPU seconds at its first progress line, the output's tail) of one launch."""
     leader, follower = pty.openpty()
     start = time.perf_counter()
     proc = subprocess.Popen(
@@ -45,7 +55,7 @@ def first_progress_seconds(
         env=dict(os.environ, COLUMNS="120"),
     )
     os.close(follower)
-    progress = metrics = None
+    progress = metrics = cpu = None
     output = b""
     try:
         while time.perf_counter() - start < limit:
@@ -62,6 +72,7 @@ def first_progress_seconds(
                     int(m.group(1).replace(b",", b"")) > 0 for m in PROGRESS.finditer(output)
                 ):
                     progress = time.perf_counter() - start
+                    cpu = cpu_seconds(proc.pid)
             if metrics is None and (out / "metrics.csv").exists():
                 metrics = time.perf_counter() - start
             if progress is not None and metrics is not None and not finish:
@@ -74,7 +85,7 @@ def first_progress_seconds(
         proc.wait()
         os.close(leader)
     tail = re.sub(rb"\x1b\[[0-9;?]*[A-Za-z]", b"", output).decode(errors="replace")
-    return progress, metrics, tail[-600:]
+    return progress, metrics, cpu, tail[-600:]
 
 
 def main() -> None:
@@ -91,13 +102,14 @@ def main() -> None:
     print(f"load before: {os.getloadavg()[0]:.2f}")
     for i in range(args.launches):
         argv = [*args.argv, f"compile_cache={cache}"]
-        progress, metrics, tail = first_progress_seconds(
+        progress, metrics, cpu, tail = first_progress_seconds(
             argv, root / f"run{i}", args.finish, args.limit
         )
-        shown = ["none" if s is None else f"{s:.1f} s" for s in (progress, metrics)]
+        shown = ["none" if s is None else f"{s:.1f} s" for s in (progress, metrics, cpu)]
         print(
-            f"launch {i + 1}: first progress line after {shown[0]}, first chunk with its "
-            f"evaluation (metrics.csv) after {shown[1]} (load {os.getloadavg()[0]:.2f})",
+            f"launch {i + 1}: first progress line after {shown[0]} ({shown[2]} CPU), first "
+            f"chunk with its evaluation (metrics.csv) after {shown[1]} "
+            f"(load {os.getloadavg()[0]:.2f})",
             flush=True,
         )
         if progress is None:
