@@ -191,7 +191,9 @@ def test_sigkill_during_a_save_then_resume_matches(reference, tmp_path, cache):
     try:
         deadline = time.monotonic() + DEADLINE_S
         while not (checkpoints.is_dir() and any("tmp" in p for p in os.listdir(checkpoints))):
-            assert process.poll() is None, "the run ended before a save could be caught"
+            if process.poll() is not None:
+                finish(process)
+                raise AssertionError(f"ended before a save was caught: {process.stderr_text}")
             assert time.monotonic() < deadline
             time.sleep(0.001)
         process.send_signal(signal.SIGKILL)
@@ -318,22 +320,23 @@ def test_two_process_sweep_killed_after_its_first_checkpoint_resumes(reference, 
         "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
         "JAX_NUM_PROCESSES": "2",
     }
+    logs = [tmp_path / f"process_{i}.err" for i in range(2)]
     job = [
         subprocess.Popen(
             [sys.executable, "-m", "fper_jax.train", *argv],
             cwd=REPO,
             env={**env, "JAX_PROCESS_ID": str(i)},
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            stderr=log.open("w"),
             start_new_session=True,
         )
-        for i in range(2)
+        for i, log in enumerate(logs)
     ]
     try:
         deadline = time.monotonic() + DEADLINE_S
         checkpoints = folder / "checkpoints"
         while not (checkpoints.is_dir() and any(p.isdigit() for p in os.listdir(checkpoints))):
-            assert all(p.poll() is None for p in job), "the job ended before its first checkpoint"
+            assert all(p.poll() is None for p in job), [log.read_text()[-2000:] for log in logs]
             assert time.monotonic() < deadline, "no checkpoint in time"
             time.sleep(0.02)
     finally:
