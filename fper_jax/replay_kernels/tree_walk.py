@@ -1,12 +1,16 @@
-"""The sum tree's sample walk (`sum_tree.find_prefix_sum`) as one Pallas kernel.
+"""The sum tree's sample walk (`sum_tree.find_prefix_sum`) and batch write (`sum_tree.update`),
+each as one Pallas kernel.
 
 The pure-JAX walk is ``depth`` gathers of [B, K] children plus a handful of small kernels per
 level; here the whole walk of a batch, every level of every draw, is one kernel: each draw
 loads the K sums of the node it is in, picks the child by the same rule as the reference
 (first child whose inclusive prefix exceeds the target, never one of zero mass) and moves
 down. Same layout, same float32 operations in the same order, so the indices are bit-equal
-to the reference's (tested in interpret mode on the CPU). Not wired into the buffer: that, and
-the GPU lowering and timing, are for the lead (issue 22).
+to the reference's (tested in interpret mode on the CPU). The write takes the B entries in
+order: each writes its leaf row and recomputes its ancestors from their K children, bottom up,
+in place; the last entry below a node recomputes it after every write below it, so the tree
+ends as the reference's (a node is the reduction of its children). Not wired into the buffer:
+that, and the GPU lowering and timing, are for the lead (issue 22).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from fper_jax.replay.sum_tree import SUM, TreeLayout
+from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN, TreeLayout
 
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
@@ -73,3 +77,81 @@ def find_prefix_sum(
         out_shape=jax.ShapeDtypeStruct(target.shape, jnp.int32),
         interpret=interpret,
     )(tree, target.astype(jnp.float32))
+
+
+def _reduce_children(children: jax.Array) -> jax.Array:
+    """[K, 4] children -> [4] parent: sum, min, and the (TD_MIN, TD_ARGMIN) of the child of
+    lowest TD_MIN (first among ties), as `sum_tree`'s reduction."""
+    best = jnp.argmin(children[:, TD_MIN])
+    hit = (jnp.arange(children.shape[0]) == best)[:, None]
+    best_row = jnp.sum(jnp.where(hit, children, 0.0), axis=0)  # exact: one nonzero term
+    return jnp.stack(
+        [
+            jnp.sum(children[:, SUM]),
+            jnp.min(children[:, MIN]),
+            best_row[TD_MIN],
+            best_row[TD_ARGMIN],
+        ]
+    )
+
+
+def _update_kernel(
+    tree_in_ref, index_ref, scaled_ref, key_ref, tree_ref, *, offsets, depth, branching
+):
+    """Writes B leaves of ``tree_ref`` (aliased to ``tree_in_ref``) and their ancestors."""
+    del tree_in_ref  # the same buffer as tree_ref
+    k = branching
+
+    def write(i, carry):
+        slot = index_ref[i]
+        row = jnp.stack([scaled_ref[i], scaled_ref[i], key_ref[i], slot.astype(jnp.float32)])
+        tree_ref[pl.ds(offsets[-1] + slot, 1), :] = row[None, :]
+        node = slot
+        for level in range(depth - 1, -1, -1):
+            node = node // k
+            children = tree_ref[pl.ds(offsets[level + 1] + node * k, k), :]
+            tree_ref[pl.ds(offsets[level] + node, 1), :] = _reduce_children(children)[None, :]
+        return carry
+
+    jax.lax.fori_loop(0, index_ref.shape[0], write, 0)
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"), donate_argnums=0)
+def update(
+    tree: jax.Array,
+    tree_layout: TreeLayout,
+    index: jax.Array,
+    scaled: jax.Array,
+    key: jax.Array,
+    interpret: bool = True,
+) -> jax.Array:
+    """`sum_tree.update` in one Pallas kernel, in place (``tree`` is donated and aliased).
+
+    Args:
+      tree: [size, 4] float32.
+      tree_layout: its static layout.
+      index: [B] int slots in [0, capacity); duplicates must carry equal values.
+      scaled: [B] p^alpha (> 0) of those slots.
+      key: [B] eviction keys of those slots.
+      interpret: the Pallas interpreter (CPU; default) or a compiled kernel (GPU: untested).
+
+    Returns:
+      The new tree, equal to ``sum_tree.update(tree, tree_layout, index, scaled, key)``.
+    """
+    kernel = functools.partial(
+        _update_kernel,
+        offsets=tree_layout.offsets,
+        depth=tree_layout.depth,
+        branching=tree_layout.branching,
+    )
+    return pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct(tree.shape, tree.dtype),
+        input_output_aliases={0: 0},
+        interpret=interpret,
+    )(
+        tree,
+        index.astype(jnp.int32),
+        scaled.astype(tree.dtype),
+        key.astype(tree.dtype),
+    )

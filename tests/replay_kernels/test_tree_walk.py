@@ -1,6 +1,7 @@
-"""The Pallas sample walk (interpret mode) against the pure-JAX `sum_tree.find_prefix_sum`:
-the same leaf for every target, bit for bit, on random trees of several shapes, and the
-sampling law of a numpy prefix-sum search."""
+"""The Pallas sample walk and batch write (interpret mode) against the pure-JAX
+`sum_tree.find_prefix_sum` and `sum_tree.update`: the same leaf for every target and the same
+tree after a write with duplicates, bit for bit, on random trees of several shapes, and the
+leaf of each prefix-sum interval's midpoint."""
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +11,7 @@ from hypothesis import strategies as st
 
 from fper_jax.replay import sum_tree
 from fper_jax.replay_kernels import find_prefix_sum
+from fper_jax.replay_kernels import update as kernel_update
 
 BATCH = 64
 
@@ -65,3 +67,31 @@ def test_kernel_walk_follows_the_prefix_sums():
     mid = inclusive[filled] - 0.5 * leaf_sums[filled]
     got = find_prefix_sum(tree, tree_layout, jnp.asarray(mid, jnp.float32))
     np.testing.assert_array_equal(got, filled)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    capacity=st.sampled_from([1, 5, 37, 1000, 10_000]),
+    branching=st.sampled_from([2, 4, 32]),
+    fill=st.sampled_from([0.02, 0.5, 1.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_kernel_update_equals_the_reference_update(capacity, branching, fill, seed):
+    """Then a sample from the written tree lands on the same leaves too."""
+    tree, tree_layout, _, _ = random_tree(capacity, branching, seed, fill)
+    rng = np.random.default_rng(seed + 2)
+    index = rng.integers(0, capacity, BATCH)
+    index[-4:] = index[0]  # duplicates, carrying equal values
+    scaled = rng.lognormal(0.0, 2.0, BATCH).astype(np.float32)
+    scaled[-4:] = scaled[0]
+    key = rng.random(BATCH).astype(np.float32)
+    key[-4:] = key[0]
+    args = (jnp.asarray(index, jnp.int32), jnp.asarray(scaled), jnp.asarray(key))
+    expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
+    got = kernel_update(jnp.array(tree), tree_layout, *args)
+    np.testing.assert_array_equal(got, expected)
+    target = targets_of(expected, seed)
+    np.testing.assert_array_equal(
+        find_prefix_sum(got, tree_layout, target),
+        sum_tree.find_prefix_sum(expected, tree_layout, target),
+    )
