@@ -19,7 +19,8 @@ from step 1, a null evaluation env), at run widths R in ``--widths`` with ``run_
 * kernels per step: the instructions of the inner scan's ``while`` body in the *whole* sweep
   program's optimized HLO that launch work (fusions, custom calls such as cuBLAS GEMMs, and
   unfused ops; parameters, tuples, get-tuple-element, bitcasts and constants are free),
-  counted through nested conditionals and loops but not inside fusions. On the CPU these are
+  counted through nested conditionals (every branch, though one runs) and loops but not
+  inside fusions. On the CPU these are
   XLA:CPU's fusions, not the GPU's kernels: run it on the GPU for those.
 * by hand: parameter counts x 4 bytes x passes (the model below), the activations, and FLOPs
   2 x MACs of every matmul.
@@ -138,16 +139,27 @@ def use_dqn_paths(target_copy: str = "branch", online_forward: str = "when-doubl
     ``target_copy``: ``branch`` (`agents.base.copy_when_due`) or ``select``: the old select of
     both networks at every update. ``online_forward``: ``when-double``
     (`agents.base.computed_where_any`: the online net's forward on s_t only where some run is
-    Double DQN) or ``always``: the old forward at every update.
+    Double DQN) or ``always``: the old forward at every update. ``never`` (either): the
+    program of a step on which the branch is not taken (no copy due, no Double DQN run), whose
+    cost analysis is the cost of such a step; its results are wrong on the other steps.
     """
     if target_copy == "select":
         dueling_dqn.copy_when_due = lambda due, source, current, axis_name=None: (
             agent_base.select_tree(due, source, current)
         )
+    elif target_copy == "never":
+        dueling_dqn.copy_when_due = lambda due, source, current, axis_name=None: current
     else:
         dueling_dqn.copy_when_due = agent_base.copy_when_due
     if online_forward == "always":
         dueling_dqn.computed_where_any = lambda pred, compute, axis_name=None: compute()
+    elif online_forward == "never":
+
+        def zeros(pred, compute, axis_name=None):
+            shapes = jax.eval_shape(compute)
+            return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        dueling_dqn.computed_where_any = zeros
     else:
         dueling_dqn.computed_where_any = agent_base.computed_where_any
 
@@ -303,8 +315,9 @@ def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
 # ----------------------------------------------------------------------------- parts alone
 
 
-def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
-    """One call of learn, replay add+sample+update and act+env, vmapped over ``runs``."""
+def part_programs(runs: int, parts: tuple[str, ...]) -> dict[str, tuple[Callable, tuple]]:
+    """One call of each of ``parts`` (learn, replay add+sample+update, act+env), vmapped over
+    ``runs``: {name: (jitted function, abstract arguments)}."""
     config = cartpole_config(500)
     env = envs.make("cartpole")
     axis = "run_batch"
@@ -350,7 +363,7 @@ def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
 
     keys = stack(jax.eval_shape(lambda: key))
     t = jax.ShapeDtypeStruct((runs,), jnp.int32)
-    return {
+    programs = {
         "learn": (
             jax.jit(jax.vmap(learn, axis_name=axis), donate_argnums=0),
             (stack(agent_state), stack(batch), stack(jnp.ones(BATCH)), stack(hp.agent)),
@@ -364,6 +377,7 @@ def part_programs(runs: int) -> dict[str, tuple[Callable, tuple]]:
             (stack(agent_state), stack(env_state), stack(obs), keys, t, stack(hp.agent)),
         ),
     }
+    return {name: programs[name] for name in parts}
 
 
 # ----------------------------------------------------------------------------- by hand
@@ -417,12 +431,33 @@ def bounds_us(bytes_per_step: float, flops_per_step: float) -> dict[str, float]:
     return out
 
 
-def analyse_width(runs: int, chunk: int, hlo_dir: str | None = None) -> dict[str, Any]:
+SETTINGS = {  # label: (target copy, online forward on s_t)
+    "old: select every update, online forward always": ("select", "always"),
+    "new, as compiled (cost analysis counts each cond's costlier branch)": (
+        "branch",
+        "when-double",
+    ),
+    "new, a step as run (no copy due, no Double DQN run)": ("never", "never"),
+}
+
+
+def analyse_width(
+    runs: int, chunk: int, paths: tuple[str, str], hlo_dir: str | None = None
+) -> dict[str, Any]:
+    """Cost analysis of the step and of learn under every `SETTINGS` entry; the kernel count
+    of the whole sweep program and the other parts under ``paths``."""
     started = time.perf_counter()
+    out: dict[str, Any] = {"runs": runs, "step": {}, "learn": {}}
+    for label, setting in SETTINGS.items():
+        use_dqn_paths(*setting)
+        run, states, hps = sweep_program(runs, chunk)
+        body, avals = step_body(run, states, hps, chunk)
+        step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
+        out["step"][label] = cost(step)
+        fn, args = part_programs(runs, parts=("learn",))["learn"]
+        out["learn"][label] = cost(fn.lower(*args).compile())
+    use_dqn_paths(*paths)
     run, states, hps = sweep_program(runs, chunk)
-    body, avals = step_body(run, states, hps, chunk)
-    step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
-    out: dict[str, Any] = {"runs": runs, "step": cost(step)}
     full = run.lower(states, hps, chunk).compile()
     hlo = full.as_text()
     if hlo_dir:
@@ -430,37 +465,46 @@ def analyse_width(runs: int, chunk: int, hlo_dir: str | None = None) -> dict[str
         with open(os.path.join(hlo_dir, f"sweep_R{runs}.hlo.txt"), "w") as f:
             f.write(hlo)
     computations = split_computations(hlo)
-    kernels = count_kernels(computations, train_step_while_body(computations, chunk))
+    try:
+        kernels = count_kernels(computations, train_step_while_body(computations, chunk))
+    except RuntimeError as error:  # an HLO printed unlike XLA 0.10's: keep the cost analysis
+        print(f"kernel count failed at R={runs}: {error}", flush=True)
+        kernels = Counter()
     out["kernels"] = dict(kernels.most_common())
     out["kernels_total"] = sum(kernels.values())
     out["parts"] = {}
-    for name, (fn, args) in part_programs(runs).items():
+    for name, (fn, args) in part_programs(runs, parts=("replay", "act+env")).items():
         out["parts"][name] = cost(fn.lower(*args).compile())
     out["compile_s"] = time.perf_counter() - started
     return out
 
 
-def print_width(result: dict[str, Any], hand: dict[str, float]) -> None:
+def print_width(result: dict[str, Any], hand: dict[str, dict[str, float]]) -> None:
     runs = result["runs"]
-    step = result["step"]
     print(f"\n## R = {runs:,} runs (run width 0), {result['compile_s']:.0f} s to compile\n")
     print("| program | GFLOP per step | MB per step | per run: MFLOP | per run: MB |")
     print("|---|---:|---:|---:|---:|")
-    rows = [("train step (scan body)", step), *result["parts"].items()]
+    rows = [(f"train step, {k}", c) for k, c in result["step"].items()]
+    rows += [(f"learn, {k}", c) for k, c in result["learn"].items()]
+    rows += list(result["parts"].items())
+    rows += [(f"by hand: learn, {k}", c) for k, c in hand.items()]
     for name, c in rows:
         print(
-            f"| {name} | {c['flops'] / 1e9:,.3f} | {c['bytes'] / 1e6:,.2f} | "
-            f"{c['flops'] / runs / 1e6:,.2f} | {c['bytes'] / runs / 1e6:,.3f} |"
+            f"| {name} | {c['flops'] * (runs if 'by hand' in name else 1) / 1e9:,.3f} | "
+            f"{c['bytes'] * (runs if 'by hand' in name else 1) / 1e6:,.2f} | "
+            f"{c['flops'] / (1 if 'by hand' in name else runs) / 1e6:,.2f} | "
+            f"{c['bytes'] / (1 if 'by hand' in name else runs) / 1e6:,.3f} |"
         )
-    print(
-        f"| by hand: learn | {hand['flops'] * runs / 1e9:,.3f} | {hand['bytes'] * runs / 1e6:,.2f}"
-        f" | {hand['flops'] / 1e6:,.2f} | {hand['bytes'] / 1e6:,.3f} |"
-    )
-    print("\nBounds on one step from the step's cost analysis (µs; steps/s aggregate):\n")
-    print("| bound | µs per step | aggregate steps/s |")
-    print("|---|---:|---:|")
-    for name, us in bounds_us(step["bytes"], step["flops"]).items():
-        print(f"| {name} | {us:,.2f} | {runs / us * 1e6:,.0f} |")
+    print("\nBounds on one step from the step's cost analysis (µs per step; aggregate steps/s):\n")
+    names = list(bounds_us(1.0, 1.0))
+    print("| train step | " + " | ".join(names) + " |")
+    print("|---|" + "---:|" * len(names))
+    for label, c in result["step"].items():
+        cells = [
+            f"{us:,.1f} µs, {runs / us * 1e6:,.0f}/s"
+            for us in bounds_us(c["bytes"], c["flops"]).values()
+        ]
+        print(f"| {label} | " + " | ".join(cells) + " |")
     kernels = ", ".join(f"{k} {v}" for k, v in result["kernels"].items())
     print(f"\nkernels per step (inner scan body): {result['kernels_total']} ({kernels})")
 
@@ -489,6 +533,10 @@ def main(argv: list[str] | None = None) -> None:
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
         f"{args.online_forward}"
     )
+    hand_by_setting = {
+        "old": by_hand("select", "always"),
+        "new (copy amortized over the period)": by_hand("branch", "when-double"),
+    }
     hand = by_hand(args.target_copy, args.online_forward)
     print(
         f"\nBy hand, one update of one run: {hand['params']:,} parameters "
@@ -498,16 +546,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     results = []
     for runs in [int(x) for x in args.widths.split(",") if x.strip()]:
-        result = analyse_width(runs, args.chunk, args.hlo_dir)
+        result = analyse_width(
+            runs, args.chunk, (args.target_copy, args.online_forward), args.hlo_dir
+        )
         results.append(result)
-        print_width(result, hand)
+        print_width(result, hand_by_setting)
         if args.json:
             payload = {
                 "backend": jax.default_backend(),
                 "devices": [str(d) for d in jax.devices()],
                 "target_copy": args.target_copy,
                 "online_forward": args.online_forward,
-                "by_hand_per_run_update": hand,
+                "by_hand_per_run_update": hand_by_setting,
                 "widths": results,
             }
             with open(args.json, "w") as f:
