@@ -42,8 +42,9 @@ SWEEP = [
 N_RUNS, N_EVALS = 6, 3
 # Not JAX_DISABLE_MOST_OPTIMIZATIONS, though it would halve the compile time: with it, the
 # 2-process job's losses differed from the 1-process run's in the 3rd significant digit at the
-# first evaluation after learning began (jax 0.10.2, XLA:CPU); at the default level they are
-# identical.
+# first evaluation after learning began, and so did one process on 4 vs 1 devices (jax 0.10.2,
+# XLA:CPU): run width 1 makes a run's floats independent of its sweep at the default level
+# only. At the default level they are identical.
 FAST = {"JAX_PLATFORMS": "cpu"}
 DEADLINE_S = 600
 
