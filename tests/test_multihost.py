@@ -234,12 +234,13 @@ def test_cluster_variables_are_read():
     assert distributed.cluster_from_env(environ) == distributed.Cluster("10.0.0.1:1234", 4, 3)
 
 
-def test_cli_refuses_a_partial_cluster_in_one_line():
+def test_cli_refuses_a_partial_cluster_in_one_line(tmp_path):
+    """Valid arguments (bad ones are refused first), one of the three variables: exit 2."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_PROCESS_ID": "0"}
     env.pop("JAX_COORDINATOR_ADDRESS", None)
     env.pop("JAX_NUM_PROCESSES", None)
     done = subprocess.run(
-        [sys.executable, "-m", "fper_jax.train", "total_steps=200"],
+        [sys.executable, "-m", "fper_jax.train", *SWEEP, f"out={tmp_path / 'run'}"],
         cwd=local_cluster.REPO,
         env=env,
         capture_output=True,
@@ -253,6 +254,7 @@ def test_cli_refuses_a_partial_cluster_in_one_line():
         "multi-host run needs all three of JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
         "JAX_PROCESS_ID"
     ]
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize(
