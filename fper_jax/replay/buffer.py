@@ -26,6 +26,17 @@ reads the tree only in ops its returned indices depend on, so ``update(state, ba
 state (``state.count[indices]`` for a diagnostic) are safe after the last write of the step.
 Call ``add`` before ``sample`` in a step (Algorithm 1's order): a batch sampled before an ``add``
 and used after it makes XLA copy the tree and the items, since the add cannot depend on it.
+
+Bad inputs (issue 20). The guards are traced ``jnp.where`` masks, so they hold under ``jit`` and
+``vmap`` for every variant; finite, in-range inputs give the same bits as without them:
+
+- ``sample`` never returns an unfilled slot as data: a draw that is not a filled slot (every
+  draw of an empty buffer) comes back as index 0 with probability 0 and weight 0.
+- ``update`` ignores an entry whose index is outside [0, size) or whose |delta| is not finite:
+  its slot's count, priority and |delta| stay as they were, and it raises neither running
+  maximum. Non-finite |delta| are counted in ``ReplayState.nonfinite_td``.
+- A leaf's mass p^alpha is clipped to [``sum_tree.MIN_MASS``, ``sum_tree.max_mass``], so a
+  filled slot is always sampleable and the total mass stays finite for any finite priority.
 """
 
 from __future__ import annotations
@@ -130,7 +141,10 @@ class ReplayState:
     Slot i holds ``items`` [i], its priority p_i, its latest |delta_i|, its replay count C(i)
     and its insertion stamp. ``tree`` (see ``sum_tree``) reduces, per node, the sum and min of
     p^alpha and the min of the eviction key (td_abs or p, by ``hp.pointer_rule``) with its slot
-    over filled slots. Slots [0, size) are the filled ones.
+    over filled slots. Slots [0, size) are the filled ones; unfilled leaves hold the tree's
+    identities. ``nonfinite_td`` counts the TD errors ``update`` was given (with ``apply``)
+    whose |delta| was NaN or inf, whatever their index; it saturates at 2^31 - 1. A training
+    loop reports it as a divergence diagnostic.
     """
 
     items: Any  # pytree, every leaf [N, ...]
@@ -146,6 +160,7 @@ class ReplayState:
     size: jax.Array  # [] int32, filled slots, <= N
     newest: jax.Array  # [] int32, slot of the last added transition (CER)
     added: jax.Array  # [] int32, adds so far (one per env step in our loop)
+    nonfinite_td: jax.Array  # [] int32, applied TD errors with non-finite |delta| (ignored)
     layout: sum_tree.TreeLayout = struct.field(pytree_node=False)
 
     @property
@@ -159,8 +174,10 @@ class Sample(NamedTuple):
     Attributes:
       indices: [B] int32 slots.
       items: pytree of [B, ...] transitions.
-      probs: [B] float32 P(i) (Eq. 10), or 1/size when sampling uniformly.
-      weights: [B] float32 importance weights (Eq. 11) normalised by the buffer-wide maximum.
+      probs: [B] float32 P(i) (Eq. 10), or 1/size when sampling uniformly; 0 for a draw that
+        is not a filled slot (an empty buffer's), whose index is then 0.
+      weights: [B] float32 importance weights (Eq. 11) normalised by the buffer-wide maximum;
+        0 where ``probs`` is 0.
     """
 
     indices: jax.Array
@@ -200,19 +217,32 @@ def init(
         size=jnp.zeros((), jnp.int32),
         newest=jnp.zeros((), jnp.int32),
         added=jnp.zeros((), jnp.int32),
+        nonfinite_td=jnp.zeros((), jnp.int32),
         layout=tree_layout,
     )
 
 
 def _write_slots(
-    state: ReplayState, index: jax.Array, priority: jax.Array, td_abs: jax.Array, hp
+    state: ReplayState,
+    index: jax.Array,
+    priority: jax.Array,
+    td_abs: jax.Array,
+    hp,
+    keep: jax.Array | None = None,
 ) -> ReplayState:
-    """Sets priority and td_abs at ``index`` [B] and refreshes the tree and the pointer."""
+    """Sets priority and td_abs at ``index`` [B] and refreshes the tree and the pointer.
+
+    Where ``keep`` [B] is True nothing is written at that entry's slot (its ``priority`` and
+    ``td_abs`` are unused); ``index`` must still be a slot in [0, capacity).
+    """
     key = jnp.where(hp.pointer_rule == POINTER_PRIORITY, priority, td_abs)
-    tree = sum_tree.update(state.tree, state.layout, index, priority**hp.alpha, key)
+    scaled = sum_tree.mass(state.layout, priority**hp.alpha)
+    tree = sum_tree.update(state.tree, state.layout, index, scaled, key, keep)
+    if keep is not None:
+        index = jnp.where(keep, state.capacity, index)  # past the end: dropped
     return state.replace(
-        priority=state.priority.at[index].set(priority),
-        td_abs=state.td_abs.at[index].set(td_abs),
+        priority=state.priority.at[index].set(priority, mode="drop"),
+        td_abs=state.td_abs.at[index].set(td_abs, mode="drop"),
         tree=tree,
         pointer=sum_tree.pointer(tree),
     )
@@ -260,7 +290,9 @@ def sample(
     stays reachable). Weights are w_i = (N P(i))^-beta / max_k w_k with N the number
     of filled slots; the maximum comes from the min-tree of p^alpha, so w_i = (p_min / p_i)^
     (alpha beta) without any O(N) work. With ``hp.combined`` the newest slot replaces the last
-    draw (CER); its weight follows the same formula. The buffer must hold >= 1 transition.
+    draw (CER); its weight follows the same formula. A draw that is not a filled slot (all draws
+    of an empty buffer, and none otherwise) is returned as index 0 with probability 0 and
+    weight 0, so it adds nothing to an IS-weighted loss.
     Every read of the tree is an ancestor of the returned indices, so a later ``update`` with
     them writes the tree in place (see the module docstring).
 
@@ -298,15 +330,22 @@ def sample(
     size = jnp.maximum(state.size, 1).astype(jnp.float32)
     probs = jnp.where(hp.prioritized, scaled / total, 1.0 / size)
     weights = jnp.where(hp.prioritized, (min_scaled / scaled) ** beta, 1.0)
+    filled = indices < state.size  # readback of an unfilled or padding leaf gives slot 0
+    indices = jnp.where(filled, indices, 0)
+    probs = jnp.where(filled, probs, 0.0)
+    weights = jnp.where(filled, weights, 0.0)
     items = jax.tree.map(lambda buf: buf[indices], state.items)
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
 
 
-def _last_occurrence(indices: jax.Array) -> jax.Array:
-    """For each batch position, the position of the last occurrence of its index, [B]."""
-    same = indices[:, None] == indices[None, :]
+def _last_valid_occurrence(indices: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """For each batch position, the last valid position with its index, [B], and whether any, [B].
+
+    Where no valid position has the index, the first output is meaningless (B - 1).
+    """
+    same = (indices[:, None] == indices[None, :]) & valid[None, :]
     batch = indices.shape[0]
-    return batch - 1 - jnp.argmax(same[:, ::-1], axis=1)
+    return batch - 1 - jnp.argmax(same[:, ::-1], axis=1), jnp.any(same, axis=1)
 
 
 def update(
@@ -320,7 +359,12 @@ def update(
 
     ``count[j] += multiplicity of j in indices``, then p_j = mu^count[j] |delta_j| + eps
     (Eq. 12; mu = 1 is Eq. 9) and td_abs[j] = |delta_j|; the running maxima and the lifetime
-    pointer are refreshed. Where an index repeats in the batch, its last delta is used.
+    pointer are refreshed. Where an index repeats in the batch, its last (valid) delta is used.
+
+    An entry whose index is outside [0, size) (unfilled, negative or >= capacity) or whose
+    |delta| is NaN or inf is ignored, as if it were not in the batch: it adds no count, keeps
+    the slot's priority and |delta| and raises no running maximum. With ``apply``, every
+    non-finite |delta| adds one to ``nonfinite_td``.
 
     Args:
       state: the buffer.
@@ -335,18 +379,29 @@ def update(
     """
     indices = indices.astype(jnp.int32)
     apply = jnp.asarray(apply, bool)
-    td_abs_batch = jnp.where(apply, jnp.abs(td).astype(jnp.float32), 0.0)
-    count = state.count.at[indices].add(apply.astype(jnp.int32))
-    fresh_priority = hp.mu ** count[indices].astype(jnp.float32) * td_abs_batch + hp.eps
-    last = _last_occurrence(indices)
-    priority = jnp.where(apply, fresh_priority[last], state.priority[indices])
-    td_abs = jnp.where(apply, td_abs_batch[last], state.td_abs[indices])
+    td_abs_batch = jnp.abs(td).astype(jnp.float32)
+    finite = jnp.isfinite(td_abs_batch)
+    in_range = (indices >= 0) & (indices < state.size)
+    valid = apply & in_range & finite
+    slot = jnp.where(in_range, indices, 0)  # an ignored entry's slot only feeds dropped writes
+    td_abs_batch = jnp.where(valid, td_abs_batch, 0.0)
+    count = state.count.at[slot].add(valid.astype(jnp.int32))
+    fresh_priority = hp.mu ** count[slot].astype(jnp.float32) * td_abs_batch + hp.eps
+    # an entry writes the values of the last valid entry of its slot; slots without one are
+    # not written (no read of the stored values: see the module docstring on in-place writes)
+    last, written = _last_valid_occurrence(slot, valid)
+    priority, td_abs = fresh_priority[last], td_abs_batch[last]
+    nonfinite = jnp.sum(apply & ~finite, dtype=jnp.int32)
+    int32_max = jnp.iinfo(jnp.int32).max
     state = state.replace(
         count=count,
-        max_priority=jnp.maximum(state.max_priority, jnp.where(apply, jnp.max(priority), 0.0)),
+        max_priority=jnp.maximum(state.max_priority, jnp.max(jnp.where(valid, priority, 0.0))),
         max_td_abs=jnp.maximum(state.max_td_abs, jnp.max(td_abs_batch)),
+        nonfinite_td=jnp.where(
+            state.nonfinite_td > int32_max - nonfinite, int32_max, state.nonfinite_td + nonfinite
+        ),
     )
-    return _write_slots(state, indices, priority, td_abs, hp)
+    return _write_slots(state, slot, priority, td_abs, hp, keep=~written)
 
 
 def ages(state: ReplayState, indices: jax.Array) -> jax.Array:

@@ -17,6 +17,9 @@ are exact in float32 up to 2^24). Its levels are stored top to bottom: level 0 i
 and node ``j`` of level ``l`` owns children ``j * K .. j * K + K - 1`` of level ``l + 1``.
 Slots past ``capacity`` hold the identities and never change.
 
+A leaf's mass is kept in [``MIN_MASS``, ``max_mass(layout)``] by the buffer (``mass``), so every
+filled leaf has positive mass and the root's sum stays finite whatever the priorities.
+
 A write recomputes each touched ancestor from its ``K`` children, level by level, so a node
 always equals the reduction of its children: duplicates in a batch write identical values and
 float32 sums never drift (flashbax #51, #52). With the static depth unrolled in Python, the
@@ -37,6 +40,7 @@ DEFAULT_BRANCHING = 32
 SUM, MIN, TD_MIN, TD_ARGMIN = range(4)
 IDENTITY = (0.0, math.inf, math.inf, 0.0)
 MAX_CAPACITY = 2**24  # slots are stored as float32
+MIN_MASS = float(jnp.finfo(jnp.float32).tiny)  # smallest normal float32, ~1.2e-38
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +101,24 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
     return TreeLayout(capacity, branching, level_sizes, offsets)
 
 
+def max_mass(tree_layout: TreeLayout) -> float:
+    """The largest leaf mass whose sum over all ``capacity`` leaves stays finite in float32.
+
+    Half of float32's maximum over the capacity, so the rounding of the sums cannot reach inf.
+    """
+    return float(jnp.finfo(jnp.float32).max) / (2 * tree_layout.capacity)
+
+
+def mass(tree_layout: TreeLayout, scaled: jax.Array) -> jax.Array:
+    """``scaled`` (p^alpha) clipped to [``MIN_MASS``, ``max_mass``]: the value a leaf stores.
+
+    Leaves every p^alpha of a usable range unchanged (bit for bit); an underflow to 0 (p ~ 0 or a
+    large alpha) or an overflow to inf (alpha > 1) would otherwise make a filled leaf
+    unsampleable or the root's sum infinite.
+    """
+    return jnp.clip(scaled, MIN_MASS, max_mass(tree_layout))
+
+
 def init(tree_layout: TreeLayout) -> jax.Array:
     """An empty tree: every node holds the identities. Returns [size, 4] float32."""
     return jnp.broadcast_to(jnp.asarray(IDENTITY, jnp.float32), (tree_layout.size, 4))
@@ -145,15 +167,21 @@ def update(
     index: jax.Array,
     scaled: jax.Array,
     key: jax.Array,
+    keep: jax.Array | None = None,
 ) -> jax.Array:
     """Writes leaves ``index`` and recomputes every touched ancestor from its children.
 
     Args:
       tree: [size, 4] float32.
       tree_layout: its static layout.
-      index: [B] int slots in [0, capacity); duplicates must carry equal values.
+      index: [B] int slots in [0, capacity); written duplicates must carry equal values (a
+        kept entry may share a slot with a written one).
       scaled: [B] p^alpha (> 0) of those slots.
       key: [B] eviction keys of those slots (|td|, or p).
+      keep: optional [B] bool; where True the leaf is not written (``scaled`` and ``key``
+        unused there) and only its ancestors are recomputed, which leaves them as they are: a
+        masked entry changes nothing. (Dropped, not read and rewritten: a read of the tree
+        that XLA fuses before another write of the step would make it copy the tree.)
 
     Returns:
       The new tree.
@@ -162,9 +190,13 @@ def update(
         # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
         # array at every level; a duplicated row (equal values, so harmless) keeps it in place
         index, scaled, key = (jnp.concatenate([x, x]) for x in (index, scaled, key))
+        keep = None if keep is None else jnp.concatenate([keep, keep])
     index = index.astype(jnp.int32)
     rows = jnp.stack([scaled, scaled, key, index.astype(jnp.float32)], axis=-1)
-    tree = tree.at[tree_layout.leaf_offset + index].set(rows.astype(tree.dtype))
+    leaf = tree_layout.leaf_offset + index
+    if keep is not None:
+        leaf = jnp.where(keep, tree.shape[0], leaf)  # past the end: dropped
+    tree = tree.at[leaf].set(rows.astype(tree.dtype), mode="drop")
     node = index
     for level in range(tree_layout.depth - 1, -1, -1):
         node = node // tree_layout.branching

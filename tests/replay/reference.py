@@ -24,6 +24,7 @@ class ReferenceFPER:
         self.added = 0
         self.max_priority = 1.0
         self.max_td_abs = 1.0
+        self.nonfinite_td = 0  # TD errors with non-finite |delta| given to update (ignored)
         self.cursor = 0
         self.size = 0
         self.newest = 0
@@ -79,7 +80,19 @@ class ReferenceFPER:
         return w[indices] / w.max()
 
     def update(self, indices, td):
-        """Lines 14 and 16, one sample at a time: C(j) += 1, p_j = mu^C(j) |delta_j| + eps."""
+        """Lines 14 and 16, one sample at a time: C(j) += 1, p_j = mu^C(j) |delta_j| + eps.
+
+        The buffer's guards: a pair whose slot is not filled (outside [0, size)) or whose
+        |delta| is not finite is dropped before anything else; the non-finite ones are counted.
+        """
+        finite = [bool(np.isfinite(abs(float(d)))) for d in td]
+        self.nonfinite_td += finite.count(False)
+        kept = [(int(j), d) for j, d, ok in zip(indices, td, finite, strict=True) if ok]
+        kept = [(j, d) for j, d in kept if 0 <= j < self.size]
+        if not kept:
+            return
+        indices = [j for j, _ in kept]
+        td = [d for _, d in kept]
         for j in indices:
             self.count[j] += 1
         for j, delta in zip(indices, td, strict=True):
