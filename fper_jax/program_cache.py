@@ -9,9 +9,10 @@ determines the program: the program's name, the static `TrainConfig`, the padded
 the devices (platform, kind, ids) and process count, the jax / jaxlib / flax / optax / brax /
 mujoco / numpy versions, the Python version, the jax flags and ``XLA_FLAGS`` that change the
 program, and a hash of this package's sources; any change gives another key (old entries are
-left in place). An entry starts with the SHA-256 of its payload, so a truncated or damaged
-file is recognised before XLA reads it: it is removed and the program traced and compiled
-anew, never a crash. ``compile_cache=none`` turns this cache off with JAX's.
+left in place). Multi-process runs do not use it. An entry starts with the SHA-256 of its
+payload, so a truncated or damaged file is recognised before XLA reads it: it is removed and
+the program traced and compiled anew, never a crash. ``compile_cache=none`` turns this cache
+off with JAX's.
 
 Like JAX's own cache, an entry is trusted code: loading it runs what it holds. Keep the folder
 as private as the rest of ``~/.cache``.
@@ -45,11 +46,16 @@ _counts = {"loaded": 0, "traced": 0, "stored": 0, "unreadable": 0}
 
 
 def folder() -> Path | None:
-    """``programs/`` inside the compile cache folder, or None while that cache is off."""
+    """``programs/`` inside the compile cache folder, or None while that cache is off and in
+    a multi-process run (whose executables span other processes' devices)."""
     from fper_jax import compile_cache
 
     base = compile_cache.folder()
-    return None if base is None else Path(base) / SUBFOLDER
+    if base is None:
+        return None
+    import jax
+
+    return None if jax.process_count() > 1 else Path(base) / SUBFOLDER
 
 
 @functools.lru_cache(maxsize=1)

@@ -44,13 +44,14 @@ def test_second_launch_hits_the_cache_and_a_corrupt_entry_is_recompiled(tmp_path
     written = _entries(cache)
     assert written, "the first launch wrote no cache entries"
     assert "compile cache:" not in first.stderr
-    assert "program cache: 0 loaded, 3 traced, 0 unreadable" in first.stderr
-    assert len(list((cache / "programs").glob("*.bin"))) == 3  # init, train_block, evaluate
+    assert "program cache: 0 loaded, 4 traced, 0 unreadable" in first.stderr
+    # init, train_steps, finish_block, evaluate
+    assert len(list((cache / "programs").glob("*.bin"))) == 4
 
     second = _train(tmp_path, "b", cache)
     assert _entries(cache) == written  # nothing new compiled, nothing rewritten
     assert "programs loaded" in second.stderr
-    assert "program cache: 3 loaded, 0 traced, 0 unreadable" in second.stderr  # no tracing
+    assert "program cache: 4 loaded, 0 traced, 0 unreadable" in second.stderr  # no tracing
     metrics = (tmp_path / "a" / "metrics.csv").read_bytes()
     assert (tmp_path / "b" / "metrics.csv").read_bytes() == metrics
 
@@ -61,13 +62,13 @@ def test_second_launch_hits_the_cache_and_a_corrupt_entry_is_recompiled(tmp_path
     assert (tmp_path / "c" / "metrics.csv").read_bytes() == metrics
     assert "Traceback" not in third.stderr and "Warning" not in third.stderr
     assert "unreadable entries replaced" in third.stderr
-    assert "program cache: 0 loaded, 3 traced, 3 unreadable" in third.stderr
+    assert "program cache: 0 loaded, 4 traced, 4 unreadable" in third.stderr
     rewritten = _entries(cache)  # each bad entry rewritten whole (sizes vary by a few bytes)
     assert set(rewritten) == set(written)
     assert all(rewritten[name] > 0.9 * size for name, size in written.items())
     fourth = _train(tmp_path, "d", cache)
     assert "entries replaced" not in fourth.stderr and "programs loaded" in fourth.stderr
-    assert "program cache: 3 loaded, 0 traced, 0 unreadable" in fourth.stderr
+    assert "program cache: 4 loaded, 0 traced, 0 unreadable" in fourth.stderr
     assert (tmp_path / "d" / "metrics.csv").read_bytes() == metrics
 
 

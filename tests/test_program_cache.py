@@ -1,6 +1,7 @@
-"""The staged sweep (train block and evaluation as programs of their own, compiled in parallel)
-gives the fused ``run``'s metrics bit for bit, and the program cache's keys and damaged entries
-behave. The two-launch CLI test (no tracing on the second) is in test_compile_cache.py."""
+"""The staged sweep (training steps, block metrics and evaluation as programs of their own,
+compiled in parallel) gives the fused ``run``'s metrics bit for bit, and the program cache's
+keys and damaged entries behave. The two-launch CLI test (no tracing on the second) is in
+test_compile_cache.py."""
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +53,10 @@ def test_staged_run_equals_the_fused_run(run_width):
     ]
     moved = []
     state, metrics = run(init(keys, hps), hps, 200, moved.append)
-    assert moved == [100, 200]
+    if run_width == 1:  # one progress update per train_steps call, a tenth of a block
+        assert moved == list(range(10, 201, 10))
+    else:  # one per train_block
+        assert moved == [100, 200]
     for name in loop.Metrics._fields:
         np.testing.assert_array_equal(
             np.asarray(getattr(metrics, name)), np.asarray(getattr(fused_metrics, name)), name
@@ -62,6 +66,13 @@ def test_staged_run_equals_the_fused_run(run_width):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="n_steps=150 must be a multiple of eval_every=100"):
         run(state, hps, 150)
+
+
+def test_progress_steps_divide_the_evaluation_interval():
+    assert programs.progress_steps(1000) == 100
+    assert programs.progress_steps(100) == 10
+    assert programs.progress_steps(90) == 90  # a tenth would be under 10 steps
+    assert programs.progress_steps(1005) == 1005  # a tenth would not divide it
 
 
 def test_program_key_covers_config_runs_and_name():
