@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh
 
 from fper_jax import loop, program_cache, sharding
+from fper_jax.envs.brax import BRAX_NAMES
 
 SPLIT_BLOCK = ("init", "train_steps", "finish_block", "evaluate")  # run width 1
 WHOLE_BLOCK = ("init", "train_block", "evaluate")  # other run widths
@@ -68,7 +69,11 @@ class SweepPrograms:
         keys = {n: program_cache.program_key(n, config, n_runs, devices) for n in self.names}
         self._keys = keys
         self._futures: dict[str, concurrent.futures.Future] = {}
-        for name in self.names:
+        # MJX programs loaded this way crashed the process (SIGSEGV in the loaded init, CLI on
+        # the 2-core CPU, 2 host devices; 2026-12-16): the brax envs keep JAX's compile cache
+        # only until that is understood
+        self.cached = config.env not in BRAX_NAMES
+        for name in self.names if self.cached else ():
             compiled = program_cache.load(keys[name], devices)
             if compiled is not None:
                 self._futures[name] = _done(compiled)
@@ -127,7 +132,8 @@ class SweepPrograms:
 
     def _compile(self, name: str, lowered):
         compiled = lowered.compile()
-        program_cache.store(self._keys[name], compiled)
+        if self.cached:
+            program_cache.store(self._keys[name], compiled)
         return compiled
 
     def program(self, name: str, block: bool = True):

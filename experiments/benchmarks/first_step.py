@@ -1,7 +1,7 @@
 """Seconds from launching ``python -m fper_jax.train ...`` to its first progress line.
 
 The CLI runs under a pseudo-terminal, so its progress bar renders live as a user sees it; the
-time until the bar first shows a nonzero step count (e.g. ``    100/2,000 steps``) is the time a
+time until the bar first shows a nonzero step count (e.g. ``    100/2,000``) is the time a
 user waits for the first progress line (and the CPU seconds the launch had used by then, a
 measure less sensitive to other load). Also timed: the first ``metrics.csv``, written once the
 first chunk's training *and* evaluation are done. Each launch is a fresh process with its own
@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-PROGRESS = re.compile(rb"(\d[\d,]*)/[\d,]+ steps")
+PROGRESS = re.compile(rb"(\d[\d,]*)/\d[\d,]* ")  # the bar's "done/total" steps
 
 
 def cpu_seconds(pid: int) -> float | None:
