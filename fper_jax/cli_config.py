@@ -11,7 +11,7 @@ import dataclasses
 import datetime
 import re
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ from fper_jax.config import (
 
 CONFIG_FILE = "config.yaml"
 # Keys that change how fast a run goes, not what it computes: `resume=` accepts them.
-SPEED_KEYS = ("host_workers", "compile_cache")
+SPEED_KEYS = ("host_workers", "compile_cache", "logger")
 PAPER_SEEDS = 5  # the paper reports five seeds (Section 5)
 BUDGETS = ("auto", "quick", "paper")
 # Budgets that fit a laptop CPU: about a minute for `python -m fper_jax.train env=cartpole`.
@@ -116,6 +116,16 @@ _OWN = (  # the command line's own keys; the training settings follow (`fields`)
             "folder of JAX's persistent compilation cache (auto: ~/.cache/fper_jax/jax, none: off)",
         ),
     ),
+    (
+        "logger",
+        list[str],
+        setting(
+            ["csv"],
+            "csv (metrics.csv, always written) and/or tensorboard (<out>/tensorboard/, one "
+            "event stream per run)",
+            "a logger name or a list [a,b]",
+        ),
+    ),
 )
 _TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "env")
 _TRACED_KEYS = tuple(f.name for f in dataclasses.fields(TracedConfig) if f.name != "mu")
@@ -151,7 +161,7 @@ preset's replace them."""
 
 KEYS = tuple(f.name for f in dataclasses.fields(CliConfig))
 HELP: dict[str, str] = {f.name: help_of(f) for f in dataclasses.fields(CliConfig)}
-LIST_KEYS = ("variant", "mu", "hidden")
+LIST_KEYS = ("variant", "mu", "hidden", "logger")
 _FIELDS = {f.name: f for f in dataclasses.fields(CliConfig)}
 
 
@@ -178,6 +188,7 @@ class Plan:
     resume: bool
     bridged: bool  # host-side gymnasium env: one device; resume starts new episodes
     header: str = ""  # what was chosen for the env, for the progress display
+    warnings: tuple[str, ...] = ()  # settings that run but make little sense, one line each
 
 
 _AGENT_NAMES = {"dueling_dqn": "Dueling DQN", "ddpg": "DDPG", "td3": "TD3"}
@@ -339,18 +350,40 @@ def _load_saved(folder: Path) -> dict[str, Any]:
     return saved
 
 
-def resolve(argv: Sequence[str], now: datetime.datetime | None = None) -> Plan:
+def resolve(
+    argv: Sequence[str],
+    now: datetime.datetime | None = None,
+    before_backend: Callable[[], Any] | None = None,
+) -> Plan:
     """Parses and validates a command line into a `Plan`; raises `UsageError`.
 
     Nothing is written and nothing is compiled here. With ``resume=<folder>`` the settings
     come from ``<folder>/config.yaml`` and no other key may be given.
     """
-    return plan_of(parse_overrides(argv), now)
+    return plan_of(parse_overrides(argv), now, before_backend)
 
 
-def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) -> Plan:
+def plan_of(
+    overrides: Mapping[str, Any],
+    now: datetime.datetime | None = None,
+    before_backend: Callable[[], Any] | None = None,
+) -> Plan:
     """`resolve` for ``{key: value}`` settings already parsed (Python values: lists, numbers,
-    strings, None); the same checks and errors as the command line's."""
+    strings, None); the same checks and errors as the command line's.
+
+    ``before_backend`` runs once, right before the first check that needs JAX's backend (the
+    device count; the backend kind for budget=auto on halfcheetah/ant), so everything that can
+    be checked without it fails first, fast, and the CLI can set the backend up in between.
+    """
+    started = []
+
+    def backend():
+        if before_backend is not None and not started:
+            started.append(before_backend())
+        import jax
+
+        return jax
+
     unknown = [k for k in overrides if k not in KEYS]
     if unknown:
         raise UsageError(f"unknown key {unknown[0]!r}; known keys: {', '.join(KEYS)}")
@@ -378,9 +411,7 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
     if budget == "auto":
         quick = env in QUICK_BUDGETS and "total_steps" not in overrides
         if quick and env in CPU_ONLY_QUICK:
-            import jax
-
-            quick = jax.default_backend() == "cpu"
+            quick = backend().default_backend() == "cpu"
         budget = "quick" if quick else "paper"
     if budget == "quick":
         if env not in QUICK_BUDGETS:
@@ -398,6 +429,12 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
         raise UsageError(f"seeds={cli.seeds} is not allowed; expected an integer >= 1")
     if cli.seed < 0 or cli.seed + cli.seeds > 2**31:
         raise UsageError(f"seed={cli.seed} is not allowed; expected 0 <= seed < 2**31 - seeds")
+    loggers = ("csv", "tensorboard")
+    if not cli.logger or len(set(cli.logger)) != len(cli.logger) or set(cli.logger) - set(loggers):
+        raise UsageError(
+            f"logger={cli.logger} is not allowed; expected a list without repeats of "
+            f"{', '.join(loggers)}"
+        )
     seeds = range(cli.seed, cli.seed + cli.seeds)
     try:
         specs = tuple(sweep_specs(cli.variant, cli.mu, seeds))
@@ -423,9 +460,7 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
             f"eval_every={config.eval_every} that divides total_steps={config.total_steps}"
         )
 
-    import jax  # the backend starts only for valid input
-
-    n_devices = jax.device_count()
+    n_devices = backend().device_count()  # the backend starts only for valid input
     if not 0 <= cli.devices <= n_devices:
         raise UsageError(
             f"devices={cli.devices} is not allowed; expected 0 (all) to {n_devices} here"
@@ -461,7 +496,24 @@ def plan_of(overrides: Mapping[str, Any], now: datetime.datetime | None = None) 
         resume=resume,
         bridged=is_bridged(env),
         header=_header(env, env_preset(env)[0], config, "threshold" in overrides),
+        warnings=_warnings(config),
     )
+
+
+def _warnings(config: TrainConfig) -> tuple[str, ...]:
+    """Settings that are valid but would learn nothing."""
+    notes = []
+    if config.total_steps <= config.learning_starts:
+        notes.append(
+            f"total_steps={config.total_steps} is not above learning_starts="
+            f"{config.learning_starts}: no gradient update will run"
+        )
+    elif config.agent != "dueling_dqn" and config.total_steps <= config.random_steps:
+        notes.append(
+            f"total_steps={config.total_steps} is not above random_steps={config.random_steps}: "
+            "every action will be random"
+        )
+    return tuple(notes)
 
 
 def help_text(env: str = "cartpole") -> str:

@@ -199,8 +199,10 @@ def exit_job(status: int) -> None:
     """Ends this process of a multi-process job at once with exit ``status``, without
     ``jax.distributed``'s shutdown barrier (which would wait, minutes, for peers that may be
     waiting for this process); its peers then stop on the lost connection. Returns at once
-    in a single-process run.
+    in a single-process run (without importing jax where nothing has).
     """
+    if "jax" not in sys.modules:
+        return
     import jax
 
     if jax.distributed.is_initialized():

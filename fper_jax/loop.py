@@ -55,10 +55,12 @@ class Metrics(NamedTuple):
     sampled_age: jax.Array  # [] float32, mean age of the block's replayed transitions (nan: none)
     newest_mass: jax.Array  # [] float32, sampling mass on the newest 10% of filled slots
     sampled_count: jax.Array  # [] float32, mean replay count C of the replayed transitions
+    nonfinite_td: jax.Array  # [] int32, non-finite |δ| the buffer has ignored so far
 
 
-def make_agent(config: TrainConfig, spec: envs.EnvSpec) -> Agent:
-    """The agent ``config.agent`` for an env of ``spec``."""
+def make_agent(config: TrainConfig, spec: envs.EnvSpec, axis_name: str | None = None) -> Agent:
+    """The agent ``config.agent`` for an env of ``spec``; ``axis_name``: the ``vmap`` over runs
+    its ``learn`` runs under, if any (DQN's target copy then branches, see `make_train`)."""
     if config.agent == "dueling_dqn":
         if not spec.is_discrete:
             raise ValueError(f"dueling_dqn needs a discrete env; {spec.name} is continuous")
@@ -70,6 +72,7 @@ def make_agent(config: TrainConfig, spec: envs.EnvSpec) -> Agent:
             eps_decay_steps=config.eps_decay_steps,
             optimizer=config.optimizer,
             huber_delta=config.huber_delta,
+            axis_name=axis_name,
         )
     if spec.is_discrete:
         raise ValueError(f"{config.agent} needs a continuous env; {spec.name} is discrete")
@@ -104,6 +107,29 @@ def _example_transition(spec: envs.EnvSpec) -> Transition:
     return Transition(obs, action, jnp.zeros(()), jnp.zeros((), bool), obs)
 
 
+class TrainParts(NamedTuple):
+    """The pure functions of one training run (unbatched; `make_train_parts`)."""
+
+    init: Callable  # (key, hp) -> TrainState
+    run: Callable  # (ts, hp, n_steps, clock=None) -> (TrainState, Metrics [n_evals])
+    # (ts, hp, clock) -> ((TrainState, clock), Metrics row with eval_return NaN, EvalInputs):
+    # ``eval_every`` training steps, the part of ``run`` between two evaluations
+    train_block: Callable
+    evaluate: Callable  # (agent_state, hp, key, step) -> [] float32 mean greedy return
+    # train_block's halves: (ts, hp, clock, n_steps) -> ((TrainState, clock), step outputs
+    # [n_steps]) and (ts, hp, step outputs [eval_every]) -> (TrainState, row, EvalInputs)
+    train_steps: Callable
+    finish_block: Callable
+
+
+class EvalInputs(NamedTuple):
+    """What one evaluation needs from the training block before it (`TrainParts`)."""
+
+    agent: Any  # a copy of the agent state (the block's TrainState may be donated)
+    key: jax.Array  # the evaluation's PRNG key
+    step: jax.Array  # [] int32, env steps at the evaluation
+
+
 def make_train(
     config: TrainConfig,
     env: envs.Env | None = None,
@@ -111,6 +137,21 @@ def make_train(
     axis_name: str | None = None,
 ) -> tuple[Callable, Callable]:
     """Builds the pure ``init`` and ``run`` functions of one training run.
+
+    See `make_train_parts`, which also returns ``run``'s two halves, a training block and an
+    evaluation, as separate functions.
+    """
+    parts = make_train_parts(config, env, eval_env, axis_name)
+    return parts.init, parts.run
+
+
+def make_train_parts(
+    config: TrainConfig,
+    env: envs.Env | None = None,
+    eval_env: envs.Env | None = None,
+    axis_name: str | None = None,
+) -> TrainParts:
+    """Builds the pure functions of one training run.
 
     Args:
       config: static setting (validated here, before anything is traced).
@@ -122,9 +163,11 @@ def make_train(
         episode ended (`envs.base.step_reset_where_done`).
 
     Returns:
-      ``init(key, hp) -> TrainState`` and ``run(train_state, hp, n_steps) -> (TrainState,
-      Metrics)``, where ``n_steps`` is static and a multiple of ``config.eval_every`` and
-      ``Metrics`` has one row per evaluation. Both are unbatched; ``jax.vmap`` them over runs.
+      `TrainParts`: ``init(key, hp) -> TrainState`` and ``run(train_state, hp, n_steps) ->
+      (TrainState, Metrics)``, where ``n_steps`` is static and a multiple of
+      ``config.eval_every`` and ``Metrics`` has one row per evaluation; ``run`` is
+      ``train_block`` then ``evaluate``, once per evaluation, in one ``lax.scan``. All are
+      unbatched; ``jax.vmap`` them over runs.
     """
     config.validate()
 
@@ -137,7 +180,7 @@ def make_train(
     if eval_env is None:  # pure envs are shared; a bridged env needs a host pool of its own
         eval_env = make_env() if env.host_stepped else env
     spec = env.spec
-    agent = make_agent(config, spec)
+    agent = make_agent(config, spec, axis_name)
     example = _example_transition(spec)
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
@@ -235,15 +278,25 @@ def make_train(
         returns = jax.lax.while_loop(not_finished, body, carry)[4]
         return jnp.mean(returns)
 
-    def block(ts: TrainState, hp: HParams, clock: jax.Array):
+    def train_steps(ts: TrainState, hp: HParams, clock: jax.Array, n_steps: int):
+        """``n_steps`` training steps: ((ts, clock), per-step outputs, each [n_steps])."""
+
         def step(carry, _):
             ts, clock = carry
             ts, out = train_step(ts, hp, clock)
             return (ts, clock + 1), out
 
-        (ts, clock), (done, ended_return, learning, loss, sampled_age, sampled_count) = (
-            jax.lax.scan(step, (ts, clock), None, length=config.eval_every)
-        )
+        return jax.lax.scan(step, (ts, clock), None, length=n_steps)
+
+    def train_block(ts: TrainState, hp: HParams, clock: jax.Array):
+        """``eval_every`` training steps and the metrics row without its evaluation."""
+        (ts, clock), outputs = train_steps(ts, hp, clock, config.eval_every)
+        ts, row, eval_inputs = finish_block(ts, hp, outputs)
+        return (ts, clock), row, eval_inputs
+
+    def finish_block(ts: TrainState, hp: HParams, outputs):
+        """The block's metrics row (eval_return NaN) from its steps' outputs [eval_every]."""
+        done, ended_return, learning, loss, sampled_age, sampled_count = outputs
         key, k_eval = jax.random.split(ts.key)
         ts = ts.replace(key=key)
         n_ended = jnp.sum(done)
@@ -266,7 +319,7 @@ def make_train(
         fresh = replay.freshness(ts.replay, hp.replay)
         row = Metrics(
             step=ts.step,
-            eval_return=evaluate(ts.agent, hp, k_eval, ts.step),
+            eval_return=jnp.full((), jnp.nan, jnp.float32),  # filled in by `evaluate`
             train_return=jnp.where(
                 n_ended > 0, jnp.sum(ended_return) / jnp.maximum(n_ended, 1), jnp.nan
             ),
@@ -276,8 +329,15 @@ def make_train(
             sampled_age=mean_over_updates(sampled_age),
             newest_mass=fresh.newest_share,
             sampled_count=mean_over_updates(sampled_count),
+            nonfinite_td=ts.replay.nonfinite_td,
         )
-        return (ts, clock), row
+        eval_inputs = EvalInputs(jax.tree.map(jnp.copy, ts.agent), k_eval, ts.step)
+        return ts, row, eval_inputs
+
+    def block(ts: TrainState, hp: HParams, clock: jax.Array):
+        (ts, clock), row, eval_inputs = train_block(ts, hp, clock)  # its agent copy is unused
+        eval_return = evaluate(ts.agent, hp, eval_inputs.key, eval_inputs.step)
+        return (ts, clock), row._replace(eval_return=eval_return)
 
     def run(
         ts: TrainState, hp: HParams, n_steps: int, clock: jax.Array | None = None
@@ -301,7 +361,23 @@ def make_train(
         )
         return ts, rows
 
-    return init, run
+    return TrainParts(init, run, train_block, evaluate, train_steps, finish_block)
+
+
+class SweepParts(NamedTuple):
+    """A sweep's compiled programs (`make_sweep_parts`); every argument and output carries a
+    leading runs axis [R]."""
+
+    init: Callable  # (keys [R], hps [R]) -> TrainState [R]
+    run: Callable  # (states [R], hps [R], n_steps) -> (TrainState [R], Metrics [R, n_evals])
+    # (states [R], hps [R]) -> (TrainState [R], Metrics [R] with eval_return NaN, EvalInputs [R])
+    train_block: Callable
+    evaluate: Callable  # (eval_inputs [R], hps [R]) -> [R] float32 eval_return
+    # (states [R], hps [R], n_steps) -> (TrainState [R], step outputs [R, n_steps]); donates
+    train_steps: Callable
+    # (states [R], hps [R], step outputs: a tuple of pieces [R, n] making up eval_every steps)
+    # -> (TrainState [R], Metrics [R], EvalInputs [R]); train_block is train_steps then this
+    finish_block: Callable
 
 
 def make_sweep(
@@ -325,6 +401,18 @@ def make_sweep(
       ``init(keys [R], hps [R]) -> TrainState [R]`` and ``run(states [R], hps [R], n_steps)
       -> (TrainState [R], Metrics [R, n_evals])`` (n_steps static; states are donated).
     """
+    parts = make_sweep_parts(config, mesh, **env_kwargs)
+    return parts.init, parts.run
+
+
+def make_sweep_parts(config: TrainConfig, mesh: Mesh | None = None, **env_kwargs) -> SweepParts:
+    """`make_sweep`'s ``init`` and ``run``, and ``run``'s halves as programs of their own.
+
+    ``train_block`` (``eval_every`` steps of every run; states donated) and ``evaluate`` (the
+    greedy evaluation after it) compile separately, so they can compile in parallel and the
+    host can show training progress before the evaluation is done. Calling ``train_block``
+    and then ``evaluate`` on its `EvalInputs` gives the rows of ``run``, bit for bit on CPU.
+    """
     given = [e for e in env_kwargs.values() if e is not None]
     host_stepped = (
         any(e.host_stepped for e in given)
@@ -333,19 +421,54 @@ def make_sweep(
     )
     width = sharding.resolve_run_width(config.run_width, host_stepped)
     axis = None if width == 1 else sharding.BATCH_AXIS  # W = 1 runs unbatched: no vmap
-    init, run = make_train(config, axis_name=axis, **env_kwargs)
+    parts = make_train_parts(config, axis_name=axis, **env_kwargs)
 
     def sweep_init(keys: jax.Array, hps: HParams) -> TrainState:
-        return sharding.map_runs(init, width, keys, hps, axis_name=axis)
+        return sharding.map_runs(parts.init, width, keys, hps, axis_name=axis)
 
     def sweep_run(states: TrainState, hps: HParams, n_steps: int):
         clock = states.step[0]  # runs of a sweep step in lockstep
 
         def one_run(ts: TrainState, hp: HParams):
-            return run(ts, hp, n_steps, clock)
+            return parts.run(ts, hp, n_steps, clock)
 
         return sharding.map_runs(one_run, width, states, hps, axis_name=axis)
 
-    batched_init = sharding.jit_runs(sweep_init, width, mesh)
-    batched_run = sharding.jit_runs(sweep_run, width, mesh, static_argnums=2, donate_argnums=0)
-    return batched_init, batched_run
+    def sweep_train_block(states: TrainState, hps: HParams):
+        clock = states.step[0]
+
+        def one_run(ts: TrainState, hp: HParams):
+            (ts, _), row, eval_inputs = parts.train_block(ts, hp, clock)
+            return ts, row, eval_inputs
+
+        return sharding.map_runs(one_run, width, states, hps, axis_name=axis)
+
+    def sweep_train_steps(states: TrainState, hps: HParams, n_steps: int):
+        clock = states.step[0]
+
+        def one_run(ts: TrainState, hp: HParams):
+            (ts, _), outputs = parts.train_steps(ts, hp, clock, n_steps)
+            return ts, outputs
+
+        return sharding.map_runs(one_run, width, states, hps, axis_name=axis)
+
+    def sweep_finish_block(states: TrainState, hps: HParams, pieces: tuple):
+        outputs = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *pieces)
+        return sharding.map_runs(parts.finish_block, width, states, hps, outputs, axis_name=axis)
+
+    def sweep_evaluate(eval_inputs: EvalInputs, hps: HParams) -> jax.Array:
+        def one_run(inputs: EvalInputs, hp: HParams):
+            return parts.evaluate(inputs.agent, hp, inputs.key, inputs.step)
+
+        return sharding.map_runs(one_run, width, eval_inputs, hps, axis_name=axis)
+
+    return SweepParts(
+        init=sharding.jit_runs(sweep_init, width, mesh),
+        run=sharding.jit_runs(sweep_run, width, mesh, static_argnums=2, donate_argnums=0),
+        train_block=sharding.jit_runs(sweep_train_block, width, mesh, donate_argnums=0),
+        evaluate=sharding.jit_runs(sweep_evaluate, width, mesh),
+        train_steps=sharding.jit_runs(
+            sweep_train_steps, width, mesh, static_argnums=2, donate_argnums=0
+        ),
+        finish_block=sharding.jit_runs(sweep_finish_block, width, mesh, donate_argnums=0),
+    )

@@ -34,7 +34,9 @@ LEGACY_METRICS_COLUMNS = (
     "loss",
     "status",
 )
-METRICS_COLUMNS = LEGACY_METRICS_COLUMNS[:-1] + FRESHNESS_COLUMNS + ("status",)
+# nonfinite_td: the run's count, so far, of non-finite |δ| the buffer ignored (issue 20)
+FRESHNESS_METRICS_COLUMNS = LEGACY_METRICS_COLUMNS[:-1] + FRESHNESS_COLUMNS + ("status",)
+METRICS_COLUMNS = FRESHNESS_METRICS_COLUMNS[:-1] + ("nonfinite_td", "status")
 FLOAT_COLUMNS = ("mu", "eval_return", "train_return", "loss", *FRESHNESS_COLUMNS)
 OK, DIVERGED = "ok", "diverged"
 
@@ -52,6 +54,7 @@ class RunCurve:
     loss: np.ndarray  # [E] float32, mean critic loss (nan if no update)
     finite: np.ndarray  # [E] bool, loss and parameters finite at that evaluation
     freshness: dict[str, np.ndarray] | None = None  # FRESHNESS_COLUMNS -> [E] float32
+    nonfinite_td: np.ndarray | None = None  # [E] int64, non-finite |δ| ignored by the buffer so far
 
 
 def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
@@ -64,7 +67,7 @@ def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
         `FRESHNESS_COLUMNS`.
     """
     fields = ("step", "eval_return", "train_return", "loss", "finite")
-    fields += tuple(f for f in FRESHNESS_COLUMNS if hasattr(metrics, f))
+    fields += tuple(f for f in (*FRESHNESS_COLUMNS, "nonfinite_td") if hasattr(metrics, f))
     arrays = {f: np.asarray(getattr(metrics, f)) for f in fields}
     has_freshness = all(f in arrays for f in FRESHNESS_COLUMNS)
     for name, array in arrays.items():
@@ -82,6 +85,9 @@ def runs_from_metrics(specs: Sequence[Any], metrics: Any) -> list[RunCurve]:
             finite=arrays["finite"][i].astype(bool),
             freshness={f: arrays[f][i].astype(np.float32) for f in FRESHNESS_COLUMNS}
             if has_freshness
+            else None,
+            nonfinite_td=arrays["nonfinite_td"][i].astype(np.int64)
+            if "nonfinite_td" in arrays
             else None,
         )
         for i, spec in enumerate(specs)
@@ -143,6 +149,8 @@ def run_summary(run: RunCurve, threshold: float | None) -> dict[str, Any]:
         entry["final_freshness"] = {
             name: _finite_or_none(run.freshness[name][-1]) for name in FRESHNESS_COLUMNS
         }
+    if run.nonfinite_td is not None and len(run.step):
+        entry["nonfinite_td"] = int(run.nonfinite_td[-1])
     return entry
 
 
@@ -235,6 +243,8 @@ def metrics_rows(runs: Iterable[RunCurve]) -> list[dict[str, Any]]:
                         name: float(run.freshness[name][i]) if run.freshness else math.nan
                         for name in FRESHNESS_COLUMNS
                     },
+                    # unknown (a run from before the counter): an empty cell
+                    "nonfinite_td": "" if run.nonfinite_td is None else int(run.nonfinite_td[i]),
                 }
             )
     return rows
@@ -264,7 +274,8 @@ def read_metrics_csv(path: str | os.PathLike) -> list[RunCurve]:
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         columns = tuple(reader.fieldnames or ())
-        if columns not in (METRICS_COLUMNS, LEGACY_METRICS_COLUMNS):  # legacy: before freshness
+        # older files: before the freshness diagnostics, before nonfinite_td
+        if columns not in (METRICS_COLUMNS, FRESHNESS_METRICS_COLUMNS, LEGACY_METRICS_COLUMNS):
             raise ValueError(f"{path}: columns {reader.fieldnames}, expected {METRICS_COLUMNS}")
         by_run: dict[tuple[str, float, int], list[dict[str, str]]] = {}
         for row in reader:
@@ -285,16 +296,33 @@ def read_metrics_csv(path: str | os.PathLike) -> list[RunCurve]:
                     name: np.array([float(r[name]) for r in rows], np.float32)
                     for name in FRESHNESS_COLUMNS
                 }
-                if columns == METRICS_COLUMNS
+                if columns != LEGACY_METRICS_COLUMNS
+                else None,
+                nonfinite_td=np.array([int(r["nonfinite_td"]) for r in rows], np.int64)
+                if columns == METRICS_COLUMNS and all(r["nonfinite_td"] for r in rows)
                 else None,
             )
         )
     return runs
 
 
+def float32_rounded(tree: Any) -> Any:
+    """``tree`` with every float written as its shortest float32 repr (241.10000610351562 ->
+    241.1), the precision of the metrics it comes from, so the file and the table agree."""
+    if isinstance(tree, float):
+        return float(str(np.float32(tree))) if math.isfinite(tree) else tree
+    if isinstance(tree, dict):
+        return {k: float32_rounded(v) for k, v in tree.items()}
+    if isinstance(tree, list | tuple):
+        return [float32_rounded(v) for v in tree]
+    return tree
+
+
 def write_summary(path: str | os.PathLike, summary: dict[str, Any]) -> None:
-    """Writes ``summary.json`` (atomically; non-finite numbers must already be None)."""
-    _write_atomic(Path(path), json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    """Writes ``summary.json`` (atomically, floats at float32 precision; non-finite numbers
+    must already be None)."""
+    text = json.dumps(float32_rounded(summary), indent=2, allow_nan=False)
+    _write_atomic(Path(path), text + "\n")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,19 +16,17 @@ import functools
 import sys
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fper_jax import results
+from fper_jax import distributed, quiet, results
 from fper_jax.cli_config import CONFIG_FILE, Plan, UsageError, help_text, one_line, resolve
 from fper_jax.config import TrainConfig
 
 if TYPE_CHECKING:
     from fper_jax.hparams import HParams
 
-CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
 CURVES_FILE = "curves.png"
@@ -36,10 +34,28 @@ FRESHNESS_FILE = "freshness.png"
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_sweep(config: TrainConfig, devices: int) -> tuple[Callable, Callable]:
-    from fper_jax import loop, sharding
+def _cached_sweep(config: TrainConfig, devices: int, n_runs: int) -> tuple[Callable, Callable]:
+    """`fper_jax.programs.staged_sweep`: its programs compiled in parallel, kept on disk."""
+    from fper_jax import loop, programs, sharding
 
-    return loop.make_sweep(config, mesh=sharding.runs_mesh(devices))
+    mesh = sharding.runs_mesh(devices)
+    n_padded = sharding.padded_size(n_runs, mesh)
+    return programs.staged_sweep(
+        config, mesh, n_padded, lambda: loop.make_sweep_parts(config, mesh=mesh)
+    )
+
+
+def _run_chunk(run: Callable, state, hps, chunk: int, bar, task, done: int):
+    """``run(state, hps, chunk)``; a staged run moves the bar after each training call."""
+    from fper_jax import programs
+
+    def moved(steps: int) -> None:
+        if done:
+            bar.update(task, completed=done + steps)
+        else:  # compiled; the first evaluation is still to come
+            bar.update(task, completed=steps, description="eval: pending")
+
+    return programs.run_chunk(run, state, hps, chunk, moved)
 
 
 def _devices(plan: Plan) -> int:
@@ -59,39 +75,9 @@ def build_sweep(plan: Plan) -> tuple[Callable, Callable]:
     try:
         if plan.bridged:
             return loop.make_sweep(plan.config, mesh=sharding.runs_mesh(1))
-        return _cached_sweep(plan.config, _devices(plan))
+        return _cached_sweep(plan.config, _devices(plan), len(plan.specs))
     except ValueError as e:
         raise UsageError(str(e).splitlines()[0]) from None
-
-
-def _checkpoint_manager(out: Path):
-    import orbax.checkpoint as ocp
-
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=2, create=True, enable_async_checkpointing=False
-    )
-    return ocp.CheckpointManager((out / CHECKPOINT_DIR).absolute(), options=options)
-
-
-def _storable(state: Any) -> dict[str, np.ndarray]:
-    """The state's leaves by position, without zero-size ones (orbax refuses them; brax's
-    pipeline state has some)."""
-    import jax
-
-    leaves = jax.tree.leaves(state)
-    return {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves) if np.size(leaf)}
-
-
-def _unstorable(stored: dict[str, np.ndarray], shapes: Any) -> Any:
-    """Inverse of `_storable`: rebuilds the state, zero-size leaves from ``shapes``."""
-    import jax
-
-    leaves, treedef = jax.tree.flatten(shapes)
-    rebuilt = [
-        stored.get(f"leaf_{i:05d}", np.zeros(leaf.shape, leaf.dtype))
-        for i, leaf in enumerate(leaves)
-    ]
-    return jax.tree.unflatten(treedef, rebuilt)
 
 
 def _empty_metrics(n_runs: int, n_evals: int) -> dict[str, np.ndarray]:
@@ -103,6 +89,7 @@ def _empty_metrics(n_runs: int, n_evals: int) -> dict[str, np.ndarray]:
         "loss": np.zeros(shape, np.float32),
         "finite": np.zeros(shape, bool),
         **{name: np.zeros(shape, np.float32) for name in results.FRESHNESS_COLUMNS},
+        "nonfinite_td": np.zeros(shape, np.int32),
     }
 
 
@@ -113,7 +100,9 @@ class _MetricsView:
         self.__dict__.update(arrays)
 
 
-def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> dict[str, Any]:
+def _write_outputs(
+    plan: Plan, metrics: dict[str, np.ndarray], curves: bool, board: Any = None
+) -> dict[str, Any]:
     import jax
 
     runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
@@ -121,6 +110,8 @@ def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> 
     if jax.process_index() != 0:  # on several hosts, process 0 writes the run folder
         return summary
     results.write_metrics_csv(plan.out / METRICS_FILE, runs)
+    if board is not None:  # logger=tensorboard: the rows not yet in the event streams
+        board.write(runs)
     results.write_summary(plan.out / SUMMARY_FILE, summary)
     if curves:
         from fper_jax import plots
@@ -133,12 +124,12 @@ def _write_outputs(plan: Plan, metrics: dict[str, np.ndarray], curves: bool) -> 
 
 def _latest_returns(plan: Plan, metrics: dict[str, np.ndarray]) -> str:
     if metrics["eval_return"].shape[1] == 0:
-        return "compiling..."
+        return "eval: -"
     runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
     parts = []
     for label, group in results.group_runs(runs).items():
-        parts.append(f"{label} {np.mean([run.eval_return[-1] for run in group]):.1f}")
-    return "eval: " + "  ".join(parts)
+        parts.append(f"{label} {np.mean([run.eval_return[-1] for run in group]):.0f}")
+    return "eval " + " ".join(parts)
 
 
 def execute(
@@ -155,13 +146,27 @@ def execute(
       transform_hparams: maps the stacked [R] HParams before the run (a test hook, e.g. to
         make one run diverge); not recorded in config.yaml, so do not resume such a run.
       progress: show a rich progress bar on stderr.
+
+    The run folder is locked for the whole call (`fper_jax.run_lock`); a resume restores the
+    newest intact checkpoint made with the same config (`fper_jax.checkpoints.restore`).
     """
     import jax
-    import orbax.checkpoint as ocp
+
+    from fper_jax import run_lock
+
+    distributed.barrier("fper_jax: every process has checked the run folder")  # then 0 makes it
+    with run_lock.hold(plan.out, create=not plan.resume, primary=jax.process_index() == 0):
+        return _execute_locked(plan, sweep, transform_hparams, progress)
+
+
+def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dict[str, Any]:
+    """`execute`, inside the run folder's lock."""
+    import jax
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Column
 
-    from fper_jax import sharding
+    from fper_jax import checkpoints, sharding
     from fper_jax.hparams import sweep_inputs
 
     config, chunk = plan.config, plan.chunk_steps
@@ -177,42 +182,51 @@ def execute(
     if note := sharding.width_note(width, n_runs, mesh.devices.size):
         print(note, file=sys.stderr)
 
-    plan.out.mkdir(parents=True, exist_ok=plan.resume)
     config_path = plan.out / CONFIG_FILE
-    if not plan.resume:
+    if not plan.resume and jax.process_index() == 0:  # on several hosts, process 0 writes it
         from omegaconf import OmegaConf
 
         config_path.write_text(OmegaConf.to_yaml(OmegaConf.create(dict(plan.settings))))
-    # several hosts: every process holds every run after `sharding.gather`; checkpoints are
-    # written by single-host runs only (orbax would need every process to take part)
-    single_host = jax.process_count() == 1
-    manager = _checkpoint_manager(plan.out) if single_host else None
-    done = (manager.latest_step() or 0) if manager is not None and plan.resume else 0
-    if done:
-        if done % chunk or done > config.total_steps:
-            raise RuntimeError(f"checkpoint at step {done} does not fit chunks of {chunk}")
-        shapes = jax.eval_shape(init, keys, hps)
-        target = {
-            "state": _storable(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)),
-            "metrics": _empty_metrics(n_runs, done // config.eval_every),
-        }
-        restored = manager.restore(done, args=ocp.args.StandardRestore(target))
-        state = sharding.put_runs(_unstorable(restored["state"], shapes), mesh)
+    # several hosts: every process takes part in each checkpoint (its own shards; process 0
+    # the metadata) and holds every run's metrics after `sharding.gather`
+    manager = checkpoints.open_manager(plan.out)
+    restored = None
+    if plan.resume:
+        restored = checkpoints.restore(
+            manager,
+            shapes=jax.eval_shape(init, keys, hps),
+            mesh=mesh,
+            n_runs=n_runs,
+            metrics_template=_empty_metrics(n_runs, 0),
+            settings=plan.settings,
+            chunk_steps=chunk,
+            total_steps=config.total_steps,
+            eval_every=config.eval_every,
+        )
+    board = None
+    if "tensorboard" in plan.settings.get("logger", ()) and jax.process_index() == 0:
+        from fper_jax import tensorboard
+
+        board = tensorboard.RunWriters(plan.out, plan.specs, resumed=restored is not None)
+    if restored is not None:
+        done, state, metrics = restored.step, restored.state, restored.metrics
         if plan.bridged:
             state = restart_host_episodes(init, state, keys, hps, done)
-        metrics = {k: np.asarray(v)[:n_runs] for k, v in restored["metrics"].items()}
-        _write_outputs(plan, metrics, curves=False)
+        _write_outputs(plan, metrics, curves=False, board=board)
     else:
-        state = init(keys, hps)
-        metrics = _empty_metrics(n_runs, 0)
+        done, state, metrics = 0, init(keys, hps), _empty_metrics(n_runs, 0)
 
     console = Console(stderr=True)
+    # at 80 columns: steps, a short bar, elapsed time and speed first; the eval summary last,
+    # where rich cuts it
     bar = Progress(
-        TextColumn("{task.completed:>7,.0f}/{task.total:,.0f} steps"),
-        BarColumn(),
-        TextColumn("{task.fields[rate]}"),
+        TextColumn("{task.completed:>7,.0f}/{task.total:,.0f}"),
+        BarColumn(bar_width=12),
         TimeElapsedColumn(),
-        TextColumn("{task.description}"),
+        TextColumn("{task.fields[rate]}"),
+        TextColumn(
+            "{task.description}", table_column=Column(no_wrap=True, overflow="ellipsis")
+        ),
         console=console,
         disable=not progress,
         transient=False,
@@ -221,9 +235,10 @@ def execute(
         task = bar.add_task(
             _latest_returns(plan, metrics), total=config.total_steps, completed=done, rate=""
         )
+        timed = False
         while done < config.total_steps:
             start = time.perf_counter()
-            state, chunk_metrics = run(state, hps, chunk)
+            state, chunk_metrics = _run_chunk(run, state, hps, chunk, bar, task, done)
             chunk_metrics = sharding.gather(chunk_metrics, n_runs)._asdict()
             seconds = time.perf_counter() - start
             metrics = {
@@ -231,19 +246,15 @@ def execute(
                 for k in metrics
             }
             done += chunk
-            if manager is not None:
-                host_state = sharding.gather(state, n_padded)
-                manager.save(
-                    done,
-                    args=ocp.args.StandardSave(
-                        {"state": _storable(host_state), "metrics": metrics}
-                    ),
-                )
-            _write_outputs(plan, metrics, curves=False)
-            rate = f"{chunk * n_runs / seconds:,.0f} env steps/s ({n_runs} runs)"
+            checkpoints.save(manager, done, state, metrics, plan.settings)
+            _write_outputs(plan, metrics, curves=False, board=board)
+            # the first chunk of a process may include compiling: no rate from it
+            rate = f"{chunk * n_runs / seconds:,.0f} steps/s" if timed else ""
+            timed = True
             bar.update(task, completed=done, rate=rate, description=_latest_returns(plan, metrics))
-    if manager is not None:
-        manager.close()
+    manager.close()
+    if board is not None:
+        board.close()
     return _write_outputs(plan, metrics, curves=True)
 
 
@@ -367,21 +378,33 @@ def use_compile_cache(setting: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
+    program = argv is None  # the program itself, not a caller of main(argv) in its own process
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
         env = next((a.split("=", 1)[1] for a in argv if a.startswith("env=")), "cartpole")
         print(help_text(env))
         return 0
     try:
-        plan = resolve(argv)
+        quiet.ignore_noisy_warnings()
+        # jax.distributed and the CPU's cores are set up before JAX's backend starts, after
+        # every check that does not need it (so a bad argument fails at once)
+        plan = resolve(argv, before_backend=lambda: distributed.start(argv, cpu_cores=program))
         use_compile_cache(plan.settings["compile_cache"])
-        sweep = build_sweep(plan)
+        with quiet.known_noise():
+            sweep = build_sweep(plan)
         print(plan.header, file=sys.stderr)  # after the last UsageError of the setup
+        for warning in plan.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
     except UsageError as e:
         print("error: " + one_line(str(e)), file=sys.stderr)
+        distributed.exit_job(2)  # on several hosts, now: its peers stop on the lost connection
         return 2
     try:
         summary = execute(plan, sweep)
+    except UsageError as e:  # the run folder (locked, damaged, changed config)
+        print("error: " + one_line(str(e)), file=sys.stderr)
+        distributed.exit_job(2)
+        return 2
     except KeyboardInterrupt:
         print(f"interrupted; continue with: resume={plan.out}", file=sys.stderr)
         return 130
@@ -393,6 +416,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if compile_cache.unreadable():
         n = compile_cache.unreadable()
         print(f"compile cache: {n} unreadable entries replaced", file=sys.stderr)
+    from fper_jax import program_cache
+
+    if program_cache.folder() is not None:
+        counts = program_cache.counts()
+        print(
+            f"program cache: {counts['loaded']} loaded, {counts['traced']} traced, "
+            f"{counts['unreadable']} unreadable",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -89,8 +89,10 @@ def test_run_folder_schema(reference):
             "status",
             "diverged_at_step",
             "final_freshness",
+            "nonfinite_td",
         }
         assert set(run["final_freshness"]) == set(results.FRESHNESS_COLUMNS)
+        assert run["nonfinite_td"] == 0
         assert run["status"] == "ok" and run["diverged_at_step"] is None
     assert set(summary["variants"]) == {"per", "fper_lp"}
     for v in summary["variants"].values():
@@ -324,6 +326,9 @@ def test_diverged_run_is_reported_and_others_untouched(reference, tmp_path):
     assert runs[bad]["diverged_at_step"] == 200  # the first eval after learning starts
     assert [r["status"] for i, r in enumerate(runs) if i != bad] == ["ok"] * 3
     assert summary["variants"]["per"]["n_diverged"] == 1
+    # its NaN |δ| never reached the buffer's tree: the buffer counted and ignored them
+    assert runs[bad]["nonfinite_td"] > 0
+    assert [r["nonfinite_td"] for i, r in enumerate(runs) if i != bad] == [0] * 3
 
     ref_rows = (ref_folder / "metrics.csv").read_text().splitlines()
     rows = (folder / "metrics.csv").read_text().splitlines()

@@ -72,3 +72,11 @@ def test_a_run_without_threshold_is_not_judged(tmp_path):
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["threshold"] is None
     assert summary["runs"][0]["steps_to_threshold"] is None
+
+
+def test_a_budget_that_learns_nothing_is_warned_about(tmp_path):
+    plan = resolve(["total_steps=1000", f"out={tmp_path / 'run'}"])
+    assert plan.warnings == (
+        "total_steps=1000 is not above learning_starts=1000: no gradient update will run",
+    )
+    assert resolve([f"out={tmp_path / 'run'}"]).warnings == ()

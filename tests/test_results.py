@@ -134,8 +134,10 @@ def test_freshness_columns_round_trip_and_legacy_files_still_read(tmp_path):
     path = tmp_path / "metrics.csv"
     results.write_metrics_csv(path, [run])
     header = path.read_text().splitlines()[0].split(",")
-    assert header[-1] == "status" and header[-5:-1] == list(results.FRESHNESS_COLUMNS)
+    assert header[-2:] == ["nonfinite_td", "status"]
+    assert header[-6:-2] == list(results.FRESHNESS_COLUMNS)
     (back,) = results.read_metrics_csv(path)
+    assert back.nonfinite_td is None  # a curve without the counter: empty cells
     for name in results.FRESHNESS_COLUMNS:
         np.testing.assert_array_equal(back.freshness[name], fresh[name])
     summary = results.run_summary(back, threshold=1.5)
@@ -145,3 +147,33 @@ def test_freshness_columns_round_trip_and_legacy_files_still_read(tmp_path):
     legacy.write_text(",".join(results.LEGACY_METRICS_COLUMNS) + "\nper,1.0,0,100,5.0,nan,0.1,ok\n")
     (old,) = results.read_metrics_csv(legacy)
     assert old.freshness is None and "final_freshness" not in results.run_summary(old, 1.0)
+
+
+def test_nonfinite_td_counts_round_trip_and_files_without_them_still_read(tmp_path):
+    run = curve("per", 1.0, 0, [1.0, 2.0])
+    fresh = {name: np.asarray([1.0, 2.0], np.float32) for name in results.FRESHNESS_COLUMNS}
+    counted = results.RunCurve(
+        **{**run.__dict__, "freshness": fresh, "nonfinite_td": np.asarray([0, 3])}
+    )
+    path = tmp_path / "metrics.csv"
+    results.write_metrics_csv(path, [counted])
+    assert path.read_text().splitlines()[2].endswith(",3,ok")
+    (back,) = results.read_metrics_csv(path)
+    np.testing.assert_array_equal(back.nonfinite_td, [0, 3])
+    assert results.run_summary(back, 1.5)["nonfinite_td"] == 3
+    # a file from before the counter (freshness columns, no nonfinite_td)
+    older = tmp_path / "older.csv"
+    header = ",".join(results.FRESHNESS_METRICS_COLUMNS)
+    older.write_text(header + "\nper,1.0,0,100,5.0,nan,0.1,1.0,nan,0.5,1.0,ok\n")
+    (old,) = results.read_metrics_csv(older)
+    assert old.freshness is not None and old.nonfinite_td is None
+
+
+def test_summary_floats_are_written_at_float32_precision(tmp_path):
+    summary = {"mean": 161.72500610351562, "runs": [{"x": 0.8999999761581421, "n": 3}], "no": None}
+    results.write_summary(tmp_path / "s.json", summary)
+    assert json.loads((tmp_path / "s.json").read_text()) == {
+        "mean": 161.725,
+        "runs": [{"x": 0.9, "n": 3}],
+        "no": None,
+    }

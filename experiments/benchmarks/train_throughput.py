@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 import time
@@ -64,6 +65,7 @@ except ModuleNotFoundError:  # run as a plain script: make the repository root i
     sys.path.insert(0, os.path.dirname(os.path.dirname(_HERE)))
     from fper_jax import loop
 import common  # noqa: E402  (this folder's shared timing helpers)
+import roofline  # noqa: E402  (DQN code-path switches for before/after rows)
 
 from fper_jax import envs, presets, replay  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
@@ -284,6 +286,8 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     env = envs.make("cartpole")
     spec = env.spec
     agent = loop.make_agent(config, spec)
+    # learn as make_sweep vmaps it: under a named runs axis (DQN's conditional copies then branch)
+    named_agent = loop.make_agent(config, spec, "run_batch")
     hp = make_run_hparams(traced_of(config), CARTPOLE_VARIANT, CARTPOLE_MU)
     steps = args.chunk
     key = jax.random.PRNGKey(0)
@@ -299,12 +303,14 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     agent_state = agent.init(key, jnp.zeros(4), hp.agent)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * runs), tree)
 
-    def learn_scan(state):
+    def learn_scan(state, agent=agent):
         def body(s, _):
             s, td, metrics = agent.learn(s, batch, weights, hp.agent)
             return s, None
 
         return jax.lax.scan(body, state, None, length=steps)[0]
+
+    named_learn_scan = functools.partial(learn_scan, agent=named_agent)
 
     example = Transition(
         jnp.zeros(4), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), bool), jnp.zeros(4)
@@ -339,7 +345,12 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     act_carry = (env_state, obs, key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     parts = [
         ("agent.learn alone, unbatched (no vmap)", jax.jit(learn_scan), agent_state, 1),
-        ("agent.learn alone, vmapped", jax.jit(jax.vmap(learn_scan)), stack(agent_state), runs),
+        (
+            "agent.learn alone, vmapped",
+            jax.jit(jax.vmap(named_learn_scan, axis_name="run_batch")),
+            stack(agent_state),
+            runs,
+        ),
         (
             "replay add+sample+update alone, vmapped",
             jax.jit(jax.vmap(replay_scan)),
@@ -480,7 +491,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--quick", action="store_true", help="short timings, small R: a smoke run on a small CPU"
     )
+    roofline.add_dqn_path_args(p)  # --target-copy, --online-forward: before/after
     args = p.parse_args(argv)
+    roofline.use_dqn_paths(args.target_copy, args.online_forward)
     on_cpu = jax.default_backend() == "cpu"
     if args.quick:
         args.seconds, args.repeats, args.mjx_repeats = 0.5, 1, 1
@@ -516,7 +529,8 @@ def main(argv: list[str] | None = None) -> None:
         f"RMSprop + {CARTPOLE_VARIANT} (mu {CARTPOLE_MU}); HalfCheetah DDPG 256x256 Adam + "
         f"{CHEETAH_VARIANT} (mu {CHEETAH_MU}); learning from step 1; seconds {args.seconds}, "
         f"repeats {args.repeats} (MJX {args.mjx_repeats}), CartPole {args.chunk} / HalfCheetah "
-        f"{args.cheetah_steps} steps per call\n",
+        f"{args.cheetah_steps} steps per call; DQN target copy {args.target_copy}, online "
+        f"forward on s_t {args.online_forward}\n",
         flush=True,
     )
 
