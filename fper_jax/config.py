@@ -53,6 +53,7 @@ def help_of(field: dataclasses.Field) -> str:
 
 
 INT32_MAX = 2**31 - 1  # step counters, slots and episode counts are int32 on the device
+MAX_CAPACITY = 2**24  # the replay's sum tree indexes slots exactly in float32 (replay.MAX_CAPACITY)
 
 
 def _check_int(name: str, value: Any, low: int, none_ok: bool = False) -> None:
@@ -138,6 +139,8 @@ class TrainConfig:
             raise ValueError(f"agent must be one of {AGENTS}, got {self.agent!r}")
         for name in ("total_steps", "eval_every", "eval_episodes", "batch_size", "capacity"):
             _check_int(name, getattr(self, name), 1)
+        if self.capacity > MAX_CAPACITY:
+            raise ValueError(f"capacity={self.capacity} is not allowed; expected at most 2**24")
         if self.batch_size > self.capacity:
             raise ValueError(f"batch_size={self.batch_size} must be <= capacity={self.capacity}")
         if self.total_steps % self.eval_every:

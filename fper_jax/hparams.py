@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from fper_jax.agents.base import AgentHParams
@@ -75,7 +76,15 @@ def stack(trees: list) -> object:
 
 
 def sweep_inputs(traced: TracedConfig, specs: Sequence[RunSpec]) -> tuple[jax.Array, HParams]:
-    """Stacked [R] keys and HParams of a sweep; run i's key depends on its seed alone."""
-    keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in specs])
-    hps = stack([HParams.create(traced, s.variant, s.mu) for s in specs])
+    """Stacked [R] keys and HParams of a sweep; run i's key depends on its seed alone.
+
+    One `HParams` per distinct (variant, mu), gathered to the runs on the host, so a sweep of
+    many seeds costs a few device arrays, not R of each leaf.
+    """
+    cells = list(dict.fromkeys((s.variant, s.mu) for s in specs))
+    per_cell = [HParams.create(traced, variant, mu) for variant, mu in cells]
+    index = np.asarray([cells.index((s.variant, s.mu)) for s in specs])
+    hps = jax.tree.map(lambda *leaves: jnp.asarray(np.stack(leaves)[index]), *per_cell)
+    seeds = np.asarray([s.seed for s in specs], np.uint32)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
     return keys, hps

@@ -24,7 +24,7 @@ class Estimate:
 
     state: int  # the TrainState of every run
     learn: int  # gradients + optimizer temporaries of one update (2x the agent state)
-    evaluation: int  # eval_episodes env states and observations per run
+    evaluation: int  # eval_episodes env states, observations and activations per run
 
     @property
     def total(self) -> int:
@@ -37,13 +37,17 @@ def _bytes(tree: Any) -> int:
     return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
-def estimate(state_shapes: Any, eval_episodes: int) -> Estimate:
-    """From ``jax.eval_shape(init, keys, hps)`` ([R]-leading TrainState shapes)."""
+def estimate(state_shapes: Any, eval_episodes: int, hidden: tuple[int, ...]) -> Estimate:
+    """From ``jax.eval_shape(init, keys, hps)`` ([R]-leading TrainState shapes) and the
+    networks' widths (an evaluation's forward pass holds float32 activations for
+    ``eval_episodes`` × R observations; twice that for its temporaries)."""
+    n_runs = len(state_shapes.step) if np.ndim(state_shapes.step) else 1
     env_part = _bytes(state_shapes.env_state) + _bytes(state_shapes.obs)
+    activations = 2 * 4 * sum(hidden) * n_runs
     return Estimate(
         state=_bytes(state_shapes),
         learn=2 * _bytes(state_shapes.agent),
-        evaluation=eval_episodes * env_part,
+        evaluation=eval_episodes * (env_part + activations),
     )
 
 

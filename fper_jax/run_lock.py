@@ -100,7 +100,12 @@ def hold(folder: Path, create: bool, primary: bool = True) -> Iterator[None]:
         return
     key = "out" if create else "resume"
     lock_path = folder / LOCK_FILE
+    made_parents = []  # parents this call creates (removed again, if empty, on failure)
     if create:
+        parent = folder.parent
+        while not parent.exists() and parent != parent.parent:
+            made_parents.append(parent)
+            parent = parent.parent
         try:
             folder.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -133,6 +138,8 @@ def hold(folder: Path, create: bool, primary: bool = True) -> Iterator[None]:
         if create and not ok:
             with contextlib.suppress(OSError):
                 folder.rmdir()  # only if empty: nothing was written yet
+                for parent in made_parents:  # innermost first
+                    parent.rmdir()
 
 
 def _is_held(lock_path: Path) -> bool | None:

@@ -159,6 +159,21 @@ def execute(
         return _execute_locked(plan, sweep, transform_hparams, progress)
 
 
+def _check_memory(shapes: Any, config: TrainConfig, n_runs: int, n_devices: int) -> str:
+    """Refuses (`UsageError`) a sweep that cannot fit, before anything compiles; else returns
+    the line that says how big it is (printed at once, so a large sweep is never silent)."""
+    import jax
+
+    from fper_jax import resources
+
+    found = resources.estimate(shapes, config.eval_episodes, config.hidden)
+    limit, what = resources.memory_limit()
+    split = 1 if jax.default_backend() == "cpu" else n_devices  # host devices share the RAM
+    if refusal := resources.check(found, limit, what, split):
+        raise UsageError(refusal)
+    return f"{n_runs} runs, about {resources.human(found.total)} of memory"
+
+
 def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dict[str, Any]:
     """`execute`, inside the run folder's lock."""
     import jax
@@ -181,6 +196,12 @@ def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dic
     width = sharding.resolve_run_width(config.run_width, plan.bridged)
     if note := sharding.width_note(width, n_runs, mesh.devices.size):
         print(note, file=sys.stderr)
+    shapes = jax.eval_shape(init, keys, hps)
+    size = _check_memory(shapes, config, n_runs, mesh.devices.size)  # the last input check
+    if jax.process_index() == 0:
+        print(f"{plan.header}; {size}", file=sys.stderr)
+        for warning in plan.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
 
     config_path = plan.out / CONFIG_FILE
     if not plan.resume and jax.process_index() == 0:  # on several hosts, process 0 writes it
@@ -194,7 +215,7 @@ def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dic
     if plan.resume:
         restored = checkpoints.restore(
             manager,
-            shapes=jax.eval_shape(init, keys, hps),
+            shapes=shapes,
             mesh=mesh,
             n_runs=n_runs,
             metrics_template=_empty_metrics(n_runs, 0),
@@ -392,9 +413,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         use_compile_cache(plan.settings["compile_cache"])
         with quiet.known_noise():
             sweep = build_sweep(plan)
-        print(plan.header, file=sys.stderr)  # after the last UsageError of the setup
-        for warning in plan.warnings:
-            print(f"warning: {warning}", file=sys.stderr)
     except UsageError as e:
         print("error: " + one_line(str(e)), file=sys.stderr)
         distributed.exit_job(2)  # on several hosts, now: its peers stop on the lost connection

@@ -181,6 +181,9 @@ BAD = {
     "negative huber_delta": ["huber_delta=-1"],
     "out name too long": ["out=" + "x" * 300],
     "resume name too long": ["resume=" + "y" * 300],
+    "capacity above the tree's limit": ["capacity=1000000000"],
+    "sweep beyond memory": ["seeds=100000"],
+    "evaluation beyond memory": ["eval_episodes=100000000"],
 }
 
 
