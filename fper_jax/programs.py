@@ -7,8 +7,8 @@ tenth of it, `progress_steps`) and ``finish_block`` (the row), so that progress 
 tenth of a block; at other widths the row's reductions would then see their inputs in another
 layout (one ulp off in the mean loss), so the block stays one program, ``train_block``. The
 sweep's ``init`` and the others are lowered one after the other (tracing holds Python's lock)
-and each is compiled in a thread of its own as soon as it is lowered (XLA's compile releases
-the lock), so the XLA compiles overlap; each compiled program is kept by
+and compiled in that order in one background thread (XLA's compile releases the lock), so
+the compiles overlap the lowering of the later programs and the running of the earlier ones; each compiled program is kept by
 `fper_jax.program_cache`, so the next launch loads it without tracing. `StagedRun` calls the
 progress callback after every training call, while a block's evaluation runs after it (or
 waits for its program to finish compiling). The metrics equal `loop.make_sweep`'s ``run`` bit
@@ -89,7 +89,10 @@ class SweepPrograms:
         with self._lock:
             if len(self._futures) == len(self.names):
                 return
-            pool = concurrent.futures.ThreadPoolExecutor(len(self.names), "fper-compile")
+            # one compile thread: in order, overlapping the lowering and running of the others
+            # (four at once took 203 s against 131 s one after the other, halfcheetah, loaded
+            # 2-core CPU; XLA:CPU's compile uses several threads of its own)
+            pool = concurrent.futures.ThreadPoolExecutor(1, "fper-compile")
             avals = jax.tree.map(self._runs_aval, (keys, hps))
             hps_aval = avals[1]
             if "init" not in self._futures:
