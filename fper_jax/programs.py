@@ -1,4 +1,4 @@
-"""The CLI's sweep as separate programs, compiled ahead of time in parallel and cached whole.
+"""The CLI's sweep as separate programs, compiled ahead of time in the background, cached.
 
 `fper_jax.loop.make_sweep_parts` splits a chunk of training into a training block
 (``eval_every`` steps of every run and its metrics row) and ``evaluate`` (the greedy episodes
@@ -8,11 +8,11 @@ tenth of a block; at other widths the row's reductions would then see their inpu
 layout (one ulp off in the mean loss), so the block stays one program, ``train_block``. The
 sweep's ``init`` and the others are lowered one after the other (tracing holds Python's lock)
 and compiled in that order in one background thread (XLA's compile releases the lock), so
-the compiles overlap the lowering of the later programs and the running of the earlier ones; each compiled program is kept by
-`fper_jax.program_cache`, so the next launch loads it without tracing. `StagedRun` calls the
-progress callback after every training call, while a block's evaluation runs after it (or
-waits for its program to finish compiling). The metrics equal `loop.make_sweep`'s ``run`` bit
-for bit on CPU.
+the compiles overlap the lowering of the later programs and the running of the earlier ones;
+each compiled program is kept by `fper_jax.program_cache`, so the next launch loads it
+without tracing. `StagedRun` calls the progress callback after every training call, while a
+block's evaluation runs after it (or waits for its program to finish compiling). The metrics
+equal `loop.make_sweep`'s ``run`` bit for bit on CPU.
 """
 
 from __future__ import annotations
