@@ -45,7 +45,9 @@ def conform(compiled, *args):
     replicated from the previous program, where the next one was compiled for it sharded)."""
     expected = compiled.input_shardings[0]
     return jax.tree.map(
-        lambda x, want: x if x.sharding == want else jax.device_put(x, want), args, expected
+        lambda x, want: x if want is None or x.sharding == want else jax.device_put(x, want),
+        args,
+        expected,
     )
 
 
