@@ -36,50 +36,46 @@ DISCRETE = ("per", "per_lp", "fper", "fper_lp", "fper_lpp")
 CONTINUOUS = ("per", "fper", "fper_lp", "fper_lpp")
 MUS = (0.70, 0.80, 0.90, 0.95, 0.99)
 TASK_MU = {"cartpole": 0.90, "lunarlander": 0.90, "halfcheetah": 0.98, "ant": 0.95}
-CHUNK = "checkpoint_every=5000"  # as table2_mjx.py: a killed MJX job loses little
-
-
-def _list(values: Sequence[str | float]) -> str:
-    return "[" + ",".join(f"{v:g}" if isinstance(v, float) else v for v in values) + "]"
+CHUNK = 5000  # checkpoint_every  # as table2_mjx.py: a killed MJX job loses little
 
 
 def make_settings(variants: Sequence[str] | None = None) -> tuple[Setting, ...]:
     """The four tasks' sweeps; ``variants`` (default all) leaves the others out (a test)."""
 
-    def keep(names: Sequence[str]) -> str:
-        return "variant=" + _list([v for v in names if variants is None or v in variants])
+    def keep(names: Sequence[str]) -> list[str]:
+        return [v for v in names if variants is None or v in variants]
 
     other_mus = [m for m in MUS if m != TASK_MU["lunarlander"]]
     return (
         Setting(
             key="cartpole",
-            cli=("env=cartpole", keep(DISCRETE), "mu=" + _list(MUS)),
+            settings=dict(env="cartpole", variant=keep(DISCRETE), mu=list(MUS)),
             title="CartPole-v1 (native JAX, Dueling DQN)",
             total_steps=50_000,
         ),
         Setting(
             key="lunarlander",
-            cli=("env=lunarlander", keep(DISCRETE), "mu=[0.9]"),
+            settings=dict(env="lunarlander", variant=keep(DISCRETE), mu=[0.9]),
             title="LunarLander-v3 (gymnasium bridge, Dueling DQN)",
             total_steps=100_000,
             bridged=True,
-            extra=(("mu", ("env=lunarlander", "variant=[fper]", "mu=" + _list(other_mus))),),
+            extra=(("mu", dict(env="lunarlander", variant=["fper"], mu=other_mus)),),
         ),
         Setting(
             key="halfcheetah",
-            cli=(
-                "env=halfcheetah",
-                keep(CONTINUOUS),
-                "mu=[0.98]",
-                "mjx_ls_iterations=8",
-                CHUNK,
+            settings=dict(
+                env="halfcheetah",
+                variant=keep(CONTINUOUS),
+                mu=[0.98],
+                mjx_ls_iterations=8,
+                checkpoint_every=CHUNK,
             ),
             title="halfcheetah (brax MJX, DDPG)",
             total_steps=150_000,
         ),
         Setting(
             key="ant",
-            cli=("env=ant", keep(CONTINUOUS), "mu=[0.95]", CHUNK),
+            settings=dict(env="ant", variant=keep(CONTINUOUS), mu=[0.95], checkpoint_every=CHUNK),
             title="ant (brax MJX, DDPG)",
             total_steps=150_000,
         ),

@@ -1,14 +1,14 @@
 """Shared driver of the paper-reproduction scripts in this folder (tables and figures).
 
-Each script names its *settings* (one env each: one vmapped sweep of variants × mu × seeds
-through the CLI, `fper_jax.train.main`) and calls `run_experiment`. Per setting the sweep is
-written to ``<out>/<setting>/run/`` (a CLI run folder); an existing, unfinished folder is
-resumed (``resume=``), a finished one is left alone, so the same command can be repeated across
-time-limited jobs until everything is done. Bridged gymnasium envs run in seed groups,
-``<out>/<setting>/run_seeds<a>-<b>/``; a group left unfinished by a killed job resumes from its
-checkpoint with new training episodes (the host envs do not survive the job). Any unfinished
-folder without a checkpoint (killed before its first, or its git-ignored checkpoints gone with
-the machine) is moved aside (``.incomplete-<n>``) and rerun from the start.
+Each script names its *settings* (one env each: one vmapped sweep of variants × mu × seeds, run
+by `fper_jax.train.run` with the command line's keys) and calls `run_experiment`. Per setting
+the sweep is written to ``<out>/<setting>/run/`` (a CLI run folder); an existing, unfinished
+folder is resumed (``resume=``), a finished one is left alone, so the same command can be
+repeated across time-limited jobs until everything is done. Bridged gymnasium envs run in seed
+groups, ``<out>/<setting>/run_seeds<a>-<b>/``; a group left unfinished by a killed job resumes
+from its checkpoint with new training episodes (the host envs do not survive the job). Any
+unfinished folder without a checkpoint (killed before its first, or its git-ignored checkpoints
+gone with the machine) is moved aside (``.incomplete-<n>``) and rerun from the start.
 
 Afterwards the script pools each setting's run folders into ``<out>/stats.json``
 (`stats.folder_stats` plus wall-clock time and devices of every command, from
@@ -62,21 +62,22 @@ class Setting:
     """One env of an experiment: one CLI sweep.
 
     key: sub-folder name under the experiment's folder.
-    cli: CLI overrides other than seed, seeds, total_steps, out (e.g. ``env=cartpole``).
+    settings: `fper_jax.train.run` keys other than seed, seeds, total_steps, out (e.g.
+      ``dict(env="cartpole", variant=["per", "fper"])``).
     title: panel title, e.g. "CartPole-v1 (native JAX)".
     total_steps: the paper's budget for this env.
     bridged: a gymnasium env stepped on the host (no resume: run in seed groups).
-    extra: further sweeps of the same setting, (tag, cli) each, written to ``run_<tag>``
+    extra: further sweeps of the same setting, (tag, settings) each, written to ``run_<tag>``
       folders (``run_<tag>_seeds<a>-<b>`` in groups) and pooled with ``run``'s runs: cells a
-      grid over ``cli`` would repeat needlessly (their runs must not repeat a cell of ``cli``).
+      grid over ``settings`` would repeat needlessly (they must not repeat one of its cells).
     """
 
     key: str
-    cli: tuple[str, ...]
+    settings: dict[str, Any]
     title: str
     total_steps: int
     bridged: bool = False
-    extra: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    extra: tuple[tuple[str, dict[str, Any]], ...] = ()
 
 
 def label_of(cell_label: str) -> str:
@@ -258,17 +259,22 @@ def relabel_timing(setting_dir: Path, folder: str, new_folder: str) -> None:
                 record["folder"] = new_folder
 
 
-def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[str]) -> int:
-    """Runs the CLI in-process and records wall time, devices and steps before/after."""
+def _train(
+    folder: Path, settings: dict[str, Any], setting_dir: Path, script_argv: list[str]
+) -> int:
+    """Runs one sweep through `fper_jax.train.run` and records wall time, devices and steps
+    before/after, with the equivalent command line (to rerun it by hand)."""
     import jax
 
     from fper_jax import train
+    from fper_jax.cli_config import command_line
 
     before = read_steps_done(folder)
-    print(f"$ python -m fper_jax.train {' '.join(argv)}", flush=True)
+    cli = "python -m fper_jax.train " + command_line(settings)
+    print(f"$ {cli}", flush=True)
     # recorded first with wall_s None, so a job killed mid-run still leaves its command
     started = {
-        "cli": "python -m fper_jax.train " + " ".join(argv),
+        "cli": cli,
         "rc": None,
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
         "folder": folder.name,
@@ -277,7 +283,14 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
     append_timing(setting_dir, started)
     start = time.perf_counter()
     try:
-        rc = train.main(argv)
+        train.run(progress=True, table=True, **settings)
+        rc = 0
+    except ValueError as e:  # a bad setting (`UsageError`): the CLI's one line
+        print(f"error: {e}", file=sys.stderr)
+        rc = 2
+    except KeyboardInterrupt:
+        print(f"interrupted; continue by running the script again ({folder})", file=sys.stderr)
+        rc = 130
     except Exception:  # a library error: report it, let the other settings go on
         traceback.print_exc()
         rc = 1
@@ -289,7 +302,7 @@ def _train(folder: Path, argv: list[str], setting_dir: Path, script_argv: list[s
             "started": started["started"],
             "date": datetime.datetime.now().isoformat(timespec="seconds"),
             "script": " ".join(script_argv),
-            "cli": "python -m fper_jax.train " + " ".join(argv),
+            "cli": cli,
             "folder": folder.name,
             "rc": rc,
             "wall_s": round(wall, 1),
@@ -311,8 +324,11 @@ def train_setting(
     setting_dir = out / setting.key
     total = args.total_steps or setting.total_steps
     jobs = []
-    for tag, cli in ((None, setting.cli), *setting.extra):
-        base = [*cli, f"total_steps={total}", *args.overrides]
+    from fper_jax.cli_config import SPEED_KEYS, parse_overrides
+
+    overrides = parse_overrides(args.overrides)  # this script's --set key=value
+    for tag, settings in ((None, setting.settings), *setting.extra):
+        base = {**settings, "total_steps": total, **overrides}
         prefix = "run" if tag is None else f"run_{tag}"
         folders = job_folders(
             setting_dir, setting.bridged, args.seed, args.seeds, args.group_size, prefix
@@ -335,18 +351,16 @@ def train_setting(
                 saved = saved_total_steps(folder)
                 if saved != total:
                     print(f"{folder}: resuming with its saved total_steps={saved} (not {total})")
-                from fper_jax.cli_config import SPEED_KEYS
-
-                speed = [o for o in args.overrides if o.split("=")[0] in SPEED_KEYS]
-                rc = _train(folder, [f"resume={folder}", *speed], setting_dir, script_argv)
+                speed = {k: v for k, v in overrides.items() if k in SPEED_KEYS}
+                rc = _train(folder, {"resume": str(folder), **speed}, setting_dir, script_argv)
                 if rc:
                     return rc
                 continue
         if args.resume:
             print(f"error: --resume but {folder} has no run to continue", file=sys.stderr)
             return 2
-        argv = [*base, f"seed={first}", f"seeds={n}", f"out={folder}"]
-        rc = _train(folder, argv, setting_dir, script_argv)
+        job = {**base, "seed": first, "seeds": n, "out": str(folder)}
+        rc = _train(folder, job, setting_dir, script_argv)
         if rc:
             return rc
     return 0

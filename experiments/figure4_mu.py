@@ -26,7 +26,7 @@ REFERENCE_MU = 0.90  # the paper's best
 SETTINGS = (
     Setting(
         key="cartpole",
-        cli=("env=cartpole", "variant=[fper_lp]", "mu=[" + ",".join(f"{m:g}" for m in MUS) + "]"),
+        settings=dict(env="cartpole", variant=["fper_lp"], mu=list(MUS)),
         title="CartPole-v1: FPER + lifetime pointer at several μ",
         total_steps=50_000,
     ),

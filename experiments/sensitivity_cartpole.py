@@ -31,11 +31,11 @@ import stats as st
 from common import RESULTS, Setting, run_experiment
 
 NAME = "sensitivity_cartpole"
-BASE = ("env=cartpole", "variant=[per,fper]", "mu=[0.9]")
-FACTORS = {  # setting key: (the CLI override, a short description of the level)
-    "double": ("double=true", "Double-DQN targets on (preset: off)"),
-    "learning_starts_10k": ("learning_starts=10000", "learning from step 10k (preset: 1k)"),
-    "beta_fixed": ("anneal_beta=false", "β fixed at 0.4 (preset: annealed to 1)"),
+BASE = dict(env="cartpole", variant=["per", "fper"], mu=[0.9])
+FACTORS = {  # setting key: (the override, a short description of the level)
+    "double": (dict(double=True), "Double-DQN targets on (preset: off)"),
+    "learning_starts_10k": (dict(learning_starts=10_000), "learning from step 10k (preset: 1k)"),
+    "beta_fixed": (dict(anneal_beta=False), "β fixed at 0.4 (preset: annealed to 1)"),
 }
 BASELINE = "baseline"
 
@@ -44,8 +44,8 @@ def make_settings(keys: Sequence[str]) -> tuple[Setting, ...]:
     """The baseline sweep and one per factor whose CLI key is in ``keys``."""
     settings = [Setting(BASELINE, BASE, "CartPole-v1: the preset", 50_000)]
     for key, (override, title) in FACTORS.items():
-        if override.split("=")[0] in keys:
-            settings.append(Setting(key, (*BASE, override), f"CartPole-v1: {title}", 50_000))
+        if set(override) <= set(keys):
+            settings.append(Setting(key, {**BASE, **override}, f"CartPole-v1: {title}", 50_000))
     return tuple(settings)
 
 

@@ -18,7 +18,7 @@ from common import Setting, run_experiment
 SETTINGS = (
     Setting(
         key="cartpole",
-        cli=("env=cartpole", "variant=[per,cer,fper_lp]", "mu=[0.9]"),
+        settings=dict(env="cartpole", variant=["per", "cer", "fper_lp"], mu=[0.9]),
         title="CartPole-v1 (native JAX, Dueling DQN)",
         total_steps=50_000,
     ),

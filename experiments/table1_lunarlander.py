@@ -24,7 +24,7 @@ from common import Setting, run_experiment
 SETTINGS = (
     Setting(
         key="lunarlander",
-        cli=("env=lunarlander", "variant=[per,cer,fper_lp]", "mu=[0.9]"),
+        settings=dict(env="lunarlander", variant=["per", "cer", "fper_lp"], mu=[0.9]),
         title="LunarLander-v3 (gymnasium bridge, Dueling DQN)",
         total_steps=100_000,
         bridged=True,

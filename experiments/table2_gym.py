@@ -19,18 +19,22 @@ import sys
 from common import Setting, run_experiment
 
 # A checkpoint every evaluation (5k steps), so a job killed at its time limit loses little.
-CHUNK = "checkpoint_every=5000"
+CHUNK = 5000  # checkpoint_every
 SETTINGS = (
     Setting(
         key="halfcheetah",
-        cli=("env=gym:HalfCheetah-v5", "variant=[per,fper]", "mu=[0.98]", CHUNK),
+        settings=dict(
+            env="gym:HalfCheetah-v5", variant=["per", "fper"], mu=[0.98], checkpoint_every=CHUNK
+        ),
         title="HalfCheetah-v5 (gymnasium bridge, DDPG)",
         total_steps=150_000,
         bridged=True,
     ),
     Setting(
         key="ant",
-        cli=("env=gym:Ant-v5", "variant=[per,fper]", "mu=[0.95]", CHUNK),
+        settings=dict(
+            env="gym:Ant-v5", variant=["per", "fper"], mu=[0.95], checkpoint_every=CHUNK
+        ),
         title="Ant-v5 (gymnasium bridge, DDPG)",
         total_steps=150_000,
         bridged=True,

@@ -23,20 +23,26 @@ from common import Setting, run_experiment
 # A checkpoint every evaluation (5k steps: ~1 min halfcheetah, ~15 s ant on an H100, measured
 # env cost) so a job killed at its time limit loses little; the CLI's default (a tenth of the
 # run, 15k steps) would lose ~3 min of halfcheetah.
-CHUNK = "checkpoint_every=5000"
+CHUNK = 5000  # checkpoint_every
 SETTINGS = (
     Setting(
         key="halfcheetah",
         # brax's halfcheetah runs its line search as a 50-step scan; 8 sufficed in a float64
         # check (64 envs x 1000 bang-bang steps, trajectories equal to 50's; tests/envs/
         # test_brax.py repeats a short one). The partial run of 2026-12-12 used 50.
-        cli=("env=halfcheetah", "variant=[per,fper]", "mu=[0.98]", "mjx_ls_iterations=8", CHUNK),
+        settings=dict(
+            env="halfcheetah",
+            variant=["per", "fper"],
+            mu=[0.98],
+            mjx_ls_iterations=8,
+            checkpoint_every=CHUNK,
+        ),
         title="halfcheetah (brax MJX, DDPG)",
         total_steps=150_000,
     ),
     Setting(
         key="ant",
-        cli=("env=ant", "variant=[per,fper]", "mu=[0.95]", CHUNK),
+        settings=dict(env="ant", variant=["per", "fper"], mu=[0.95], checkpoint_every=CHUNK),
         title="ant (brax MJX, DDPG)",
         total_steps=150_000,
     ),

@@ -233,6 +233,21 @@ def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
     return values
 
 
+def _cli_value(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_cli_value(v) for v in value) + "]"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def command_line(settings: Mapping[str, Any]) -> str:
+    """``key=value ...`` that `resolve` reads back as ``settings`` (Python values)."""
+    return " ".join(f"{key}={_cli_value(value)}" for key, value in settings.items())
+
+
 def _typed(key: str, value: Any, raw: Any = None) -> Any:
     """``value`` checked and converted to the schema's type of ``key``."""
     shown = value if raw is None else raw

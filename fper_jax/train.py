@@ -279,7 +279,7 @@ def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dic
     return _write_outputs(plan, metrics, curves=True)
 
 
-def run(*, progress: bool = False, **settings: Any) -> results.Results:
+def run(*, progress: bool = False, table: bool = False, **settings: Any) -> results.Results:
     """Trains a sweep from Python and returns its results: the CLI's keys as keyword arguments.
 
     ``run(env="cartpole", variant=["per", "fper"], seeds=5, total_steps=20_000)`` is
@@ -308,7 +308,9 @@ def run(*, progress: bool = False, **settings: Any) -> results.Results:
             values["out"] = str(scratch / "run")
         plan = plan_of(values)
         use_compile_cache(plan.settings["compile_cache"])
-        execute(plan, build_sweep(plan), progress=progress)
+        summary = execute(plan, build_sweep(plan), progress=progress)
+        if table:  # the CLI's results table on stdout
+            print_table(summary, plan)
         loaded = results.load(plan.out)
         return dataclasses.replace(loaded, out=plan.out if keep else None)
     finally:

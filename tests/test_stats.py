@@ -271,21 +271,26 @@ def test_ablation_lunarlander_runs_the_mu_sweep_as_a_second_folder_set(tmp_path,
     import common
 
     calls = []
-    monkeypatch.setattr(common, "_train", lambda folder, argv, *_: calls.append(argv) or 0)
+    monkeypatch.setattr(common, "_train", lambda folder, job, *_: calls.append(job) or 0)
     (setting,) = [s for s in ablation_freshness.make_settings() if s.key == "lunarlander"]
-    args = common.parse_args("x", ["--seeds", "10", "--out", str(tmp_path)], [setting], "a")
+    argv = ["--seeds", "10", "--out", str(tmp_path), "--set", "host_workers=2"]
+    args = common.parse_args("x", argv, [setting], "a")
     assert common.train_setting(setting, args, tmp_path, ["a"]) == 0
-    outs = [a[-1] for a in calls]
-    assert [o.rsplit("/", 1)[1] for o in outs] == [
+    assert [Path(job["out"]).name for job in calls] == [
         "run_seeds0-4",
         "run_seeds5-9",
         "run_mu_seeds0-4",
         "run_mu_seeds5-9",
     ]
-    assert "variant=[per,per_lp,fper,fper_lp,fper_lpp]" in calls[0]
-    assert "mu=[0.9]" in calls[0]
-    assert calls[2][:3] == ["env=lunarlander", "variant=[fper]", "mu=[0.7,0.8,0.95,0.99]"]
+    assert calls[0]["variant"] == ["per", "per_lp", "fper", "fper_lp", "fper_lpp"]
+    assert calls[0]["mu"] == [0.9] and calls[0]["host_workers"] == 2
+    assert (calls[0]["seed"], calls[0]["seeds"], calls[0]["total_steps"]) == (0, 5, 100_000)
+    assert {k: calls[2][k] for k in ("env", "variant", "mu")} == dict(
+        env="lunarlander", variant=["fper"], mu=[0.7, 0.8, 0.95, 0.99]
+    )
     (cartpole,) = [
         s for s in ablation_freshness.make_settings(["per", "fper"]) if s.key == "cartpole"
     ]
-    assert cartpole.cli == ("env=cartpole", "variant=[per,fper]", "mu=[0.7,0.8,0.9,0.95,0.99]")
+    assert cartpole.settings == dict(
+        env="cartpole", variant=["per", "fper"], mu=[0.7, 0.8, 0.9, 0.95, 0.99]
+    )
