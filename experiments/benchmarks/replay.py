@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import os
 import platform
 import sys
@@ -44,15 +43,12 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-try:
-    from fper_jax import replay
-except ModuleNotFoundError:  # run as a plain script: make the repository root importable
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
-    from fper_jax import replay
+from fper_jax import replay
 from fper_jax.replay import sum_tree
 
 ALPHA = 0.6
@@ -121,31 +117,8 @@ def prefill_data(n: int, seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarr
 # ----------------------------------------------------------------------------- timing
 
 
-def _block(tree: Any) -> None:
-    jax.tree.map(lambda x: x.block_until_ready(), tree)
-
-
-def time_calls(
-    run: Callable[[Any], Any], carry: Any, steps_per_call: int, seconds: float, repeats: int
-) -> tuple[float, Any]:
-    """Best steps/s of ``k`` back-to-back ``carry = run(carry)`` calls (after one warm-up)."""
-    t0 = time.perf_counter()
-    carry = run(carry)  # compile + first run
-    _block(carry)
-    t1 = time.perf_counter()
-    carry = run(carry)
-    _block(carry)
-    t_call = max(time.perf_counter() - t1, 1e-6)
-    del t0
-    calls = max(1, math.ceil(seconds / t_call))
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(calls):
-            carry = run(carry)
-        _block(carry)
-        best = min(best, time.perf_counter() - start)
-    return calls * steps_per_call / best, carry
+# `benchtools.time_calls`: one warm-up call, then the best of ``repeats`` timings of ``k``
+# back-to-back calls ended by ``block_until_ready``
 
 
 # ----------------------------------------------------------------------------- fper_jax
@@ -261,9 +234,11 @@ def bench_fper(
             jnp.zeros((runs,), jnp.int32),
             jnp.zeros((runs,)),
         )
-    _block(carry)
+    benchtools.block(carry)
     run = make_fper_run(batch, args.chunk, runs)
-    rate, _ = time_calls(run, carry, args.chunk * (runs or 1), args.seconds, args.repeats)
+    rate = benchtools.time_calls(
+        run, carry, args.chunk * (runs or 1), args.seconds, args.repeats
+    ).rate
     return rate
 
 
@@ -388,9 +363,9 @@ def bench_patterns(
     for pattern in patterns:
         state = build(items, td_abs, priority, capacity, branching)
         run = make_pattern_run(pattern, capacity, batch, args.chunk, donate=not args.no_donate)
-        out[pattern], _ = time_calls(
+        out[pattern] = benchtools.time_calls(
             run, pattern_carry(state), args.chunk, args.seconds, args.repeats
-        )
+        ).rate
     return out
 
 
@@ -487,13 +462,13 @@ def bench_flashbax(capacity: int, batch: int, args: argparse.Namespace) -> float
     items, _, priority = prefill_data(capacity)
     buffer = flashbax_buffer(capacity, batch)
     state = flashbax_build(buffer, items, priority)
-    _block(state)
+    benchtools.block(state)
     prefill_s = time.perf_counter() - start
     if prefill_s > args.peer_cap:
         return f"skipped (prefill > {args.peer_cap:.0f} s)"
     carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
     run = make_flashbax_run(buffer, args.chunk, capacity)
-    rate, _ = time_calls(run, carry, args.chunk, args.seconds, args.repeats)
+    rate = benchtools.time_calls(run, carry, args.chunk, args.seconds, args.repeats).rate
     return rate
 
 
@@ -539,38 +514,19 @@ def bench_cpprb(capacity: int, batch: int, args: argparse.Namespace) -> float:
         for i in range(1024)
     ]
 
-    def steps(n: int) -> float:
-        acc = 0.0
-        for i in range(n):
-            rb.add(**stream[i % 1024])
-            s = rb.sample(batch, beta=BETA)
-            td = (
-                td_error(
-                    {
-                        "obs": s["obs"],
-                        "reward": s["rew"],
-                        "terminated": s["done"],
-                        "next_obs": s["next_obs"],
-                    },
-                    np,
-                )
-                * s["weights"]
-            )
-            rb.update_priorities(s["indexes"], np.abs(td) + EPS)
-            acc += float(td[0])
-        return acc
+    def step(i: int) -> None:
+        rb.add(**stream[i % 1024])
+        s = rb.sample(batch, beta=BETA)
+        items = {
+            "obs": s["obs"],
+            "reward": s["rew"],
+            "terminated": s["done"],
+            "next_obs": s["next_obs"],
+        }
+        td = td_error(items, np) * s["weights"]
+        rb.update_priorities(s["indexes"], np.abs(td) + EPS)
 
-    steps(200)  # warm-up
-    t0 = time.perf_counter()
-    steps(200)
-    per_step = max((time.perf_counter() - t0) / 200, 1e-7)
-    n = max(200, math.ceil(args.seconds / per_step))
-    best = math.inf
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        steps(n)
-        best = min(best, time.perf_counter() - t0)
-    return n / best
+    return benchtools.time_python_steps(step, args.seconds, args.repeats, calibrate=200)
 
 
 # ----------------------------------------------------------------------------- report

@@ -41,27 +41,21 @@ import argparse
 import json
 import os
 import re
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
+import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
 from jax.extend import core as jex_core
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-if _HERE not in sys.path:
-    sys.path.insert(0, _HERE)
-try:
-    from fper_jax import loop
-except ModuleNotFoundError:  # run as a plain script: make the repository root importable
-    sys.path.insert(0, os.path.dirname(os.path.dirname(_HERE)))
-    from fper_jax import loop
-import common  # noqa: E402  (this folder's shared timing helpers)
-
-from fper_jax import envs, replay  # noqa: E402
+from fper_jax import (  # noqa: E402
+    envs,
+    loop,  # noqa: E402
+    replay,
+)
 from fper_jax.agents import base as agent_base  # noqa: E402
 from fper_jax.agents import dueling_dqn  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
@@ -526,7 +520,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     use_dqn_paths(args.target_copy, args.online_forward)
     print("# Roofline of the CartPole DQN train step\n")
-    for line in common.machine_lines():
+    for line in benchtools.machine_lines():
         print(line)
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "

@@ -19,15 +19,11 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import sys
 import time
 
 import jax
 import numpy as np
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-
-from common import block, machine_lines, time_calls  # noqa: E402  (this folder's timing helpers)
+from benchtools import block, machine_lines, time_calls  # this folder's timing helpers
 
 from fper_jax import loop, presets, sharding  # noqa: E402
 

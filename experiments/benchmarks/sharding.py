@@ -13,14 +13,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import pathlib
-import sys
 
 import jax
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-
-from common import machine_lines, time_calls  # noqa: E402  (this folder's timing helpers)
+from benchtools import machine_lines, time_calls  # this folder's timing helpers
 
 from fper_jax import loop, presets, sharding  # noqa: E402
 

@@ -45,29 +45,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import os
-import sys
 import time
 import traceback
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-_HERE = os.path.dirname(os.path.abspath(__file__))
-if _HERE not in sys.path:
-    sys.path.insert(0, _HERE)
-try:
-    from fper_jax import loop
-except ModuleNotFoundError:  # run as a plain script: make the repository root importable
-    sys.path.insert(0, os.path.dirname(os.path.dirname(_HERE)))
-    from fper_jax import loop
-import common  # noqa: E402  (this folder's shared timing helpers)
 import roofline  # noqa: E402  (DQN code-path switches for before/after rows)
 
-from fper_jax import envs, presets, replay  # noqa: E402
+from fper_jax import (  # noqa: E402
+    envs,
+    loop,  # noqa: E402
+    presets,
+    replay,
+)
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.envs.base import Env, EnvSpec, TimeStep  # noqa: E402
@@ -162,14 +156,14 @@ def random_action(spec: EnvSpec, key: jax.Array) -> jax.Array:
 
 def bench_train(
     config: TrainConfig, variant: str, mu: float, runs: int, steps: int, repeats: int, args
-) -> common.Timing:
+) -> benchtools.Timing:
     """Steps/s of one run in a ``make_sweep`` of ``runs`` runs, ``steps`` train steps a call."""
     env = envs.make(config.env)
     init, run = loop.make_sweep(config, env=env, eval_env=null_env(env.spec))
     specs = [loop.RunSpec(variant, mu, seed) for seed in range(runs)]
     keys, hps = loop.sweep_inputs(traced_of(config), specs)
     states = init(keys, hps)
-    timing = common.time_calls(
+    timing = benchtools.time_calls(
         lambda s: run(s, hps, steps)[0], states, steps, args.seconds, repeats
     )
     return timing._replace(carry=None)
@@ -192,13 +186,13 @@ def make_env_rollout(env: Env, steps: int) -> Callable[[Any], Any]:
     return jax.jit(jax.vmap(one_run), donate_argnums=0)
 
 
-def bench_env_only(env_name: str, runs: int, steps: int, repeats: int, args) -> common.Timing:
+def bench_env_only(env_name: str, runs: int, steps: int, repeats: int, args) -> benchtools.Timing:
     env = envs.make(env_name)
     keys = jax.random.split(jax.random.PRNGKey(0), runs)
     env_states, _ = jax.jit(jax.vmap(env.reset))(keys)
     carry = (env_states, jax.random.split(jax.random.PRNGKey(1), runs), jnp.zeros(runs))
     rollout = make_env_rollout(env, steps)
-    return common.time_calls(rollout, carry, steps, args.seconds, repeats)._replace(carry=None)
+    return benchtools.time_calls(rollout, carry, steps, args.seconds, repeats)._replace(carry=None)
 
 
 # ----------------------------------------------------------------------------- baseline
@@ -274,7 +268,7 @@ def bench_baseline(task: str, args) -> float:
         )
         rb.update_priorities(s["indexes"], np.abs(np.asarray(td_error)) + traced.priority_eps)
 
-    return common.time_python_steps(step, args.seconds, args.repeats, calibrate=100)
+    return benchtools.time_python_steps(step, args.seconds, args.repeats, calibrate=100)
 
 
 # ----------------------------------------------------------------------------- profile
@@ -363,7 +357,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     for name, fn, carry, width in parts:
         if width == 1 and runs != 1 and "unbatched" in name:
             continue
-        timing = common.time_calls(fn, carry, steps, args.seconds, args.repeats)
+        timing = benchtools.time_calls(fn, carry, steps, args.seconds, args.repeats)
         us = timing.seconds_per_call / steps * 1e6
         share = f"{us / per_step_full_us:.0%}" if per_step_full_us else "–"
         out.append((name, width, us, share))
@@ -522,7 +516,7 @@ def main(argv: list[str] | None = None) -> None:
     t_start = time.perf_counter()
 
     print("# Training throughput: one env step + one gradient update per step\n")
-    for line in common.machine_lines():
+    for line in benchtools.machine_lines():
         print(line)
     print(
         f"- settings: batch {BATCH}, capacity {CAPACITY:,}; CartPole Dueling DQN (512, 128) "
@@ -552,7 +546,7 @@ def main(argv: list[str] | None = None) -> None:
             traceback.print_exc()
             row = Row(name, task, env, runs, None, None, kind, f"{type(error).__name__}")
         else:
-            if isinstance(value, common.Timing):
+            if isinstance(value, benchtools.Timing):
                 row = Row(name, task, env, runs, value.rate, value.first_call_s, kind)
             else:
                 row = Row(name, task, env, runs, value, None, kind)
