@@ -21,7 +21,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from stats import VERDICT_ROWS
+from stats import VERDICT_ROWS, fmt_steps  # one formatter for both
+from stats import find_cell as find_label  # one grouping helper for both
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -92,16 +93,6 @@ ALPHA = 0.05
 def num(value: Any) -> float | None:
     """A stats.json number ("inf" strings included) as float; None stays None."""
     return float(value) if isinstance(value, str) else value
-
-
-def fmt_steps(value: Any) -> str:
-    """Steps as "35k" / "7.5k", inf as "never", None as "-"."""
-    value = num(value)
-    if value is None:
-        return "-"
-    if math.isinf(value):
-        return "never"
-    return f"{value / 1000:.1f}k" if value % 1000 else f"{value / 1000:.0f}k"
 
 
 def fmt_p(p: float | None) -> str:
@@ -365,14 +356,6 @@ def figure4_block(stats: dict[str, Any] | None) -> list[str]:
         lines += provenance("figure4_mu", "cartpole", s)
     lines.append("")
     return lines
-
-
-def find_label(cells: dict[str, Any], variant: str, mu: float) -> str | None:
-    """Label of ``variant``'s cell (at ``mu`` where it ran at several), or None."""
-    found = [label for label, c in cells.items() if c["variant"] == variant]
-    if len(found) > 1:
-        found = [label for label in found if math.isclose(cells[label]["mu"], mu)]
-    return found[0] if len(found) == 1 else None
 
 
 def verdict_word(test: dict[str, Any] | None) -> str:

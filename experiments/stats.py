@@ -438,7 +438,8 @@ def final_diagnostics(path: str | Path) -> dict[tuple[str, float, int], dict[str
     return out
 
 
-def _fmt_steps(value: float | str | None) -> str:
+def fmt_steps(value: float | str | None) -> str:
+    """Steps as "35k" / "7.5k", inf as "never", None as "-" (the tables' format)."""
     value = from_json_number(value)
     if value is None:
         return "-"
@@ -456,7 +457,7 @@ def describe_comparison(
     a, b = cells[a_label], cells[b_label]
     p = test["steps_to_threshold"]["p"]
     p_holm = test["steps_to_threshold"].get("p_holm")
-    ma, mb = _fmt_steps(a["median_steps"]), _fmt_steps(b["median_steps"])
+    ma, mb = fmt_steps(a["median_steps"]), fmt_steps(b["median_steps"])
     medians = f"median {ma} vs {mb}"
     if p is None:
         return f"{a_label} vs {b_label}: no test ({medians})"
@@ -602,7 +603,7 @@ def format_table(stats: dict[str, Any]) -> str:
     ]
     for label, c in stats["cells"].items():
         lo, hi = c["ci95"]
-        med = f"{_fmt_steps(c['median_steps'])} [{_fmt_steps(lo)}, {_fmt_steps(hi)}]"
+        med = f"{fmt_steps(c['median_steps'])} [{fmt_steps(lo)}, {fmt_steps(hi)}]"
         final = (
             "-"
             if c["final_return_mean"] is None

@@ -194,6 +194,10 @@ def _synthetic_cell(variant, mu, level, n=8):
 
 
 def test_verdict_rows_on_synthetic_stats():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))  # as the scripts
     from experiments import report
 
     assert report.VERDICT_ROWS == stats.VERDICT_ROWS
