@@ -18,6 +18,8 @@ import numpy as np
 import optax
 from flax import struct
 
+from fper_jax.config import TracedConfig
+
 
 class Transition(NamedTuple):
     """One stored transition; the replay buffer holds a pytree of these with a leading [N] axis."""
@@ -50,19 +52,19 @@ class AgentHParams:
     @classmethod
     def create(
         cls,
-        lr: float = 5e-4,
-        gamma: float = 0.99,
-        tau: float = 0.005,
-        eps_start: float = 1.0,
-        eps_end: float = 0.1,
-        noise: float = 0.1,
-        policy_noise: float = 0.2,
-        noise_clip: float = 0.5,
-        double: bool = False,
+        lr: float = TracedConfig.lr,
+        gamma: float = TracedConfig.gamma,
+        tau: float = TracedConfig.tau,
+        eps_start: float = TracedConfig.eps_start,
+        eps_end: float = TracedConfig.eps_end,
+        noise: float = TracedConfig.noise,
+        policy_noise: float = TracedConfig.policy_noise,
+        noise_clip: float = TracedConfig.noise_clip,
+        double: bool = TracedConfig.double,
     ) -> AgentHParams:
-        """Hyperparameters as float32 / bool scalar arrays. Defaults: the paper's Dueling DQN
-        (lr 5e-4, γ .99, ε 1.0→0.1) and DDPG (τ .005, noise 0.1) settings; TD3's smoothing
-        defaults (0.2, clip 0.5) are Fujimoto et al.'s. DDPG/TD3 presets should pass lr=3e-4."""
+        """Hyperparameters as float32 / bool scalar arrays. Defaults: `fper_jax.config.
+        TracedConfig`'s (the paper's Dueling DQN lr 5e-4, γ .99, ε 1.0→0.1; DDPG's τ .005,
+        noise 0.1; TD3's smoothing 0.2, clip 0.5 from Fujimoto et al.)."""
         f32 = lambda x: jnp.asarray(x, dtype=jnp.float32)
         return cls(
             lr=f32(lr),

@@ -31,6 +31,7 @@ from fper_jax.agents.base import (
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
 from fper_jax.agents.networks import DuelingQNetwork
+from fper_jax.config import TrainConfig
 
 
 @struct.dataclass
@@ -64,10 +65,10 @@ def linear_epsilon(
 def make_agent(
     obs_shape: Sequence[int],
     num_actions: int,
-    torso: Sequence[int] = (512, 128),
-    target_period: int = 1_000,
-    eps_decay_steps: int = 20_000,
-    optimizer: str = "rmsprop",
+    torso: Sequence[int] = TrainConfig.hidden,
+    target_period: int = TrainConfig.target_period,
+    eps_decay_steps: int = TrainConfig.eps_decay_steps,
+    optimizer: str = TrainConfig.optimizer,
     huber_delta: float | None = None,
     axis_name: str | None = None,
 ) -> Agent:

@@ -24,7 +24,7 @@ A write recomputes each touched ancestor from its ``K`` children, level by level
 always equals the reduction of its children: duplicates in a batch write identical values and
 float32 sums never drift (flashbax #51, #52). With the static depth unrolled in Python, the
 four channels moved together and ``jnp.where`` for every choice, one call is ``depth`` gathers
-and scatters of ``B`` rows and no control flow — what a scanned GPU step wants (PERF_FACTS.md):
+and scatters of ``B`` rows and no control flow — what a scanned GPU step wants:
 O(B K log_K N). The wide default (K = 32) is three levels deep at N = 1e4 and four at 1e6.
 """
 
