@@ -32,6 +32,9 @@ from fper_jax.agents.losses import (
     weighted_td_loss,
 )
 from fper_jax.agents.networks import Critic
+from fper_jax.presets import HALFCHEETAH
+
+_DDPG = HALFCHEETAH.config  # the defaults: the paper's DDPG setting (one place, the preset)
 
 
 @struct.dataclass
@@ -52,9 +55,9 @@ def make_agent(
     action_dim: int,
     action_low: Any,
     action_high: Any,
-    hidden: Sequence[int] = (256, 256),
-    random_steps: int = 10_000,
-    optimizer: str = "adam",
+    hidden: Sequence[int] = _DDPG.hidden,
+    random_steps: int = _DDPG.random_steps,
+    optimizer: str = _DDPG.optimizer,
     huber_delta: float | None = None,
 ) -> Agent:
     """Build a DDPG agent.

@@ -39,6 +39,9 @@ from fper_jax.agents.losses import (
     weighted_td_loss,
 )
 from fper_jax.agents.networks import TwinCritic
+from fper_jax.presets import HALFCHEETAH
+
+_DDPG = HALFCHEETAH.config  # the defaults: the paper's DDPG setting (one place, the preset)
 
 
 @struct.dataclass
@@ -60,10 +63,10 @@ def make_agent(
     action_dim: int,
     action_low: Any,
     action_high: Any,
-    hidden: Sequence[int] = (256, 256),
-    random_steps: int = 10_000,
-    policy_delay: int = 2,
-    optimizer: str = "adam",
+    hidden: Sequence[int] = _DDPG.hidden,
+    random_steps: int = _DDPG.random_steps,
+    policy_delay: int = _DDPG.policy_delay,
+    optimizer: str = _DDPG.optimizer,
     huber_delta: float | None = None,
 ) -> Agent:
     """Build a TD3 agent.
