@@ -109,3 +109,24 @@ def machine_lines() -> list[str]:
         f"- jax {jax.__version__}, jaxlib {jaxlib_version}, python {platform.python_version()}",
         f"- command: {' '.join(sys.argv)}",
     ]
+
+
+def null_env(spec: Any) -> Any:
+    """An `fper_jax.envs.Env` of ``spec`` whose every step ends the episode, so an evaluation
+    costs one act (the benchmarks time training, not evaluation)."""
+    import jax.numpy as jnp
+
+    from fper_jax.envs.base import Env, TimeStep
+
+
+    def reset(key):
+        del key
+        return jnp.zeros((), jnp.int32), jnp.zeros(spec.obs_shape, jnp.float32)
+
+    def step(state, action, key):
+        del action, key
+        obs = jnp.zeros(spec.obs_shape, jnp.float32)
+        done = jnp.ones((), bool)
+        return state, TimeStep(obs, jnp.zeros(()), done, jnp.zeros((), bool), obs)
+
+    return Env(spec=spec, reset=reset, step=step)

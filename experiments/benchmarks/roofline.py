@@ -60,7 +60,6 @@ from fper_jax.agents import base as agent_base  # noqa: E402
 from fper_jax.agents import dueling_dqn  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
-from fper_jax.envs.base import Env, EnvSpec, TimeStep  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
 
 BATCH = 32
@@ -108,22 +107,6 @@ def cartpole_config(chunk: int) -> TrainConfig:
         learning_starts=1,
         run_width=0,
     )
-
-
-def null_env(spec: EnvSpec) -> Env:
-    """An env of ``spec`` whose every step ends the episode: evaluation costs one act."""
-
-    def reset(key):
-        del key
-        return jnp.zeros((), jnp.int32), jnp.zeros(spec.obs_shape, jnp.float32)
-
-    def step(state, action, key):
-        del action, key
-        obs = jnp.zeros(spec.obs_shape, jnp.float32)
-        done = jnp.ones((), bool)
-        return state, TimeStep(obs, jnp.zeros(()), done, jnp.zeros((), bool), obs)
-
-    return Env(spec=spec, reset=reset, step=step)
 
 
 def use_dqn_paths(target_copy: str = "branch", online_forward: str = "when-double") -> None:
@@ -178,7 +161,7 @@ def sweep_program(runs: int, chunk: int):
     """(jitted sweep run, abstract states, abstract hps) of ``runs`` CartPole runs."""
     config = cartpole_config(chunk)
     env = envs.make("cartpole")
-    init, run = loop.make_sweep(config, env=env, eval_env=null_env(env.spec))
+    init, run = loop.make_sweep(config, env=env, eval_env=benchtools.null_env(env.spec))
     traced = TracedConfig()
     hp = HParams.create(traced, VARIANT, MU)
     hps = jax.tree.map(lambda x: jnp.broadcast_to(x, (runs, *x.shape)), hp)

@@ -64,7 +64,7 @@ from fper_jax import (  # noqa: E402
 )
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
-from fper_jax.envs.base import Env, EnvSpec, TimeStep  # noqa: E402
+from fper_jax.envs.base import Env, EnvSpec  # noqa: E402
 from fper_jax.hparams import make_run_hparams  # noqa: E402
 
 BATCH = 32
@@ -127,22 +127,6 @@ def cheetah_config(env_name: str, chunk: int) -> TrainConfig:
     )
 
 
-def null_env(spec: EnvSpec) -> Env:
-    """An env of ``spec`` whose every step ends the episode: evaluation costs one act."""
-
-    def reset(key):
-        del key
-        return jnp.zeros((), jnp.int32), jnp.zeros(spec.obs_shape, jnp.float32)
-
-    def step(state, action, key):
-        del action, key
-        obs = jnp.zeros(spec.obs_shape, jnp.float32)
-        done = jnp.ones((), bool)
-        return state, TimeStep(obs, jnp.zeros(()), done, jnp.zeros((), bool), obs)
-
-    return Env(spec=spec, reset=reset, step=step)
-
-
 def random_action(spec: EnvSpec, key: jax.Array) -> jax.Array:
     if spec.is_discrete:
         return jax.random.randint(key, (), 0, spec.num_actions, jnp.int32)
@@ -159,7 +143,7 @@ def bench_train(
 ) -> benchtools.Timing:
     """Steps/s of one run in a ``make_sweep`` of ``runs`` runs, ``steps`` train steps a call."""
     env = envs.make(config.env)
-    init, run = loop.make_sweep(config, env=env, eval_env=null_env(env.spec))
+    init, run = loop.make_sweep(config, env=env, eval_env=benchtools.null_env(env.spec))
     specs = [loop.RunSpec(variant, mu, seed) for seed in range(runs)]
     keys, hps = loop.sweep_inputs(traced_of(config), specs)
     states = init(keys, hps)
