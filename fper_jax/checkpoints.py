@@ -28,6 +28,7 @@ import hashlib
 import json
 import shutil
 import sys
+import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -280,7 +281,6 @@ def _restore_step(
     except _DamagedError:
         raise
     except Exception as e:  # orbax / tensorstore errors of a truncated or missing file
-        _quiet_closed_loop()
         if jax.process_count() > 1:
             _all_agree(False)
         raise _DamagedError(_reason(e)) from None
@@ -329,6 +329,7 @@ def restore(
     steps = sorted(manager.all_steps(), reverse=True)
     if not steps:
         return None
+    _quiet_closed_loop()  # before the first read: a failed one's stray callbacks come at once
     folder = Path(manager.directory)
     where = f"resume={str(folder.parent)[:200]!r}"
     config = result_config(settings)
@@ -409,23 +410,39 @@ def _set_aside(manager, steps: list[int]) -> None:
     manager.reload()
 
 
+def _is_closed_loop(error: BaseException | None) -> bool:
+    return isinstance(error, RuntimeError) and str(error) == "Event loop is closed"
+
+
 def _quiet_closed_loop() -> None:
     """After a failed orbax restore, its event loop is closed while tensorstore callbacks are
-    still pending; each later prints "Exception ignored ... RuntimeError: Event loop is
-    closed" with a traceback (through `sys.unraisablehook`, at any moment up to the exit).
-    This installs a hook that drops exactly that error and passes every other one on."""
-    previous = sys.unraisablehook
-    if getattr(previous, "_fper_jax_quiet", False):
+    still pending; each later raises "RuntimeError: Event loop is closed", printed with a
+    traceback at any moment up to the exit, through `sys.unraisablehook` or (a callback's
+    error printed by the C++ side) `sys.excepthook`, or `threading.excepthook`. This installs
+    hooks that drop exactly that error and pass every other one on."""
+    if getattr(sys.unraisablehook, "_fper_jax_quiet", False):
         return
+    unraisable_hook, except_hook, thread_hook = (
+        sys.unraisablehook,
+        sys.excepthook,
+        threading.excepthook,
+    )
 
-    def hook(unraisable) -> None:
-        error = unraisable.exc_value
-        if isinstance(error, RuntimeError) and str(error) == "Event loop is closed":
-            return
-        previous(unraisable)
+    def on_unraisable(unraisable) -> None:
+        if not _is_closed_loop(unraisable.exc_value):
+            unraisable_hook(unraisable)
 
-    hook._fper_jax_quiet = True
-    sys.unraisablehook = hook
+    def on_exception(kind, error, traceback) -> None:
+        if not _is_closed_loop(error):
+            except_hook(kind, error, traceback)
+
+    def on_thread_exception(args) -> None:
+        if not _is_closed_loop(args.exc_value):
+            thread_hook(args)
+
+    on_unraisable._fper_jax_quiet = True
+    sys.unraisablehook, sys.excepthook = on_unraisable, on_exception
+    threading.excepthook = on_thread_exception
 
 
 def _print_err(message: str) -> None:

@@ -14,6 +14,12 @@ payload, so a truncated or damaged file is recognised before XLA reads it: it is
 the program traced and compiled anew, never a crash. ``compile_cache=none`` turns this cache
 off with JAX's.
 
+Only a program XLA has just compiled is stored (`compile_program`). One that JAX's persistent
+cache supplied is a deserialized executable, and serializing that again loses kernels on
+XLA:CPU (jax 0.10: the reloaded copy fails at its first call with "Function
+convert_add_fusion not found"); such a program is used but not stored, so that config traces
+again on its next launch.
+
 Like JAX's own cache, an entry is trusted code: loading it runs what it holds. Keep the folder
 as private as the rest of ``~/.cache``.
 """
@@ -27,11 +33,12 @@ import os
 import pickle
 import platform
 import sys
+import threading
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-FORMAT = 1  # bump when the entry layout changes
+FORMAT = 2  # bump when the entry layout changes (2: no re-serialized JAX-cache programs)
 SUBFOLDER = "programs"
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "brax", "mujoco", "mujoco-mjx", "numpy")
 _JAX_FLAGS = (
@@ -43,6 +50,9 @@ _JAX_FLAGS = (
     "jax_disable_jit",
 )
 _counts = {"loaded": 0, "traced": 0, "stored": 0, "unreadable": 0}
+_JAX_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_thread = threading.local()  # .hits: JAX persistent-cache hits recorded in this thread
+_listening = threading.Lock()
 
 
 def folder() -> Path | None:
@@ -152,6 +162,29 @@ def store(key: str, compiled: Any) -> bool:
         return False
     _counts["stored"] += 1
     return True
+
+
+def _on_event(event: str, **_) -> None:
+    if event == _JAX_CACHE_HIT:
+        _thread.hits = getattr(_thread, "hits", 0) + 1
+
+
+def _listen() -> None:
+    import jax
+
+    with _listening:
+        if not getattr(_listen, "done", False):
+            jax.monitoring.register_event_listener(_on_event)
+            _listen.done = True
+
+
+def compile_program(lowered: Any) -> tuple[Any, bool]:
+    """``(lowered.compile(), fresh)``: ``fresh`` is False where JAX's persistent cache
+    supplied the program (it must then not be `store`d)."""
+    _listen()
+    before = getattr(_thread, "hits", 0)
+    compiled = lowered.compile()
+    return compiled, getattr(_thread, "hits", 0) == before
 
 
 def count_traced() -> None:

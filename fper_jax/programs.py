@@ -136,8 +136,8 @@ class SweepPrograms:
         return getattr(self.parts, name).lower(*avals)
 
     def _compile(self, name: str, lowered):
-        compiled = lowered.compile()
-        if self.cached:
+        compiled, fresh = program_cache.compile_program(lowered)
+        if self.cached and fresh:
             program_cache.store(self._keys[name], compiled)
         return compiled
 

@@ -4,6 +4,7 @@ fallback to the newest intact one, the config and process-count checks, old-form
 import json
 import shutil
 import sys
+import threading
 import types
 from pathlib import Path
 
@@ -273,13 +274,19 @@ def test_old_format_restores(tmp_path, mesh):
 
 def test_closed_loop_noise_is_dropped_and_other_errors_pass(monkeypatch):
     """After a failed restore, orbax's late callbacks on its closed event loop would print a
-    traceback; only that one error is dropped."""
+    traceback (as unraisable, through sys.excepthook, or in a thread); only that one error is
+    dropped."""
     seen = []
-    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: seen.append(unraisable.exc_value))
+    monkeypatch.setattr(sys, "excepthook", lambda kind, error, tb: seen.append(error))
+    monkeypatch.setattr(threading, "excepthook", lambda args: seen.append(args.exc_value))
     checkpoints._quiet_closed_loop()
     checkpoints._quiet_closed_loop()  # installed once
-    closed = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
-    other = types.SimpleNamespace(exc_value=RuntimeError("something else"))
-    sys.unraisablehook(closed)
-    sys.unraisablehook(other)
-    assert seen == [other]
+    closed, other = RuntimeError("Event loop is closed"), RuntimeError("something else")
+    sys.unraisablehook(types.SimpleNamespace(exc_value=other))
+    sys.unraisablehook(types.SimpleNamespace(exc_value=closed))
+    sys.excepthook(RuntimeError, closed, None)
+    sys.excepthook(ValueError, ValueError("x"), None)
+    threading.excepthook(types.SimpleNamespace(exc_value=closed))
+    threading.excepthook(types.SimpleNamespace(exc_value=other))
+    assert [str(e) for e in seen] == ["something else", "x", "something else"]

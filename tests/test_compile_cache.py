@@ -72,6 +72,25 @@ def test_second_launch_hits_the_cache_and_a_corrupt_entry_is_recompiled(tmp_path
     assert (tmp_path / "d" / "metrics.csv").read_bytes() == metrics
 
 
+def test_a_program_from_jax_cache_is_not_stored_again(tmp_path):
+    """Programs that JAX's cache supplies (their program-cache entries gone: another package
+    version, say) run but are not stored: XLA:CPU cannot re-serialize a loaded executable
+    whole, and the next launch would fail ("Function ... not found")."""
+    cache = tmp_path / "cache"
+    _train(tmp_path, "a", cache)
+    for entry in (cache / "programs").glob("*.bin"):
+        entry.unlink()
+    second = _train(tmp_path, "b", cache)
+    assert "programs loaded" in second.stderr  # from JAX's cache
+    assert "program cache: 0 loaded, 4 traced, 0 unreadable" in second.stderr
+    assert not list((cache / "programs").glob("*.bin"))
+    third = _train(tmp_path, "c", cache)
+    assert "program cache: 0 loaded, 4 traced, 0 unreadable" in third.stderr
+    metrics = (tmp_path / "a" / "metrics.csv").read_bytes()
+    assert (tmp_path / "b" / "metrics.csv").read_bytes() == metrics
+    assert (tmp_path / "c" / "metrics.csv").read_bytes() == metrics
+
+
 def test_an_unwritable_cache_folder_named_explicitly_is_a_usage_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
