@@ -118,6 +118,21 @@ def _path(key: str) -> Path | None:
     return None if base is None else base / f"{key}.bin"
 
 
+def _initialize_lapack() -> None:
+    """Loads XLA:CPU's LAPACK kernels, which a traced linalg op would have loaded: a loaded
+    MJX program calls them (``lapack_spotrf_ffi``, the solver's Cholesky) and crashed the
+    process (SIGSEGV) without. `jax.export` does the same before running a deserialized
+    program."""
+    try:
+        from jax._src.lax import linalg
+
+        linalg.initialize_lapack()
+    except (ImportError, AttributeError):  # another jax layout: initialize as jaxlib does
+        from jaxlib import lapack
+
+        lapack._lapack.initialize()
+
+
 def load(key: str, devices: Any) -> Any | None:
     """The ``jax.stages.Compiled`` stored under ``key``, loaded onto ``devices``; None when
     there is none, the cache is off, or the entry cannot be read (it is then removed)."""
@@ -132,6 +147,7 @@ def load(key: str, devices: Any) -> Any | None:
         if hashlib.sha256(payload).digest() != checksum:
             raise ValueError("checksum mismatch")
         executable, in_tree, out_tree = pickle.loads(payload)
+        _initialize_lapack()
         compiled = serialize_executable.deserialize_and_load(
             executable, in_tree, out_tree, execution_devices=list(devices)
         )

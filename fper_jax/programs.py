@@ -27,7 +27,6 @@ import jax.numpy as jnp
 from jax.sharding import Mesh
 
 from fper_jax import loop, program_cache, sharding
-from fper_jax.envs.brax import BRAX_NAMES
 
 SPLIT_BLOCK = ("init", "train_steps", "finish_block", "evaluate")  # run width 1
 WHOLE_BLOCK = ("init", "train_block", "evaluate")  # other run widths
@@ -71,11 +70,7 @@ class SweepPrograms:
         keys = {n: program_cache.program_key(n, config, n_runs, devices) for n in self.names}
         self._keys = keys
         self._futures: dict[str, concurrent.futures.Future] = {}
-        # MJX programs loaded this way crashed the process (SIGSEGV in the loaded init, CLI on
-        # the 2-core CPU, 2 host devices; 2026-12-16): the brax envs keep JAX's compile cache
-        # only until that is understood
-        self.cached = config.env not in BRAX_NAMES
-        for name in self.names if self.cached else ():
+        for name in self.names:
             compiled = program_cache.load(keys[name], devices)
             if compiled is not None:
                 self._futures[name] = _done(compiled)
@@ -137,7 +132,7 @@ class SweepPrograms:
 
     def _compile(self, name: str, lowered):
         compiled, fresh = program_cache.compile_program(lowered)
-        if self.cached and fresh:
+        if fresh:
             program_cache.store(self._keys[name], compiled)
         return compiled
 

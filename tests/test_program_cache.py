@@ -3,6 +3,10 @@ compiled in parallel) gives the fused ``run``'s metrics bit for bit, and the pro
 keys and damaged entries behave. The two-launch CLI test (no tracing on the second) is in
 test_compile_cache.py."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,3 +111,42 @@ def test_a_damaged_entry_is_removed_and_the_program_compiled_anew(tmp_path):
     finally:
         compile_cache.disable()
     assert program_cache.folder() is None and not program_cache.store("k", compiled)
+
+
+_STORE_AND_LOAD = """
+import sys
+from pathlib import Path
+import jax, jax.numpy as jnp, numpy as np
+from fper_jax import compile_cache, program_cache
+compile_cache.enable(Path(sys.argv[2]))
+if sys.argv[1] == "store":
+    f = jax.jit(lambda a: jnp.linalg.cholesky(a @ a.T + 3.0 * jnp.eye(3)))
+    compiled, fresh = program_cache.compile_program(f.lower(jnp.ones((3, 3))))
+    assert fresh and program_cache.store("chol", compiled)
+else:  # a fresh process that has traced no linalg op
+    loaded = program_cache.load("chol", jax.devices()[:1])
+    print(np.asarray(loaded(jnp.eye(3))).round(4).tolist())
+"""
+
+
+def test_a_loaded_program_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
+    """MJX's solver calls LAPACK (Cholesky) through XLA:CPU custom calls; a program loaded
+    from the cache in a process that traced no linalg op crashed (SIGSEGV) until the cache
+    loaded those kernels first."""
+
+    def launch(mode):
+        return subprocess.run(
+            [sys.executable, "-c", _STORE_AND_LOAD, mode, str(tmp_path)],
+            env={**os.environ, "JAX_PLATFORMS": "cpu"},
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+
+    stored = launch("store")
+    assert stored.returncode == 0, stored.stderr[-2000:]
+    loaded = launch("load")
+    assert loaded.returncode == 0, (loaded.returncode, loaded.stderr[-2000:])
+    expected = np.linalg.cholesky(np.eye(3) + 3.0 * np.eye(3)).round(4).tolist()
+    assert loaded.stdout.strip() == str(expected)
