@@ -225,8 +225,7 @@ def make_train_parts(
         agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
         buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
         # read from the updated state: reading the pre-update one would copy the buffer
-        sampled_age = jnp.mean(replay.ages(buffer, batch.indices).astype(jnp.float32))
-        sampled_count = jnp.mean(buffer.count[batch.indices].astype(jnp.float32))
+        sampled_age, sampled_count = replay.sampled_freshness(buffer, batch.indices)
         done = timestep.terminated | timestep.truncated
         episode_return = ts.episode_return + timestep.reward
         ts = ts.replace(

@@ -128,9 +128,12 @@ def _initialize_lapack() -> None:
 
         linalg.initialize_lapack()
     except (ImportError, AttributeError):  # another jax layout: initialize as jaxlib does
-        from jaxlib import lapack
+        try:
+            from jaxlib import lapack
 
-        lapack._lapack.initialize()
+            lapack._lapack.initialize()
+        except (ImportError, AttributeError):  # no LAPACK module: nothing to initialize
+            pass
 
 
 def load(key: str, devices: Any) -> Any | None:

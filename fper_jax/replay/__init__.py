@@ -15,6 +15,7 @@ from fper_jax.replay.buffer import (
     init,
     make_hparams,
     sample,
+    sampled_freshness,
     update,
 )
 
@@ -29,6 +30,7 @@ __all__ = [
     "add",
     "ages",
     "freshness",
+    "sampled_freshness",
     "init",
     "make_hparams",
     "sample",

@@ -413,6 +413,13 @@ def ages(state: ReplayState, indices: jax.Array) -> jax.Array:
     return state.added - state.inserted[indices]
 
 
+def sampled_freshness(state: ReplayState, indices: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean `ages` and mean replay count C of the slots ``indices`` [B] (a sampled batch), two
+    [] float32; read them from the state after the step's updates, like `ages`."""
+    age = jnp.mean(ages(state, indices).astype(jnp.float32))
+    return age, jnp.mean(state.count[indices].astype(jnp.float32))
+
+
 class Freshness(NamedTuple):
     """Buffer-wide freshness diagnostics; NaN where the buffer is empty.
 

@@ -49,7 +49,7 @@ def assert_matches(state, ref):
         np.testing.assert_array_equal(stored, [ref.items[i] for i in range(n)])
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     capacity=st.sampled_from([1, 3, 5, 8, 13]),

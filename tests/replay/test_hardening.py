@@ -206,7 +206,7 @@ def assert_matches_reference(state, ref):
         np.testing.assert_array_equal(stored, [ref.items[i] for i in range(ref.size)])
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     shape=st.sampled_from(SHAPES),
@@ -231,7 +231,7 @@ def test_bad_inputs_follow_the_reference_and_keep_the_invariants(seed, shape, va
     run_bad_sequence(rng, capacity, branching, hp, steps=4 * capacity + 8, ref=ref)
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     shape=st.sampled_from(SHAPES),

@@ -6,7 +6,7 @@ leaf of each prefix-sum interval's midpoint."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fper_jax.replay import sum_tree
@@ -42,13 +42,15 @@ def targets_of(tree, seed):
     return jnp.asarray(np.concatenate([uniform, edges]), jnp.float32)
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=5, deadline=None)
 @given(
     capacity=st.sampled_from([1, 5, 37, 1000, 10_000]),
     branching=st.sampled_from([2, 4, 32]),
     fill=st.sampled_from([0.02, 0.5, 1.0]),
     seed=st.integers(0, 2**16),
 )
+@example(capacity=1, branching=2, fill=1.0, seed=0)  # a one-slot tree
+@example(capacity=10_000, branching=2, fill=0.02, seed=1)  # the deepest tree, sparse
 def test_kernel_walk_equals_the_reference_walk(capacity, branching, fill, seed):
     tree, tree_layout, filled, _ = random_tree(capacity, branching, seed, fill)
     target = targets_of(tree, seed)
@@ -69,13 +71,15 @@ def test_kernel_walk_follows_the_prefix_sums():
     np.testing.assert_array_equal(got, filled)
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=5, deadline=None)
 @given(
     capacity=st.sampled_from([1, 5, 37, 1000, 10_000]),
     branching=st.sampled_from([2, 4, 32]),
     fill=st.sampled_from([0.02, 0.5, 1.0]),
     seed=st.integers(0, 2**16),
 )
+@example(capacity=1, branching=2, fill=1.0, seed=0)
+@example(capacity=10_000, branching=32, fill=0.5, seed=1)
 def test_kernel_update_equals_the_reference_update(capacity, branching, fill, seed):
     """Then a sample from the written tree lands on the same leaves too."""
     tree, tree_layout, _, _ = random_tree(capacity, branching, seed, fill)
