@@ -14,6 +14,7 @@ from __future__ import annotations
 import glob
 import os
 import re
+import threading
 import warnings
 from pathlib import Path
 
@@ -21,6 +22,7 @@ AUTO, OFF = "auto", "none"
 HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _UNREADABLE = re.compile(r"Error reading persistent compilation cache entry for '([^']+)'")
 _counts = {"hits": 0, "unreadable": 0}
+_thread = threading.local()  # .hits: the hits recorded in this thread (JAX records them there)
 _state: dict = {"folder": None, "listening": False, "showwarning": None}
 
 
@@ -50,6 +52,7 @@ def check_writable(folder: Path) -> None:
 def _on_event(event: str, **_) -> None:
     if event == HIT_EVENT:
         _counts["hits"] += 1
+        _thread.hits = getattr(_thread, "hits", 0) + 1
 
 
 def _showwarning(message, category, filename, lineno, file=None, line=None):
@@ -99,6 +102,11 @@ def folder() -> Path | None:
 def hits() -> int:
     """Programs loaded from the persistent cache in this process since `enable`."""
     return _counts["hits"]
+
+
+def thread_hits() -> int:
+    """Programs the calling thread has loaded from the persistent cache since `enable`."""
+    return getattr(_thread, "hits", 0)
 
 
 def unreadable() -> int:

@@ -33,7 +33,6 @@ import os
 import pickle
 import platform
 import sys
-import threading
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -50,9 +49,6 @@ _JAX_FLAGS = (
     "jax_disable_jit",
 )
 _counts = {"loaded": 0, "traced": 0, "stored": 0, "unreadable": 0}
-_JAX_CACHE_HIT = "/jax/compilation_cache/cache_hits"
-_thread = threading.local()  # .hits: JAX persistent-cache hits recorded in this thread
-_listening = threading.Lock()
 
 
 def folder() -> Path | None:
@@ -183,27 +179,14 @@ def store(key: str, compiled: Any) -> bool:
     return True
 
 
-def _on_event(event: str, **_) -> None:
-    if event == _JAX_CACHE_HIT:
-        _thread.hits = getattr(_thread, "hits", 0) + 1
-
-
-def _listen() -> None:
-    import jax
-
-    with _listening:
-        if not getattr(_listen, "done", False):
-            jax.monitoring.register_event_listener(_on_event)
-            _listen.done = True
-
-
 def compile_program(lowered: Any) -> tuple[Any, bool]:
     """``(lowered.compile(), fresh)``: ``fresh`` is False where JAX's persistent cache
     supplied the program (it must then not be `store`d)."""
-    _listen()
-    before = getattr(_thread, "hits", 0)
+    from fper_jax import compile_cache
+
+    before = compile_cache.thread_hits()
     compiled = lowered.compile()
-    return compiled, getattr(_thread, "hits", 0) == before
+    return compiled, compile_cache.thread_hits() == before
 
 
 def count_traced() -> None:
