@@ -1,16 +1,26 @@
 """The sum tree's sample walk (`sum_tree.find_prefix_sum`) and batch write (`sum_tree.update`),
-each as one Pallas kernel.
+each as one Pallas kernel of one program that handles the whole batch at once.
 
-The pure-JAX walk is ``depth`` gathers of [B, K] children plus a handful of small kernels per
-level; here the whole walk of a batch, every level of every draw, is one kernel: each draw
-loads the K sums of the node it is in, picks the child by the same rule as the reference
-(first child whose inclusive prefix exceeds the target, never one of zero mass) and moves
-down. Same layout, same float32 operations in the same order, so the indices are bit-equal
-to the reference's (tested in interpret mode on the CPU). The write takes the B entries in
-order: each writes its leaf row and recomputes its ancestors from their K children, bottom up,
-in place; the last entry below a node recomputes it after every write below it, so the tree
-ends as the reference's (a node is the reduction of its children). Not wired into the buffer:
-that, and the GPU lowering and timing, are for the lead (issue 22).
+The pure-JAX walk is ``depth`` gathers of [B, K] children plus a few small kernels per level,
+and the write ``depth + 1`` scatters with a gather and a reduction before each; at one run on a
+GPU each of those is a kernel launch. Here the walk of a batch (every level of every draw) is
+one kernel, and the write (the B leaves and all their ancestors) another:
+
+- walk: each level gathers the [B, K] children sums of the B current nodes and picks each
+  draw's child by the reference's rule (first child whose inclusive prefix exceeds the target,
+  never one of zero mass);
+- write: stores the B leaf rows, then per level, bottom up, recomputes the parents of the
+  nodes touched below from their K children. A child touched at the level below is taken from
+  the values this program computed for it (the last of the B entries that touched it), not
+  read back from memory, so no barrier between a level's stores and the next level's loads is
+  needed and duplicates (which carry equal values) are harmless.
+
+Same layout and float32 operations as the reference: in Pallas' interpreter (the CPU) the
+walk's leaves are bit-equal to `sum_tree`'s, and a write's tree too but for the sums, which
+XLA may add in another order (within depth * K ulps; tested). Compiled for a GPU (Triton) the
+walk's sums may be added in another order as well, so a draw at a prefix-sum boundary can
+land on the neighbouring leaf. B is padded to a power of two (Triton's tensor shapes): padded draws are
+dropped, padded writes masked.
 """
 
 from __future__ import annotations
@@ -20,33 +30,35 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
 
 from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN, TreeLayout
+
+
+def _padded(n: int) -> int:
+    return max(2, pl.next_power_of_2(n))
 
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
     """tree_ref [size, 4] float32, target_ref [B] float32 -> out_ref [B] int32 leaf indices."""
     k = branching
-    positions = jnp.arange(k)
-
-    def draw(i, carry):
-        remaining = target_ref[i]
-        node = jnp.zeros((), jnp.int32)
-        for level in range(depth):
-            start = offsets[level + 1] + node * k
-            child_mass = tree_ref[pl.ds(start, k), :][:, SUM]
-            inclusive = jnp.cumsum(child_mass)
-            below = jnp.sum((inclusive <= remaining).astype(jnp.int32))
-            last_positive = k - 1 - jnp.argmax((child_mass > 0)[::-1])
-            child = jnp.minimum(below, last_positive).astype(jnp.int32)
-            # the exclusive prefix of the chosen child, as a masked sum (exact: one term)
-            exclusive = jnp.sum(jnp.where(positions == child, inclusive - child_mass, 0.0))
-            remaining = jnp.maximum(remaining - exclusive, 0.0)
-            node = node * k + child
-        out_ref[i] = node
-        return carry
-
-    jax.lax.fori_loop(0, target_ref.shape[0], draw, 0)
+    positions = jnp.arange(k, dtype=jnp.int32)[None, :]
+    remaining = target_ref[...]
+    node = jnp.zeros(remaining.shape, jnp.int32)
+    for level in range(depth):
+        child_mass = tree_ref[offsets[level + 1] + node[:, None] * k + positions, SUM]  # [B, K]
+        inclusive = jnp.cumsum(child_mass, axis=1)
+        below = jnp.sum((inclusive <= remaining[:, None]).astype(jnp.int32), axis=1)
+        # the last child of positive mass (every visited node has one: the walk never enters
+        # a zero-mass child and the root's mass is positive)
+        last_positive = jnp.max(jnp.where(child_mass > 0, positions, 0), axis=1)
+        child = jnp.minimum(below, last_positive)
+        hit = positions == child[:, None]
+        # the exclusive prefix of the chosen child, as a masked sum (exact: one term)
+        exclusive = jnp.sum(jnp.where(hit, inclusive - child_mass, 0.0), axis=1)
+        remaining = jnp.maximum(remaining - exclusive, 0.0)
+        node = node * k + child
+    out_ref[...] = node
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
@@ -61,59 +73,76 @@ def find_prefix_sum(
       tree_layout: its static layout.
       target: [B] float32 targets in [0, total).
       interpret: run the kernel in Pallas' interpreter (the CPU; default) or compile it for
-        the backend (GPU: untested here).
+        the backend (a GPU, through Triton).
 
     Returns:
       [B] int32 leaf indices, equal to ``sum_tree.find_prefix_sum(tree, tree_layout, target)``.
     """
+    batch = target.shape[0]
+    padded = _padded(batch)
+    target = jnp.pad(target.astype(jnp.float32), (0, padded - batch))
     kernel = functools.partial(
         _walk_kernel,
         offsets=tree_layout.offsets,
         depth=tree_layout.depth,
         branching=tree_layout.branching,
     )
-    return pl.pallas_call(
+    leaf = pl.pallas_call(
         kernel,
-        out_shape=jax.ShapeDtypeStruct(target.shape, jnp.int32),
+        out_shape=jax.ShapeDtypeStruct((padded,), jnp.int32),
         interpret=interpret,
-    )(tree, target.astype(jnp.float32))
+    )(tree, target)
+    return leaf[:batch]
 
 
-def _reduce_children(children: jax.Array) -> jax.Array:
-    """[K, 4] children -> [4] parent: sum, min, and the (TD_MIN, TD_ARGMIN) of the child of
-    lowest TD_MIN (first among ties), as `sum_tree`'s reduction."""
-    best = jnp.argmin(children[:, TD_MIN])
-    hit = (jnp.arange(children.shape[0]) == best)[:, None]
-    best_row = jnp.sum(jnp.where(hit, children, 0.0), axis=0)  # exact: one nonzero term
-    return jnp.stack(
-        [
-            jnp.sum(children[:, SUM]),
-            jnp.min(children[:, MIN]),
-            best_row[TD_MIN],
-            best_row[TD_ARGMIN],
-        ]
-    )
+def _reduce_children(children: list[jax.Array], positions: jax.Array) -> list[jax.Array]:
+    """Four [B, K] channels of children -> four [B] channels of parents: sum, min, and the
+    (TD_MIN, TD_ARGMIN) of the child of lowest TD_MIN (first among ties), as `sum_tree`."""
+    best = jnp.argmin(children[TD_MIN], axis=1).astype(jnp.int32)
+    hit = positions == best[:, None]
+    return [
+        jnp.sum(children[SUM], axis=1),
+        jnp.min(children[MIN], axis=1),
+        jnp.min(children[TD_MIN], axis=1),
+        jnp.sum(jnp.where(hit, children[TD_ARGMIN], 0.0), axis=1),  # exact: one term
+    ]
 
 
 def _update_kernel(
-    tree_in_ref, index_ref, scaled_ref, key_ref, tree_ref, *, offsets, depth, branching
+    tree_in_ref, index_ref, scaled_ref, key_ref, write_ref, tree_ref, *, offsets, depth, branching
 ):
     """Writes B leaves of ``tree_ref`` (aliased to ``tree_in_ref``) and their ancestors."""
     del tree_in_ref  # the same buffer as tree_ref
     k = branching
-
-    def write(i, carry):
-        slot = index_ref[i]
-        row = jnp.stack([scaled_ref[i], scaled_ref[i], key_ref[i], slot.astype(jnp.float32)])
-        tree_ref[pl.ds(offsets[-1] + slot, 1), :] = row[None, :]
-        node = slot
-        for level in range(depth - 1, -1, -1):
-            node = node // k
-            children = tree_ref[pl.ds(offsets[level + 1] + node * k, k), :]
-            tree_ref[pl.ds(offsets[level] + node, 1), :] = _reduce_children(children)[None, :]
-        return carry
-
-    jax.lax.fori_loop(0, index_ref.shape[0], write, 0)
+    positions = jnp.arange(k, dtype=jnp.int32)[None, :]
+    index = index_ref[...]
+    lanes = jnp.arange(index.shape[0], dtype=jnp.int32)[None, None, :]
+    write = write_ref[...] != 0
+    scaled = scaled_ref[...]
+    values = [scaled, scaled, key_ref[...], index.astype(jnp.float32)]
+    leaf = offsets[-1] + index
+    for channel, value in enumerate(values):
+        plgpu.store(tree_ref.at[leaf, channel], value, mask=write)
+    # touched[b]: the node of the level below whose new values this program holds (-1: none)
+    touched = jnp.where(write, index, -1)
+    node = index
+    for level in range(depth - 1, -1, -1):
+        node = node // k
+        child = node[:, None] * k + positions  # [B, K] within level + 1
+        match = child[:, :, None] == touched[None, None, :]  # [B, K, B]
+        # the last entry that touched the child, as the reference's scatter keeps the last
+        # write (written duplicates carry equal values anyway)
+        last = jnp.max(jnp.where(match, lanes, -1), axis=2)  # [B, K], -1: not touched
+        pick = lanes == last[:, :, None]
+        children = []
+        for channel in range(4):
+            stored = tree_ref[offsets[level + 1] + child, channel]
+            mine = jnp.sum(jnp.where(pick, values[channel][None, None, :], 0.0), axis=2)
+            children.append(jnp.where(last >= 0, mine, stored))
+        values = _reduce_children(children, positions)
+        for channel, value in enumerate(values):
+            tree_ref[offsets[level] + node, channel] = value
+        touched = node
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"), donate_argnums=0)
@@ -123,6 +152,7 @@ def update(
     index: jax.Array,
     scaled: jax.Array,
     key: jax.Array,
+    keep: jax.Array | None = None,
     interpret: bool = True,
 ) -> jax.Array:
     """`sum_tree.update` in one Pallas kernel, in place (``tree`` is donated and aliased).
@@ -130,14 +160,23 @@ def update(
     Args:
       tree: [size, 4] float32.
       tree_layout: its static layout.
-      index: [B] int slots in [0, capacity); duplicates must carry equal values.
+      index: [B] int slots in [0, capacity); written duplicates must carry equal values.
       scaled: [B] p^alpha (> 0) of those slots.
       key: [B] eviction keys of those slots.
-      interpret: the Pallas interpreter (CPU; default) or a compiled kernel (GPU: untested).
+      keep: optional [B] bool; where True that leaf is not written (its ancestors are
+        recomputed, which leaves them as they are).
+      interpret: the Pallas interpreter (CPU; default) or a compiled kernel (a GPU, Triton).
 
     Returns:
-      The new tree, equal to ``sum_tree.update(tree, tree_layout, index, scaled, key)``.
+      The new tree, equal to ``sum_tree.update(tree, tree_layout, index, scaled, key, keep)``.
     """
+    batch = index.shape[0]
+    padded = _padded(batch)
+    write = jnp.ones((batch,), jnp.int32) if keep is None else (~keep).astype(jnp.int32)
+
+    def pad(x, dtype):
+        return jnp.pad(x.astype(dtype), (0, padded - batch))
+
     kernel = functools.partial(
         _update_kernel,
         offsets=tree_layout.offsets,
@@ -151,7 +190,8 @@ def update(
         interpret=interpret,
     )(
         tree,
-        index.astype(jnp.int32),
-        scaled.astype(tree.dtype),
-        key.astype(tree.dtype),
+        pad(index, jnp.int32),
+        pad(scaled, tree.dtype),
+        pad(key, tree.dtype),
+        pad(write, jnp.int32),  # padded entries: 0, not written
     )

@@ -1,7 +1,8 @@
 """The Pallas sample walk and batch write (interpret mode) against the pure-JAX
 `sum_tree.find_prefix_sum` and `sum_tree.update`: the same leaf for every target and the same
-tree after a write with duplicates, bit for bit, on random trees of several shapes, and the
-leaf of each prefix-sum interval's midpoint."""
+tree after a write with duplicates and kept entries (the sums within float32 rounding, the
+other channels bit for bit), on random trees of several shapes, and the leaf of each
+prefix-sum interval's midpoint."""
 
 import jax
 import jax.numpy as jnp
@@ -71,6 +72,16 @@ def test_kernel_walk_follows_the_prefix_sums():
     np.testing.assert_array_equal(got, filled)
 
 
+def assert_same_tree(got, expected, tree_layout):
+    """The min, key and slot channels bit-equal; the sums within float32 rounding (XLA may sum
+    a node's K children in another order): depth * K ulps of each node's sum."""
+    got, expected = np.asarray(got), np.asarray(expected)
+    np.testing.assert_array_equal(got[:, sum_tree.MIN :], expected[:, sum_tree.MIN :])
+    eps = float(np.finfo(np.float32).eps)
+    rtol = tree_layout.depth * tree_layout.branching * eps
+    np.testing.assert_allclose(got[:, sum_tree.SUM], expected[:, sum_tree.SUM], rtol=rtol, atol=0)
+
+
 @settings(max_examples=5, deadline=None)
 @given(
     capacity=st.sampled_from([1, 5, 37, 1000, 10_000]),
@@ -93,9 +104,43 @@ def test_kernel_update_equals_the_reference_update(capacity, branching, fill, se
     args = (jnp.asarray(index, jnp.int32), jnp.asarray(scaled), jnp.asarray(key))
     expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
     got = kernel_update(jnp.array(tree), tree_layout, *args)
-    np.testing.assert_array_equal(got, expected)
+    assert_same_tree(got, expected, tree_layout)
     target = targets_of(expected, seed)
     np.testing.assert_array_equal(
         find_prefix_sum(got, tree_layout, target),
         sum_tree.find_prefix_sum(expected, tree_layout, target),
     )
+
+
+@settings(max_examples=4, deadline=None)
+@given(
+    capacity=st.sampled_from([5, 1000, 10_000]),
+    branching=st.sampled_from([4, 32]),
+    batch=st.sampled_from([1, 3, 32]),
+    seed=st.integers(0, 2**16),
+)
+@example(capacity=10_000, branching=32, batch=32, seed=7)
+def test_kernel_update_with_kept_entries_equals_the_reference(capacity, branching, batch, seed):
+    """A kept entry (``keep`` True) writes nothing, also where it shares a slot with a written
+    one; any batch size (the kernel pads to a power of two)."""
+    tree, tree_layout, _, _ = random_tree(capacity, branching, seed, 0.5)
+    rng = np.random.default_rng(seed + 3)
+    index = rng.choice(capacity, batch, replace=capacity < batch)
+    keep = rng.random(batch) < 0.5
+    if batch > 1:
+        index[1], keep[0], keep[1] = index[0], True, False  # a kept and a written entry share
+    scaled = rng.lognormal(0.0, 2.0, batch).astype(np.float32)
+    key = rng.random(batch).astype(np.float32)
+    # written duplicates carry equal values
+    for i in range(batch):
+        first = np.flatnonzero(index == index[i])[0]
+        scaled[i], key[i] = scaled[first], key[first]
+    args = (
+        jnp.asarray(index, jnp.int32),
+        jnp.asarray(scaled),
+        jnp.asarray(key),
+        jnp.asarray(keep),
+    )
+    expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
+    got = kernel_update(jnp.array(tree), tree_layout, *args)
+    assert_same_tree(got, expected, tree_layout)
