@@ -35,6 +35,7 @@ caller computes delta), so that a slowdown that depends on the caller's code sho
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -204,13 +205,18 @@ def make_fper_run(batch: int, chunk: int, runs: int | None) -> Callable[[Any], A
     return jax.jit(run, donate_argnums=0)
 
 
+def with_kernels(state: replay.ReplayState, kernels: str) -> replay.ReplayState:
+    """The buffer with its tree's write and walk run by ``kernels`` (built by the jax path)."""
+    return state.replace(layout=dataclasses.replace(state.layout, kernels=kernels))
+
+
 def bench_fper(
     capacity: int, batch: int, branching: int, args: argparse.Namespace, runs: int | None = None
 ) -> float:
     items, td_abs, priority = prefill_data(capacity)
     if runs is None:
         build = jax.jit(fper_build, static_argnums=(3, 4))
-        state = build(items, td_abs, priority, capacity, branching)
+        state = with_kernels(build(items, td_abs, priority, capacity, branching), args.kernels)
         carry = (state, jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros(()))
     else:
         # every run gets its own permutation of the same prefill, and its own key
@@ -228,6 +234,7 @@ def bench_fper(
             )
 
         state = jax.jit(jax.vmap(build_one))(perms)
+        state = with_kernels(state, args.kernels)
         carry = (
             state,
             jax.random.split(jax.random.PRNGKey(1), runs),
@@ -575,6 +582,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="R for the vmapped fper_jax row (default 1024 on GPU/TPU, 64 on CPU; 0 to skip)",
     )
     p.add_argument("--runs-at", default="1e4x32", help="NxB settings for the vmapped row")
+    p.add_argument(
+        "--kernels", default="jax", choices=("jax", "pallas"), help="fper_jax tree kernels"
+    )
     p.add_argument("--seconds", type=float, default=0.5, help="min length of one timing")
     p.add_argument("--repeats", type=int, default=3, help="timings per setting; best reported")
     p.add_argument("--chunk", type=int, default=128, help="steps per jitted scan call")

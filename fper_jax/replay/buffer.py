@@ -187,7 +187,10 @@ class Sample(NamedTuple):
 
 
 def init(
-    capacity: int, example_item: Any, branching: int = sum_tree.DEFAULT_BRANCHING
+    capacity: int,
+    example_item: Any,
+    branching: int = sum_tree.DEFAULT_BRANCHING,
+    kernels: str = "jax",
 ) -> ReplayState:
     """An empty buffer.
 
@@ -195,11 +198,12 @@ def init(
       capacity: number of slots N (a static Python int >= 1).
       example_item: one transition (pytree of arrays); only its shapes and dtypes are used.
       branching: children per tree node (static; 2 gives binary trees).
+      kernels: the tree's write and walk: ``"jax"`` or ``"pallas"`` (`sum_tree.TreeLayout`).
 
     Returns:
       ``ReplayState`` with zeroed storage and empty trees.
     """
-    tree_layout = sum_tree.layout(capacity, branching)
+    tree_layout = sum_tree.layout(capacity, branching, kernels)
     items = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example_item
     )

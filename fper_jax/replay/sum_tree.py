@@ -52,12 +52,16 @@ class TreeLayout:
       branching: children per internal node K (>= 2).
       level_sizes: number of stored nodes per level, root first; the last is the leaf level.
       offsets: start of each level in the flat array.
+      kernels: ``"jax"`` (this module's gathers and scatters) or ``"pallas"`` (`update` and
+        `find_prefix_sum` as one Pallas kernel each, `fper_jax.replay_kernels`; the Pallas
+        interpreter on a CPU).
     """
 
     capacity: int
     branching: int
     level_sizes: tuple[int, ...]
     offsets: tuple[int, ...]
+    kernels: str = "jax"
 
     @property
     def depth(self) -> int:
@@ -74,12 +78,16 @@ class TreeLayout:
         return self.offsets[-1]
 
 
-def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
+KERNELS = ("jax", "pallas")
+
+
+def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "jax") -> TreeLayout:
     """Computes the static layout of a tree over ``capacity`` leaves.
 
     Args:
       capacity: number of leaves, any integer in [1, 2^24] (not only powers of ``branching``).
       branching: children per node, >= 2.
+      kernels: how `update` and `find_prefix_sum` run, one of ``KERNELS`` (see `TreeLayout`).
 
     Returns:
       The ``TreeLayout``; level ``l`` stores ``K`` slots for each node of level ``l - 1`` that
@@ -91,6 +99,8 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
         raise ValueError(f"capacity must be <= 2^24 = {MAX_CAPACITY}, got {capacity}")
     if isinstance(branching, bool) or not isinstance(branching, int) or branching < 2:
         raise ValueError(f"branching must be an int >= 2, got {branching!r}")
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {kernels!r}")
     depth = 1
     while branching**depth < capacity:
         depth += 1
@@ -98,7 +108,12 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING) -> TreeLayout:
     nodes = [math.ceil(capacity / branching ** (depth - level)) for level in range(depth + 1)]
     level_sizes = (1,) + tuple(nodes[level - 1] * branching for level in range(1, depth + 1))
     offsets = tuple(int(sum(level_sizes[:level])) for level in range(depth + 1))
-    return TreeLayout(capacity, branching, level_sizes, offsets)
+    return TreeLayout(capacity, branching, level_sizes, offsets, kernels)
+
+
+def _interpret() -> bool:
+    """Pallas kernels run in the interpreter where the default backend is a CPU."""
+    return jax.default_backend() == "cpu"
 
 
 def max_mass(tree_layout: TreeLayout) -> float:
@@ -186,6 +201,12 @@ def update(
     Returns:
       The new tree.
     """
+    if tree_layout.kernels == "pallas":
+        from fper_jax import replay_kernels
+
+        return replay_kernels.update(
+            tree, tree_layout, index, scaled, key, keep, interpret=_interpret()
+        )
     if index.shape[0] == 1:
         # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
         # array at every level; a duplicated row (equal values, so harmless) keeps it in place
@@ -221,6 +242,10 @@ def find_prefix_sum(tree: jax.Array, tree_layout: TreeLayout, target: jax.Array)
     Returns:
       [B] int32 leaf indices.
     """
+    if tree_layout.kernels == "pallas":
+        from fper_jax import replay_kernels
+
+        return replay_kernels.find_prefix_sum(tree, tree_layout, target, interpret=_interpret())
     node = jnp.zeros(target.shape, jnp.int32)
     remaining = target
     k = tree_layout.branching

@@ -9,7 +9,8 @@ one kernel, and the write (the B leaves and all their ancestors) another:
 - walk: each level gathers the [B, K] children sums of the B current nodes and picks each
   draw's child by the reference's rule (first child whose inclusive prefix exceeds the target,
   never one of zero mass);
-- write: stores the B leaf rows, then per level, bottom up, recomputes the parents of the
+- write: stores the B leaf rows (an entry that ``keep`` leaves stores its slot's row as it
+  ends), then per level, bottom up, recomputes the parents of the
   nodes touched below from their K children. A child touched at the level below is taken from
   the values this program computed for it (the last of the B entries that touched it), not
   read back from memory, so no barrier between a level's stores and the next level's loads is
@@ -19,8 +20,8 @@ Same layout and float32 operations as the reference: in Pallas' interpreter (the
 walk's leaves are bit-equal to `sum_tree`'s, and a write's tree too but for the sums, which
 XLA may add in another order (within depth * K ulps; tested). Compiled for a GPU (Triton) the
 walk's sums may be added in another order as well, so a draw at a prefix-sum boundary can
-land on the neighbouring leaf. B is padded to a power of two (Triton's tensor shapes): padded draws are
-dropped, padded writes masked.
+land on the neighbouring leaf. B is padded to a power of two (Triton's tensor shapes):
+padded draws are dropped, padded writes masked.
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as plgpu
 
 from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN, TreeLayout
 
@@ -119,12 +119,23 @@ def _update_kernel(
     lanes = jnp.arange(index.shape[0], dtype=jnp.int32)[None, None, :]
     write = write_ref[...] != 0
     scaled = scaled_ref[...]
-    values = [scaled, scaled, key_ref[...], index.astype(jnp.float32)]
+    written = [scaled, scaled, key_ref[...], index.astype(jnp.float32)]
     leaf = offsets[-1] + index
+    # Every entry stores the row its slot ends with: that of the last written entry of the same
+    # slot (as the reference's scatter), else the slot's old row. Entries of one slot then store
+    # equal values (no masked store, which the interpreter would turn into a write of the old
+    # row that can land after the new one).
+    same_slot = (index[:, None] == index[None, :]) & write[None, :]  # [B, B]
+    writer = jnp.max(jnp.where(same_slot, lanes[0], -1), axis=1)  # [B], -1: slot not written
+    pick = lanes[0] == writer[:, None]
+    values = []
+    for channel, value in enumerate(written):
+        new = jnp.sum(jnp.where(pick, value[None, :], 0.0), axis=1)  # exact: one term
+        values.append(jnp.where(writer >= 0, new, tree_ref[leaf, channel]))
     for channel, value in enumerate(values):
-        plgpu.store(tree_ref.at[leaf, channel], value, mask=write)
+        tree_ref[leaf, channel] = value
     # touched[b]: the node of the level below whose new values this program holds (-1: none)
-    touched = jnp.where(write, index, -1)
+    touched = jnp.where(writer >= 0, index, -1)
     node = index
     for level in range(depth - 1, -1, -1):
         node = node // k

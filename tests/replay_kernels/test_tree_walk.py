@@ -127,8 +127,10 @@ def test_kernel_update_with_kept_entries_equals_the_reference(capacity, branchin
     rng = np.random.default_rng(seed + 3)
     index = rng.choice(capacity, batch, replace=capacity < batch)
     keep = rng.random(batch) < 0.5
-    if batch > 1:
-        index[1], keep[0], keep[1] = index[0], True, False  # a kept and a written entry share
+    if batch > 1:  # a kept entry before a written one of the same slot
+        index[1], keep[0], keep[1] = index[0], True, False
+    if batch > 3:  # and after one
+        index[3], keep[2], keep[3] = index[2], False, True
     scaled = rng.lognormal(0.0, 2.0, batch).astype(np.float32)
     key = rng.random(batch).astype(np.float32)
     # written duplicates carry equal values

@@ -1,0 +1,53 @@
+"""The replay buffer with ``kernels="pallas"`` (interpret mode) against the pure-JAX buffer:
+a vmapped FPER + lifetime-pointer run of adds, samples and priority updates past the fill,
+with a non-finite TD error now and then, samples the same slots at every step and ends with
+the same state (tree sums within float32 rounding)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax import replay
+from fper_jax.replay import sum_tree
+
+CAPACITY, BATCH, STEPS, RUNS = 300, 16, 400, 2
+
+
+def run(kernels):
+    hp = replay.make_hparams(mu=0.9, alpha=0.6, eps=1e-6, lifetime_pointer=True)
+    example = dict(obs=jnp.zeros(4), action=jnp.zeros((), jnp.int32))
+
+    def one(key):
+        def body(state, key):
+            k_obs, k_sample, k_td = jax.random.split(key, 3)
+            item = dict(obs=jax.random.normal(k_obs, (4,)), action=jnp.int32(1))
+            state = replay.add(state, item, hp)
+            batch = replay.sample(state, k_sample, BATCH, hp, 0.4)
+            td = jax.random.normal(k_td, (BATCH,))
+            td = td.at[0].set(jnp.where(jax.random.uniform(k_td) < 0.05, jnp.nan, td[0]))
+            state = replay.update(state, batch.indices, td, hp)
+            return state, batch.indices
+
+        state = replay.init(CAPACITY, example, 8, kernels)
+        return jax.lax.scan(body, state, jax.random.split(key, STEPS))
+
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), RUNS))
+
+
+def test_pallas_buffer_samples_what_the_jax_buffer_samples():
+    (state_jax, indices_jax), (state_pallas, indices_pallas) = run("jax"), run("pallas")
+    np.testing.assert_array_equal(indices_pallas, indices_jax)
+    tree_jax, tree_pallas = np.asarray(state_jax.tree), np.asarray(state_pallas.tree)
+    np.testing.assert_array_equal(tree_pallas[..., sum_tree.MIN :], tree_jax[..., sum_tree.MIN :])
+    np.testing.assert_allclose(
+        tree_pallas[..., sum_tree.SUM], tree_jax[..., sum_tree.SUM], rtol=1e-5
+    )
+    for name in ("priority", "td_abs", "count", "inserted", "pointer", "nonfinite_td"):
+        np.testing.assert_array_equal(getattr(state_pallas, name), getattr(state_jax, name), name)
+    assert int(np.asarray(state_jax.nonfinite_td).sum()) > 0  # the guard was exercised
+
+
+def test_unknown_kernels_are_refused():
+    with pytest.raises(ValueError, match="kernels must be one of jax, pallas, got 'triton'"):
+        sum_tree.layout(10, 4, "triton")
