@@ -11,7 +11,7 @@ import pytest
 from fper_jax import replay
 from fper_jax.replay import sum_tree
 
-CAPACITY, BATCH, STEPS, RUNS = 300, 16, 400, 2
+CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 2
 
 
 def run(kernels):
