@@ -45,6 +45,9 @@ KEEP = 2  # checkpoints kept: the newest and one to fall back to
 FORMAT = 1
 # Settings that do not change what a run computes: a resume may differ in them.
 NOT_RESULT_KEYS = ("out", "resume", *SPEED_KEYS)
+# Result keys added after runs were saved without them: left out of a run's result config at
+# these values (the behaviour before they existed), so those runs still resume.
+LATER_KEYS = {"replay_kernels": "jax"}
 _SWEEP, _RUN = "sweep", "run"
 _LEGACY = "default"  # the one item of checkpoints written before FORMAT 1
 _SHOWN = 60  # characters of a value shown in a message
@@ -97,9 +100,13 @@ def unstorable(stored: Mapping[str, Any], shapes: Any) -> Any:
 
 
 def result_config(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The resolved settings that determine a run's results (all but `NOT_RESULT_KEYS`), as
-    JSON values."""
-    kept = {k: v for k, v in settings.items() if k not in NOT_RESULT_KEYS}
+    """The resolved settings that determine a run's results (all but `NOT_RESULT_KEYS`, and
+    `LATER_KEYS` at their old behaviour), as JSON values."""
+    kept = {
+        k: v
+        for k, v in settings.items()
+        if k not in NOT_RESULT_KEYS and not (k in LATER_KEYS and v == LATER_KEYS[k])
+    }
     return json.loads(json.dumps(kept, sort_keys=True))
 
 
@@ -199,9 +206,9 @@ def _cut(value: Any) -> str:
 def _changed(saved: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
     keys = sorted(set(saved) | set(now))
     return [
-        f"{k}: {_cut(saved.get(k))} -> {_cut(now.get(k))}"
+        f"{k}: {_cut(saved.get(k, LATER_KEYS.get(k)))} -> {_cut(now.get(k, LATER_KEYS.get(k)))}"
         for k in keys
-        if saved.get(k) != now.get(k)
+        if saved.get(k, LATER_KEYS.get(k)) != now.get(k, LATER_KEYS.get(k))
     ]
 
 

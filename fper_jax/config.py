@@ -22,6 +22,7 @@ from typing import Any
 
 AGENTS = ("dueling_dqn", "ddpg", "td3")
 OPTIMIZERS = ("rmsprop", "adam")
+REPLAY_KERNELS = ("jax", "pallas")  # as fper_jax.replay.sum_tree.KERNELS (tested)
 MJX_ENVS = ("halfcheetah", "ant")  # the envs the mjx_* solver caps apply to
 GYM_PREFIX = "gym:"  # env="gym:<gymnasium id>": any gymnasium env through the host bridge
 ENV_ALIASES = {"lunarlander": "gym:LunarLander-v3"}
@@ -127,6 +128,11 @@ class TrainConfig:
         "MJX Newton-iteration cap for halfcheetah/ant (null: brax's own, 4 / 1)",
         "an integer or null",
     )
+    replay_kernels: str = setting(
+        "jax",
+        "the replay tree's write and sample walk: jax, or pallas (one Pallas kernel each; "
+        "Triton on a GPU, the interpreter on a CPU)",
+    )
     run_width: int | None = setting(
         None,
         "runs vmapped together per device; W>=1: a run's result does not depend on its sweep, "
@@ -155,6 +161,10 @@ class TrainConfig:
                     f"{name} applies to halfcheetah and ant only, not env={self.env!r}"
                 )
         _check_int("run_width", self.run_width, 0, none_ok=True)
+        if self.replay_kernels not in REPLAY_KERNELS:
+            raise ValueError(
+                f"replay_kernels={self.replay_kernels!r} is not allowed; expected jax or pallas"
+            )
         for name in ("learning_starts", "target_period", "eps_decay_steps", "policy_delay"):
             _check_int(name, getattr(self, name), 1)
         _check_int("random_steps", self.random_steps, 0)

@@ -188,7 +188,7 @@ def make_train_parts(
         env_state, obs = env.reset(k_env)
         return TrainState(
             agent=agent.init(k_agent, obs, hp.agent),
-            replay=replay.init(config.capacity, example),
+            replay=replay.init(config.capacity, example, kernels=config.replay_kernels),
             env_state=env_state,
             obs=obs,
             key=k_run,

@@ -173,6 +173,7 @@ BAD = {
     "host_workers on a JAX env": ["host_workers=2"],
     "mjx_ls_iterations on cartpole": ["mjx_ls_iterations=8"],
     "zero mjx_ls_iterations": ["env=halfcheetah", "mjx_ls_iterations=0"],
+    "unknown replay_kernels": ["replay_kernels=triton"],
     "resume missing folder": ["resume=does-not-exist"],
     "total_steps above int32": ["total_steps=3000000000", "eval_every=1000000000"],
     "capacity above int32": ["capacity=2147483648"],

@@ -182,6 +182,31 @@ def test_changed_config_is_refused(reference, tmp_path, cache, total_steps):
     assert snapshot(folder) == before
 
 
+def test_a_key_added_later_keeps_old_folders_resumable_and_a_change_refused(
+    reference, tmp_path, cache
+):
+    """A folder written before ``replay_kernels`` existed (no such line) resumes; changing it
+    from its old behaviour is refused like any result key."""
+    folder = tmp_path / "run"
+    shutil.copytree(reference, folder)
+    config = folder / "config.yaml"
+    text = config.read_text()
+    assert "replay_kernels: jax" in text
+    config.write_text(
+        "".join(line for line in text.splitlines(True) if "replay_kernels" not in line)
+    )
+    code, _, lines = cli([f"resume={folder}"], cache)
+    assert code == 0, lines
+    config.write_text(text.replace("replay_kernels: jax", "replay_kernels: pallas"))
+    code, _, lines = cli([f"resume={folder}"], cache)
+    assert code == 2
+    assert lines == [
+        f"error: resume={str(folder)!r}: config.yaml differs from the config of checkpoint 2000 "
+        '(replay_kernels: "jax" -> "pallas"); a run resumes with the config that made it: '
+        "undo the change, or start a new run with out="
+    ]
+
+
 def test_sigkill_during_a_save_then_resume_matches(reference, tmp_path, cache):
     """Killed while orbax writes a checkpoint (its temporary folder exists); the dead run's
     lock file is left behind, and the resume takes it over."""

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import replay
+from fper_jax import config, replay
 from fper_jax.replay import sum_tree
 
 CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 2
@@ -51,3 +51,11 @@ def test_pallas_buffer_samples_what_the_jax_buffer_samples():
 def test_unknown_kernels_are_refused():
     with pytest.raises(ValueError, match="kernels must be one of jax, pallas, got 'triton'"):
         sum_tree.layout(10, 4, "triton")
+
+
+def test_the_config_key_takes_the_trees_kernels():
+    assert config.REPLAY_KERNELS == sum_tree.KERNELS
+    with pytest.raises(
+        ValueError, match="replay_kernels='triton' is not allowed; expected jax or pallas"
+    ):
+        config.TrainConfig(replay_kernels="triton")
