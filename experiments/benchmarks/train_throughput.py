@@ -94,6 +94,9 @@ class Row(NamedTuple):
 # ----------------------------------------------------------------------------- configs
 
 
+REPLAY_KERNELS = ["jax"]  # set by --replay-kernels
+
+
 def cartpole_config(chunk: int) -> TrainConfig:
     """The paper's CartPole setting, learning from step 1, one block of ``chunk`` steps."""
     return dataclasses.replace(
@@ -104,6 +107,7 @@ def cartpole_config(chunk: int) -> TrainConfig:
         total_steps=chunk * 10_000,
         eval_episodes=1,
         learning_starts=1,
+        replay_kernels=REPLAY_KERNELS[0],
     )
 
 
@@ -470,7 +474,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--quick", action="store_true", help="short timings, small R: a smoke run on a small CPU"
     )
     roofline.add_dqn_path_args(p)  # --target-copy, --online-forward: before/after
+    p.add_argument(
+        "--replay-kernels",
+        default="jax",
+        choices=("jax", "pallas"),
+        help="the CartPole rows' replay tree kernels (TrainConfig.replay_kernels)",
+    )
     args = p.parse_args(argv)
+    REPLAY_KERNELS[0] = args.replay_kernels
     roofline.use_dqn_paths(args.target_copy, args.online_forward)
     on_cpu = jax.default_backend() == "cpu"
     if args.quick:
