@@ -49,9 +49,10 @@ def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
         child_mass = tree_ref[offsets[level + 1] + node[:, None] * k + positions, SUM]  # [B, K]
         inclusive = jnp.cumsum(child_mass, axis=1)
         below = jnp.sum((inclusive <= remaining[:, None]).astype(jnp.int32), axis=1)
-        # the last child of positive mass (every visited node has one: the walk never enters
-        # a zero-mass child and the root's mass is positive)
-        last_positive = jnp.max(jnp.where(child_mass > 0, positions, 0), axis=1)
+        # the last child of positive mass; K - 1 where none has mass, as the reference (only
+        # in an empty tree: the walk never enters a zero-mass child of a positive root)
+        last_positive = jnp.max(jnp.where(child_mass > 0, positions, -1), axis=1)
+        last_positive = jnp.where(last_positive < 0, k - 1, last_positive)
         child = jnp.minimum(below, last_positive)
         hit = positions == child[:, None]
         # the exclusive prefix of the chosen child, as a masked sum (exact: one term)

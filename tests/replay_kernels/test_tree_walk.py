@@ -62,6 +62,15 @@ def test_kernel_walk_equals_the_reference_walk(capacity, branching, fill, seed):
     assert np.isin(np.asarray(got), filled).all()  # never an empty slot, even at the total
 
 
+def test_kernel_walk_of_an_empty_tree_takes_the_references_path():
+    """No mass anywhere (an empty buffer's tree): both walks end on the same leaf."""
+    tree_layout = sum_tree.layout(37, 4)
+    tree = sum_tree.init(tree_layout)
+    target = jnp.zeros((BATCH,), jnp.float32)
+    expected = jax.jit(sum_tree.find_prefix_sum, static_argnums=1)(tree, tree_layout, target)
+    np.testing.assert_array_equal(find_prefix_sum(tree, tree_layout, target), expected)
+
+
 def test_kernel_walk_follows_the_prefix_sums():
     # Targets at the midpoints of each filled leaf's interval [S(i-1), S(i)) land on leaf i.
     tree, tree_layout, filled, masses = random_tree(300, 4, 3, 0.3)
