@@ -204,11 +204,14 @@ def _cut(value: Any) -> str:
 
 
 def _changed(saved: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
+    def value(config: Mapping[str, Any], k: str) -> Any:  # a later key left out: its old value
+        return config.get(k, LATER_KEYS.get(k))
+
     keys = sorted(set(saved) | set(now))
     return [
-        f"{k}: {_cut(saved.get(k, LATER_KEYS.get(k)))} -> {_cut(now.get(k, LATER_KEYS.get(k)))}"
+        f"{k}: {_cut(value(saved, k))} -> {_cut(value(now, k))}"
         for k in keys
-        if saved.get(k, LATER_KEYS.get(k)) != now.get(k, LATER_KEYS.get(k))
+        if value(saved, k) != value(now, k)
     ]
 
 

@@ -94,10 +94,7 @@ class Row(NamedTuple):
 # ----------------------------------------------------------------------------- configs
 
 
-REPLAY_KERNELS = ["jax"]  # set by --replay-kernels
-
-
-def cartpole_config(chunk: int) -> TrainConfig:
+def cartpole_config(chunk: int, replay_kernels: str = "jax") -> TrainConfig:
     """The paper's CartPole setting, learning from step 1, one block of ``chunk`` steps."""
     return dataclasses.replace(
         presets.CARTPOLE.config,
@@ -107,7 +104,7 @@ def cartpole_config(chunk: int) -> TrainConfig:
         total_steps=chunk * 10_000,
         eval_episodes=1,
         learning_starts=1,
-        replay_kernels=REPLAY_KERNELS[0],
+        replay_kernels=replay_kernels,
     )
 
 
@@ -264,7 +261,7 @@ def bench_baseline(task: str, args) -> float:
 
 def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tuple]:
     """µs per scan iteration of each part of a CartPole train step at width ``runs``."""
-    config = cartpole_config(args.chunk)
+    config = cartpole_config(args.chunk, args.replay_kernels)
     env = envs.make("cartpole")
     spec = env.spec
     agent = loop.make_agent(config, spec)
@@ -481,7 +478,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="the CartPole rows' replay tree kernels (TrainConfig.replay_kernels)",
     )
     args = p.parse_args(argv)
-    REPLAY_KERNELS[0] = args.replay_kernels
     roofline.use_dqn_paths(args.target_copy, args.online_forward)
     on_cpu = jax.default_backend() == "cpu"
     if args.quick:
@@ -577,7 +573,7 @@ def main(argv: list[str] | None = None) -> None:
                 runs,
                 "train",
                 lambda runs=runs: bench_train(
-                    cartpole_config(args.chunk),
+                    cartpole_config(args.chunk, args.replay_kernels),
                     CARTPOLE_VARIANT,
                     CARTPOLE_MU,
                     runs,
