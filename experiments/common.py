@@ -110,6 +110,14 @@ def parse_args(
         action="append",
         help="run only this setting (repeatable); statistics still cover all that exist",
     )
+    tags = sorted({tag for s in settings for tag, _ in s.extra})
+    p.add_argument(
+        "--sweep",
+        choices=["main", *tags],
+        action="append",
+        help="run only this sweep of a setting: 'main' (the run* folders) or an extra sweep's "
+        "tag (run_<tag>* folders); repeatable; parallel jobs may each take one",
+    )
     p.add_argument(
         "--group-size",
         type=int,
@@ -328,6 +336,8 @@ def train_setting(
 
     overrides = parse_overrides(args.overrides)  # this script's --set key=value
     for tag, settings in ((None, setting.settings), *setting.extra):
+        if args.sweep and (tag or "main") not in args.sweep:
+            continue
         base = {**settings, "total_steps": total, **overrides}
         prefix = "run" if tag is None else f"run_{tag}"
         folders = job_folders(

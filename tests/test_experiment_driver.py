@@ -65,3 +65,29 @@ def test_timing_of_a_folder_moved_aside_leaves_the_totals(tmp_path):
     assert summary["wall_s_total"] == 30.0
     assert summary["devices"] == ["cuda:0 H100"]
     assert (summary["set_aside_commands"], summary["killed_commands"]) == (1, 1)
+
+
+def test_sweep_option_runs_only_the_named_sweeps(tmp_path, monkeypatch):
+    setting = common.Setting(
+        key="task",
+        settings=dict(env="cartpole", variant=["per"]),
+        title="t",
+        total_steps=1000,
+        bridged=True,
+        extra=(("mu", dict(env="cartpole", variant=["fper"], mu=[0.7])),),
+    )
+    started = []
+    monkeypatch.setattr(common, "_train", lambda folder, *a: started.append(folder.name) or 0)
+
+    def folders(*argv):
+        started.clear()
+        args = common.parse_args("d", ["--seeds", "10", *argv], [setting], "x")
+        assert common.train_setting(setting, args, tmp_path, []) == 0
+        return list(started)
+
+    main = ["run_seeds0-4", "run_seeds5-9"]
+    mu = ["run_mu_seeds0-4", "run_mu_seeds5-9"]
+    assert folders() == main + mu
+    assert folders("--sweep", "mu") == mu
+    assert folders("--sweep", "main") == main
+    assert folders("--sweep", "main", "--sweep", "mu") == main + mu

@@ -2,9 +2,10 @@
 # The pending GPU measurements in one bounded batch (run from the repo root on a GPU machine):
 #   WHAT="mjx first compile eval" BUDGET=560 bash experiments/benchmarks/gpu_batch.sh
 # WHAT picks the steps (issue 17: mjx first compile eval; issue 22: kern tput roof; issue 18:
-# diag, ll = the LunarLander ablation cells, LL_SEEDS="0 5 10 15" seed groups at once, 3 host
-# workers each). A step that would end past BUDGET seconds is skipped. Output: $OUT/bench.log
-# (OUT defaults to ./gpu_out), the roofline JSON and HLO, ll_<seed>.log and ll.tgz.
+# diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each group's two
+# sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would end past
+# BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the roofline
+# JSON and HLO, ll_<seed>_<sweep>.log and ll.tgz.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -32,10 +33,11 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
         step 60 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers '' --runs 1024 --kernels pallas ;;
   ll) export XLA_PYTHON_CLIENT_PREALLOCATE=false
       lim=$(( deadline - $(date +%s) - 30 ))
-      for s in ${LL_SEEDS:-0 5 10 15}; do
+      for s in ${LL_SEEDS:-0 5 10 15}; do for sw in main mu; do
         (cd experiments && timeout "$lim" python ablation_freshness.py --only lunarlander \
-          --seed "$s" --seeds 5 --set host_workers=3 --resamples 200 > "$OUT/ll_$s.log" 2>&1) &
-      done
+          --sweep $sw --seed "$s" --seeds 5 --set host_workers=${LL_WORKERS:-2} --resamples 200 \
+          > "$OUT/ll_${s}_$sw.log" 2>&1) &
+      done; done
       wait
       tar czf "$OUT/ll.tgz" --exclude=checkpoints experiments/results/ablation_freshness/lunarlander ;;
 esac; done
