@@ -111,9 +111,15 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "ja
     return TreeLayout(capacity, branching, level_sizes, offsets, kernels)
 
 
-def _interpret() -> bool:
-    """Pallas kernels run in the interpreter where the default backend is a CPU."""
-    return jax.default_backend() == "cpu"
+def _pallas(kernel, *operands):
+    """``kernel(*operands, interpret=...)``: Pallas' interpreter where the program is lowered
+    for a CPU, the compiled kernel elsewhere. Chosen when lowering (not by the default
+    backend), so a program lowered for a GPU, also on a machine without one, gets the kernel."""
+    return jax.lax.platform_dependent(
+        *operands,
+        cpu=lambda *xs: kernel(*xs, interpret=True),
+        default=lambda *xs: kernel(*xs, interpret=False),
+    )
 
 
 def max_mass(tree_layout: TreeLayout) -> float:
@@ -204,9 +210,12 @@ def update(
     if tree_layout.kernels == "pallas":
         from fper_jax import replay_kernels
 
-        return replay_kernels.update(
-            tree, tree_layout, index, scaled, key, keep, interpret=_interpret()
-        )
+        def write(tree, index, scaled, key, interpret):
+            return replay_kernels.update(
+                tree, tree_layout, index, scaled, key, keep, interpret=interpret
+            )
+
+        return _pallas(write, tree, index, scaled, key)
     if index.shape[0] == 1:
         # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
         # array at every level; a duplicated row (equal values, so harmless) keeps it in place
@@ -245,7 +254,10 @@ def find_prefix_sum(tree: jax.Array, tree_layout: TreeLayout, target: jax.Array)
     if tree_layout.kernels == "pallas":
         from fper_jax import replay_kernels
 
-        return replay_kernels.find_prefix_sum(tree, tree_layout, target, interpret=_interpret())
+        def walk(tree, target, interpret):
+            return replay_kernels.find_prefix_sum(tree, tree_layout, target, interpret=interpret)
+
+        return _pallas(walk, tree, target)
     node = jnp.zeros(target.shape, jnp.int32)
     remaining = target
     k = tree_layout.branching

@@ -31,12 +31,20 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 
 from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN, TreeLayout
 
 
 def _padded(n: int) -> int:
     return max(2, pl.next_power_of_2(n))
+
+
+# Triton, not Mosaic GPU (JAX's default for a GPU's Pallas kernels): Mosaic GPU copies each
+# whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
+# K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
+# in place with [B, K] gathers and scatters. One program (a grid of 1) per call.
+_TRITON = pltriton.CompilerParams(num_warps=4, num_stages=1)
 
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
@@ -73,8 +81,8 @@ def find_prefix_sum(
       tree: [size, 4] float32 with a positive total.
       tree_layout: its static layout.
       target: [B] float32 targets in [0, total).
-      interpret: run the kernel in Pallas' interpreter (the CPU; default) or compile it for
-        the backend (a GPU, through Triton).
+      interpret: run the kernel in Pallas' interpreter (the CPU; default) or compile it
+        (a GPU, through Triton).
 
     Returns:
       [B] int32 leaf indices, equal to ``sum_tree.find_prefix_sum(tree, tree_layout, target)``.
@@ -92,6 +100,7 @@ def find_prefix_sum(
         kernel,
         out_shape=jax.ShapeDtypeStruct((padded,), jnp.int32),
         interpret=interpret,
+        compiler_params=_TRITON,
     )(tree, target)
     return leaf[:batch]
 
@@ -200,6 +209,7 @@ def update(
         out_shape=jax.ShapeDtypeStruct(tree.shape, tree.dtype),
         input_output_aliases={0: 0},
         interpret=interpret,
+        compiler_params=_TRITON,
     )(
         tree,
         pad(index, jnp.int32),
