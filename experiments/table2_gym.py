@@ -32,9 +32,7 @@ SETTINGS = (
     ),
     Setting(
         key="ant",
-        settings=dict(
-            env="gym:Ant-v5", variant=["per", "fper"], mu=[0.95], checkpoint_every=CHUNK
-        ),
+        settings=dict(env="gym:Ant-v5", variant=["per", "fper"], mu=[0.95], checkpoint_every=CHUNK),
         title="Ant-v5 (gymnasium bridge, DDPG)",
         total_steps=150_000,
         bridged=True,

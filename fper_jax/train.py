@@ -245,9 +245,7 @@ def _execute_locked(plan: Plan, sweep, transform_hparams, progress: bool) -> dic
         BarColumn(bar_width=12),
         TimeElapsedColumn(),
         TextColumn("{task.fields[rate]}"),
-        TextColumn(
-            "{task.description}", table_column=Column(no_wrap=True, overflow="ellipsis")
-        ),
+        TextColumn("{task.description}", table_column=Column(no_wrap=True, overflow="ellipsis")),
         console=console,
         disable=not progress,
         transient=False,

@@ -118,7 +118,6 @@ def null_env(spec: Any) -> Any:
 
     from fper_jax.envs.base import Env, TimeStep
 
-
     def reset(key):
         del key
         return jnp.zeros((), jnp.int32), jnp.zeros(spec.obs_shape, jnp.float32)
