@@ -1,0 +1,54 @@
+env: lunarlander
+variant:
+- per
+- per_lp
+- fper
+- fper_lp
+- fper_lpp
+mu:
+- 0.9
+seed: 15
+seeds: 5
+budget: paper
+out: /work/main/experiments/results/ablation_freshness/lunarlander/run_seeds15-19
+resume: null
+checkpoint_every: 10000
+devices: 0
+compile_cache: auto
+logger:
+- csv
+agent: dueling_dqn
+total_steps: 100000
+eval_every: 2500
+eval_episodes: 10
+batch_size: 32
+capacity: 10000
+learning_starts: 1000
+hidden:
+- 512
+- 128
+target_period: 500
+eps_decay_steps: 20000
+random_steps: 10000
+policy_delay: 2
+optimizer: rmsprop
+huber_delta: null
+threshold: -100.0
+host_workers: 0
+mjx_ls_iterations: null
+mjx_iterations: null
+replay_kernels: jax
+run_width: 0
+lr: 0.0005
+gamma: 0.99
+tau: 0.005
+eps_start: 1.0
+eps_end: 0.1
+noise: 0.1
+policy_noise: 0.2
+noise_clip: 0.5
+double: false
+alpha: 0.6
+beta0: 0.4
+anneal_beta: true
+priority_eps: 1.0e-06
