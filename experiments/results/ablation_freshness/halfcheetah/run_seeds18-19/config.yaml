@@ -1,0 +1,53 @@
+env: halfcheetah
+variant:
+- per
+- fper
+- fper_lp
+- fper_lpp
+mu:
+- 0.98
+seed: 18
+seeds: 2
+budget: paper
+out: /work/main/experiments/results/ablation_freshness/halfcheetah/run_seeds18-19
+resume: null
+checkpoint_every: 5000
+devices: 0
+compile_cache: auto
+logger:
+- csv
+agent: ddpg
+total_steps: 150000
+eval_every: 5000
+eval_episodes: 10
+batch_size: 32
+capacity: 10000
+learning_starts: 10000
+hidden:
+- 256
+- 256
+target_period: 500
+eps_decay_steps: 20000
+random_steps: 10000
+policy_delay: 2
+optimizer: adam
+huber_delta: null
+threshold: 500.0
+host_workers: 0
+mjx_ls_iterations: 8
+mjx_iterations: null
+replay_kernels: jax
+run_width: 1
+lr: 0.0003
+gamma: 0.99
+tau: 0.005
+eps_start: 1.0
+eps_end: 0.1
+noise: 0.1
+policy_noise: 0.2
+noise_clip: 0.5
+double: false
+alpha: 0.6
+beta0: 0.4
+anneal_beta: true
+priority_eps: 1.0e-06
