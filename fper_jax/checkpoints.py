@@ -26,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
+import os
 import shutil
 import sys
 import threading
@@ -341,6 +343,7 @@ def restore(
         return None
     _quiet_closed_loop()  # before the first read: a failed one's stray callbacks come at once
     folder = Path(manager.directory)
+    _quiet_unretrieved_reads(folder)
     where = f"resume={str(folder.parent)[:200]!r}"
     config = result_config(settings)
     damaged: list[tuple[int, str]] = []
@@ -453,6 +456,30 @@ def _quiet_closed_loop() -> None:
     on_unraisable._fper_jax_quiet = True
     sys.unraisablehook, sys.excepthook = on_unraisable, on_exception
     threading.excepthook = on_thread_exception
+
+
+_UNRETRIEVED = ("Task exception was never retrieved", "Future exception was never retrieved")
+_quiet_folders: set[str] = set()
+
+
+def _quiet_unretrieved_reads(folder: Path) -> None:
+    """orbax reads a checkpoint's arrays in many asyncio tasks. When one read fails, the others'
+    errors are never retrieved, and asyncio logs each with a traceback when its task is
+    collected, after `restore` has already named the damage in one line. This drops exactly
+    those records (a never-retrieved error whose message names a file under ``folder``) from
+    the ``asyncio`` logger and passes every other one on."""
+    first = not _quiet_folders
+    names = (str(folder), os.path.abspath(folder), os.path.realpath(folder))
+    _quiet_folders.update(name.rstrip(os.sep) + os.sep for name in names)
+
+    def keep(record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        if error is None or not str(record.msg).startswith(_UNRETRIEVED):
+            return True
+        return not any(name in str(error) for name in _quiet_folders)
+
+    if first:
+        logging.getLogger("asyncio").addFilter(keep)
 
 
 def _print_err(message: str) -> None:

@@ -1,7 +1,10 @@
 """`fper_jax.checkpoints` on a small fake sweep state: round trip, damaged checkpoints and the
 fallback to the newest intact one, the config and process-count checks, old-format folders."""
 
+import asyncio
+import gc
 import json
+import logging
 import shutil
 import sys
 import threading
@@ -290,3 +293,33 @@ def test_closed_loop_noise_is_dropped_and_other_errors_pass(monkeypatch):
     threading.excepthook(types.SimpleNamespace(exc_value=closed))
     threading.excepthook(types.SimpleNamespace(exc_value=other))
     assert [str(e) for e in seen] == ["something else", "x", "something else"]
+
+
+def test_unretrieved_read_errors_under_the_folder_are_dropped_and_others_pass(tmp_path, caplog):
+    """orbax reads arrays in many asyncio tasks; after one fails, the others' errors are never
+    retrieved and asyncio would log each with a traceback. Only those naming the folder go."""
+    folder = tmp_path / "checkpoints"
+    checkpoints._quiet_unretrieved_reads(folder)
+    checkpoints._quiet_unretrieved_reads(folder)  # installed once
+
+    async def fail(message):
+        raise ValueError(message)
+
+    def leave_unretrieved(message):
+        loop = asyncio.new_event_loop()
+        task = loop.create_task(fail(message))
+        loop.run_until_complete(asyncio.sleep(0))  # the task runs and fails; nobody awaits it
+        loop.close()
+        del task
+        gc.collect()
+
+    with caplog.at_level(logging.ERROR, logger="asyncio"):
+        leave_unretrieved(f'Error reading "{folder}/2000/sweep/d/0a1b"')
+        leave_unretrieved(f'Error reading "{folder}_other/2000/sweep/d/0a1b"')
+        leave_unretrieved("Error reading /elsewhere/x")
+    records = caplog.records
+    assert [str(r.exc_info[1]) for r in records] == [
+        f'Error reading "{folder}_other/2000/sweep/d/0a1b"',
+        "Error reading /elsewhere/x",
+    ]
+    assert all(r.getMessage().startswith("Task exception was never retrieved") for r in records)
