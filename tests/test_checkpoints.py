@@ -300,7 +300,10 @@ def test_unretrieved_read_errors_under_the_folder_are_dropped_and_others_pass(tm
     retrieved and asyncio would log each with a traceback. Only those naming the folder go."""
     folder = tmp_path / "checkpoints"
     checkpoints._quiet_unretrieved_reads(folder)
-    checkpoints._quiet_unretrieved_reads(folder)  # installed once
+    installed = list(logging.getLogger("asyncio").filters)
+    checkpoints._quiet_unretrieved_reads(folder)
+    checkpoints._quiet_unretrieved_reads(tmp_path / "another")
+    assert logging.getLogger("asyncio").filters == installed  # installed once
 
     async def fail(message):
         raise ValueError(message)
