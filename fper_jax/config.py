@@ -120,7 +120,7 @@ class TrainConfig:
     )
     mjx_ls_iterations: int | None = setting(
         None,
-        "MJX line-search cap for halfcheetah/ant (preset: 8 / 4; null: brax's own, 50 / 4)",
+        "MJX line-search cap for halfcheetah/ant (preset: 4 / 4; null: brax's own, 50 / 4)",
         "an integer or null",
     )
     mjx_iterations: int | None = setting(

@@ -39,10 +39,11 @@ _MJX_DDPG = dict(
 )
 
 HALFCHEETAH = Preset(
-    # The constraint solver's line search capped at 8 of brax's 50 iterations: the cap is
+    # The constraint solver's line search capped at 4 of brax's 50 iterations: the cap is
     # never reached (float64 trajectories equal to the stock solver's), and under vmap MJX
-    # runs every iteration. mjx_ls_iterations=None restores brax's stock solver.
-    TrainConfig(env="halfcheetah", mjx_ls_iterations=8, **_MJX_DDPG),
+    # runs every iteration. mjx_ls_iterations=None restores brax's stock solver. (The
+    # experiments' Table 2 and ablation runs pin the cap of 8 they were run with.)
+    TrainConfig(env="halfcheetah", mjx_ls_iterations=4, **_MJX_DDPG),
     TracedConfig(lr=3e-4, mu=0.98),
     ("per", "fper"),
 )

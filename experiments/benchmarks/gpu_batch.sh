@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The pending GPU measurements in one bounded batch (run from the repo root on a GPU machine):
 #   WHAT="mjx first compile eval" BUDGET=560 bash experiments/benchmarks/gpu_batch.sh
-# WHAT picks the steps (issue 17: mjx first compile eval; issue 22: kern tput roof; issue 18:
-# diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each group's two
-# sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would end past
-# BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the roofline
-# JSON and HLO, ll_<seed>_<sweep>.log and ll.tgz.
+# WHAT picks the steps (issue 17: mjx first compile eval; issue 22: pcomp kern tput roof;
+# issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
+# group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
+# end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
+# roofline JSON and HLO, ll_<seed>_<sweep>.log and ll.tgz.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -22,12 +22,13 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   mjx) step 120 python $B/mjx_solver.py --time --envs-names halfcheetah,ant --settings env,ls8,ls4 --runs 40 ;;
   first) step 120 python $B/first_step.py --launches 2 -- env=halfcheetah total_steps=2000 seeds=1 eval_every=1000 variant=fper
          step 90 python $B/first_step.py --launches 2 -- env=ant total_steps=2000 seeds=1 eval_every=1000 variant=fper ;;
-  compile) step 90 python $B/compile_time.py --no-cache env=halfcheetah total_steps=2000 seeds=1 eval_every=1000 variant=fper ;;
-  eval) step 110 python $B/eval_share.py --envs halfcheetah --runs 1,40 --repeats 1 --eval-every 1000 ;;
+  compile) step 150 python $B/compile_time.py --no-cache env=halfcheetah total_steps=2000 seeds=1 eval_every=1000 variant=fper ;;
+  eval) step 150 python $B/eval_share.py --envs halfcheetah --runs 40 --repeats 1 --eval-every 1000 ;;
   tput) step 150 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64,1024 --profile --no-env-only
         step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64 --no-env-only --replay-kernels pallas ;;
   roof) step 150 python $B/roofline.py --widths 1,64,1024 --json "$OUT/roofline.json" --hlo-dir "$OUT/hlo" ;;
   diag) step 90 python $B/diagnostics_cost.py --runs 1,1024 --repeats 5 ;;
+  pcomp) step 150 python $B/pallas_compile.py --timeout 40 ;;
   kern) step 60 python $B/replay_kernels.py --sizes 1e4,1e6 --batches 32
         step 80 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers flashbax,cpprb --runs 1024 --kernels jax
         step 60 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers '' --runs 1024 --kernels pallas ;;

@@ -1,5 +1,6 @@
 """The sum tree's sample walk (`sum_tree.find_prefix_sum`) and batch write (`sum_tree.update`),
-each as one Pallas kernel of one program that handles the whole batch at once.
+each as one Pallas kernel: the write one program for the whole batch, the walk one program per
+block of draws.
 
 The pure-JAX walk is ``depth`` gathers of [B, K] children plus a few small kernels per level,
 and the write ``depth + 1`` scatters with a gather and a reduction before each; at one run on a
@@ -8,7 +9,9 @@ one kernel, and the write (the B leaves and all their ancestors) another:
 
 - walk: each level gathers the [B, K] children sums of the B current nodes and picks each
   draw's child by the reference's rule (first child whose inclusive prefix exceeds the target,
-  never one of zero mass);
+  never one of zero mass); draws are independent, so a grid of programs takes blocks of
+  ``WALK_BLOCK`` draws, and the compiled program is the same for any B above that (one
+  program's [B, K] tensors would grow its Triton compile with B);
 - write: stores the B leaf rows (an entry that ``keep`` leaves stores its slot's row as it
   ends), then per level, bottom up, recomputes the parents of the
   nodes touched below from their K children. A child touched at the level below is taken from
@@ -43,8 +46,11 @@ def _padded(n: int) -> int:
 # Triton, not Mosaic GPU (JAX's default for a GPU's Pallas kernels): Mosaic GPU copies each
 # whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
 # K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
-# in place with [B, K] gathers and scatters. One program (a grid of 1) per call.
+# in place with [B, K] gathers and scatters. The write is one program (a grid of 1) per call.
 _TRITON = pltriton.CompilerParams(num_warps=4, num_stages=1)
+
+WALK_BLOCK = 32
+"""Draws per program of the walk (B of the paper's DQN): [32, K] tensors per level."""
 
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
@@ -89,6 +95,7 @@ def find_prefix_sum(
     """
     batch = target.shape[0]
     padded = _padded(batch)
+    block = min(padded, WALK_BLOCK)
     target = jnp.pad(target.astype(jnp.float32), (0, padded - batch))
     kernel = functools.partial(
         _walk_kernel,
@@ -96,9 +103,13 @@ def find_prefix_sum(
         depth=tree_layout.depth,
         branching=tree_layout.branching,
     )
+    draws = pl.BlockSpec((block,), lambda i: (i,))
     leaf = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct((padded,), jnp.int32),
+        grid=(padded // block,),
+        in_specs=[pl.BlockSpec(tree.shape, lambda i: (0, 0)), draws],
+        out_specs=draws,
         interpret=interpret,
         compiler_params=_TRITON,
     )(tree, target)

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from fper_jax import envs
+from fper_jax import envs, presets
 from fper_jax.envs.brax import make_brax_env
 
 pytestmark = pytest.mark.usefixtures("fast_compile")
@@ -87,13 +87,15 @@ def _halfcheetah_bang_bang_qpos(ls_iterations, num_runs=2, num_steps=60):
     return np.asarray(rollout(jax.random.key(0)))
 
 
-def test_line_search_cap_of_8_leaves_halfcheetah_physics_unchanged_in_float64():
-    """The cap binds only if a line search needs more than 8 iterations; in float64 (no f32
+def test_the_presets_line_search_cap_leaves_halfcheetah_physics_unchanged_in_float64():
+    """The cap (4) binds only if a line search needs more iterations; in float64 (no f32
     rounding differences between the two compiled programs) the trajectories are identical."""
+    cap = presets.HALFCHEETAH.config.mjx_ls_iterations
+    assert cap == 4
     enable_x64 = jax.enable_x64 if hasattr(jax, "enable_x64") else jax.experimental.enable_x64
     with enable_x64(True):
         stock = _halfcheetah_bang_bang_qpos(None)
-        capped = _halfcheetah_bang_bang_qpos(8)
+        capped = _halfcheetah_bang_bang_qpos(cap)
     assert stock.dtype == np.float64
     assert np.isfinite(stock).all() and np.ptp(stock[:, :, 1]) > 0.1  # it fell and moved
     np.testing.assert_array_equal(capped, stock)

@@ -63,3 +63,24 @@ def test_a_training_block_lowered_for_cuda_calls_the_kernels(run_width):
     # the add's write, the sample's walk and the priority update's write
     assert custom_calls(on_gpu).count(TRITON) == 3
     assert TRITON not in custom_calls(on_cpu)
+
+
+def test_the_walk_compiles_one_program_for_any_batch_above_a_block():
+    """A wide walk (4096 draws) is a grid of blocks running the very Triton program of a
+    two-block walk, so its compile does not grow with the batch; a training batch of one
+    block is one program."""
+    layout = sum_tree.layout(10_000, 32)
+    tree = jax.ShapeDtypeStruct((layout.size, 4), jnp.float32)
+
+    def lowered(batch):
+        draws = jax.ShapeDtypeStruct((batch,), jnp.float32)
+        fn = jax.jit(lambda t, u: tree_walk.find_prefix_sum(t, layout, u, interpret=False))
+        text = fn.trace(tree, draws).lower(lowering_platforms=("cuda",)).as_text()
+        [program] = re.findall(r'ir = "(.*?)"', text)
+        [grid] = re.findall(r"grid_x = (\d+) : i32", text)
+        return program, int(grid)
+
+    block = tree_walk.WALK_BLOCK
+    one, two, wide = lowered(block), lowered(2 * block), lowered(4096)
+    assert (one[1], two[1], wide[1]) == (1, 2, 4096 // block)
+    assert wide[0] == two[0]
