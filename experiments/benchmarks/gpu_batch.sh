@@ -28,7 +28,7 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
         step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64 --no-env-only --replay-kernels pallas ;;
   roof) step 150 python $B/roofline.py --widths 1,64,1024 --json "$OUT/roofline.json" --hlo-dir "$OUT/hlo" ;;
   diag) step 90 python $B/diagnostics_cost.py --runs 1,1024 --repeats 5 ;;
-  pcomp) step 150 python $B/pallas_compile.py --timeout 40 ;;
+  pcomp) step 220 python $B/pallas_compile.py --timeout 30 ;;
   kern) step 60 python $B/replay_kernels.py --sizes 1e4,1e6 --batches 32
         step 80 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers flashbax,cpprb --runs 1024 --kernels jax
         step 60 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers '' --runs 1024 --kernels pallas ;;

@@ -1,37 +1,39 @@
 """How long the Pallas replay kernels take to compile for a GPU, kernel by kernel (issue 22).
 
-On an H100 (2026-12-21) a walk of 4096 draws in one program tripped XLA's slow-compile alarm
-after 2 minutes, and every `replay_kernels=pallas` row was cut by its time limit. Each case here
-lowers and compiles one kernel call (the walk or the write, at a batch, branching, capacity and
-Triton warp count) in its own subprocess under ``--timeout``, so a slow case costs its timeout
-and the table still says which kernel and which shape is slow. On a machine without a GPU the
+The GPU benchmarks' `replay_kernels=pallas` rows were all cut by their time limits before
+printing a row (RESULTS.md, 2026-12-21). Each case here lowers and compiles one kernel call (the
+walk or the write, at a batch, branching, capacity and Triton warp count) in its own subprocess
+under ``--timeout``, so a slow case costs its timeout and the table still says which kernel and
+which shape is slow. On a machine without a GPU the
 cases are lowered for CUDA only (no compile: that needs the GPU's Triton).
 
 Usage::
 
-    python experiments/benchmarks/pallas_compile.py --timeout 40
+    python experiments/benchmarks/pallas_compile.py --timeout 30
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
 
-# kernel, capacity N, branching K, batch B, Triton warps
+# kernel, capacity N, branching K, batch B, Triton warps (the writes first: the suspects)
 CASES = {
+    "write-b32-k32": ("write", 10_000, 32, 32, 4),
+    "write-b8-k32": ("write", 10_000, 32, 8, 4),
+    "write-b32-k8": ("write", 10_000, 8, 32, 4),
+    "write-b32-k32-w8": ("write", 10_000, 32, 32, 8),
     "walk-b32": ("walk", 10_000, 32, 32, 4),
     "walk-b4096": ("walk", 10_000, 32, 4096, 4),
-    "write-b32-k32": ("write", 10_000, 32, 32, 4),
-    "write-b32-k8": ("write", 10_000, 8, 32, 4),
-    "write-b8-k32": ("write", 10_000, 32, 8, 4),
-    "write-b32-k32-w8": ("write", 10_000, 32, 32, 8),
 }
 
 
 def one_case(name: str) -> None:
-    """Child process: print 'lower_s compile_s' for one case (compile_s -1: not compiled)."""
+    """Child process: print 'backend lower_s' once lowered, then 'compile_s' once compiled
+    (on a GPU only), so a parent that cuts it still knows whether it got past lowering."""
     import jax
     import jax.numpy as jnp
     from jax.experimental.pallas import triton as pltriton
@@ -54,13 +56,11 @@ def one_case(name: str) -> None:
     start = time.perf_counter()
     traced = fn.trace(*args)
     lowered = traced.lower() if on_gpu else traced.lower(lowering_platforms=("cuda",))
-    lower_s = time.perf_counter() - start
-    compile_s = -1.0
+    print(jax.default_backend(), f"{time.perf_counter() - start:.2f}", flush=True)
     if on_gpu:
         start = time.perf_counter()
         lowered.compile()
-        compile_s = time.perf_counter() - start
-    print(f"{lower_s:.2f} {compile_s:.2f}", flush=True)
+        print(f"{time.perf_counter() - start:.2f}", flush=True)
 
 
 def main() -> None:
@@ -71,7 +71,12 @@ def main() -> None:
     args = p.parse_args()
     if args.case:
         return one_case(args.case)
+    # this process holds the GPU too (benchtools asks for its name): leave the memory to the cases
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
+    import jax
+
+    backend = jax.default_backend()
 
     for line in benchtools.machine_lines():
         print(line)
@@ -84,20 +89,25 @@ def main() -> None:
             done = subprocess.run(
                 [sys.executable, __file__, "--case", name],
                 capture_output=True,
-                text=True,
                 timeout=args.timeout,
             )
-        except subprocess.TimeoutExpired:
-            print(f"{cells} > {args.timeout:.0f} (cut) | |", flush=True)
+            out, err, rc = done.stdout, done.stderr, done.returncode
+        except subprocess.TimeoutExpired as cut:  # its output so far (bytes, or None)
+            out, err, rc = cut.stdout, cut.stderr, None
+        lines = (out or b"").decode().split("\n")
+        first = lines[0].split()
+        if rc is None:
+            lower = first[1] if len(first) == 2 else f"> {args.timeout:.0f} (cut)"
+            compile_cell = f"> {args.timeout:.0f} (cut)" if len(first) == 2 else ""
+        elif rc or len(first) != 2 or first[0] != backend:
+            why = " ".join((err or b"").decode().split()[-30:])[:200]
+            got = f"on {first[0]}, not {backend}" if len(first) == 2 else f"rc {rc}"
+            print(f"{cells} failed ({got}): {why} | |", flush=True)
             continue
-        words = done.stdout.split()
-        if done.returncode or len(words) < 2:
-            why = " ".join(done.stderr.split()[-30:])[:200]
-            print(f"{cells} failed (rc {done.returncode}): {why} | |", flush=True)
-            continue
-        lower_s, compile_s = words[-2:]
-        compile_cell = "not on a GPU" if compile_s == "-1.00" else compile_s
-        print(f"{cells} {lower_s} | {compile_cell} |", flush=True)
+        else:
+            lower = first[1]
+            compile_cell = lines[1].strip() if backend == "gpu" else "not on a GPU"
+        print(f"{cells} {lower} | {compile_cell} |", flush=True)
 
 
 if __name__ == "__main__":
