@@ -29,7 +29,7 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   roof) step 150 python $B/roofline.py --widths 1,64,1024 --json "$OUT/roofline.json" --hlo-dir "$OUT/hlo" ;;
   diag) step 90 python $B/diagnostics_cost.py --runs 1,1024 --repeats 5 ;;
   pcomp) step 220 python $B/pallas_compile.py --timeout 30 ;;
-  kern) step 60 python $B/replay_kernels.py --sizes 1e4,1e6 --batches 32
+  kern) step 90 python $B/replay_kernels.py --sizes 1e4,1e6 --batches 32 --levels match,barrier
         step 80 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers flashbax,cpprb --runs 1024 --kernels jax
         step 60 python $B/replay.py --sizes 1e4,1e6 --batches 32 --peers '' --runs 1024 --kernels pallas ;;
   ll) export XLA_PYTHON_CLIENT_PREALLOCATE=false

@@ -20,9 +20,11 @@ import subprocess
 import sys
 import time
 
-# kernel, capacity N, branching K, batch B, Triton warps (the writes first: the suspects)
+# kernel (write: levels="match" | "barrier"), capacity N, branching K, batch B, Triton warps;
+# the writes first (the suspects)
 CASES = {
     "write-b32-k32": ("write", 10_000, 32, 32, 4),
+    "write-barrier-b32-k32": ("write-barrier", 10_000, 32, 32, 4),
     "write-b8-k32": ("write", 10_000, 32, 8, 4),
     "write-b32-k8": ("write", 10_000, 8, 32, 4),
     "write-b32-k32-w8": ("write", 10_000, 32, 32, 8),
@@ -50,7 +52,12 @@ def one_case(name: str) -> None:
         fn = jax.jit(lambda t, u: tree_walk.find_prefix_sum(t, layout, u, interpret=False))
         args = (tree, floats)
     else:
-        fn = jax.jit(lambda t, i, s, k: tree_walk.update(t, layout, i, s, k, interpret=False))
+        levels = "barrier" if kernel == "write-barrier" else "match"
+
+        def write(t, i, s, k):
+            return tree_walk.update(t, layout, i, s, k, interpret=False, levels=levels)
+
+        fn = jax.jit(write)
         args = (tree, jax.ShapeDtypeStruct((batch,), jnp.int32), floats, floats)
     on_gpu = jax.default_backend() == "gpu"
     start = time.perf_counter()

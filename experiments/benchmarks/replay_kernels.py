@@ -37,8 +37,9 @@ def make_tree(capacity: int, branching: int, seed: int = 0):
     return tree, tree_layout
 
 
-def step_fn(path: str, tree_layout, batch: int, interpret: bool):
-    """One write of B leaves and one walk of B draws, by ``path`` ('jax' or 'pallas')."""
+def step_fn(path: str, tree_layout, batch: int, interpret: bool, levels: str = "match"):
+    """One write of B leaves and one walk of B draws, by ``path`` ('jax' or 'pallas'; the
+    write's ``levels`` as in `replay_kernels.update`)."""
 
     def step(carry, _):
         tree, key = carry
@@ -49,7 +50,7 @@ def step_fn(path: str, tree_layout, batch: int, interpret: bool):
             tree = sum_tree.update(tree, tree_layout, index, scaled, scaled)
         else:
             tree = replay_kernels.update(
-                tree, tree_layout, index, scaled, scaled, interpret=interpret
+                tree, tree_layout, index, scaled, scaled, interpret=interpret, levels=levels
             )
         total = sum_tree.root(tree)[sum_tree.SUM]
         target = jax.random.uniform(k_target, (batch,)) * total
@@ -62,7 +63,9 @@ def step_fn(path: str, tree_layout, batch: int, interpret: bool):
     return step
 
 
-def check(tree, tree_layout, batch: int, interpret: bool) -> tuple[int, float, bool]:
+def check(
+    tree, tree_layout, batch: int, interpret: bool, levels: str = "match"
+) -> tuple[int, float, bool]:
     """(walk mismatches of 4096 draws, max relative sum difference after a write, other
     channels equal) of the kernels against the reference, on this backend."""
     key = jax.random.key(1)
@@ -74,7 +77,7 @@ def check(tree, tree_layout, batch: int, interpret: bool) -> tuple[int, float, b
     scaled = jax.random.uniform(jax.random.key(3), (batch,), minval=0.1, maxval=2.0)
     expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, index, scaled, scaled)
     written = replay_kernels.update(
-        jnp.array(tree), tree_layout, index, scaled, scaled, interpret=interpret
+        jnp.array(tree), tree_layout, index, scaled, scaled, interpret=interpret, levels=levels
     )
     expected, written = np.asarray(expected), np.asarray(written)
     rel = np.max(np.abs(written[:, 0] - expected[:, 0]) / np.maximum(np.abs(expected[:, 0]), 1e-30))
@@ -91,6 +94,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=0.5)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--interpret", action="store_true", help="Pallas interpreter (CPU)")
+    p.add_argument("--levels", default="match", help="the Pallas write's levels: match,barrier")
     args = p.parse_args()
     interpret = args.interpret or jax.default_backend() == "cpu"
     for line in benchtools.machine_lines():
@@ -105,13 +109,15 @@ def main() -> None:
         for branching in (int(k) for k in args.branching.split(",")):
             tree, tree_layout = make_tree(size, branching)
             for batch in (int(b) for b in args.batches.split(",")):
-                for path in ("jax", "pallas"):
+                paths = ["jax"] + [f"pallas/{lv}" for lv in args.levels.split(",")]
+                for path in paths:
                     cells = ["-", "-", "-"]
+                    kind, _, levels = path.partition("/")
                     try:
-                        if path == "pallas":
-                            mism, rel, same = check(tree, tree_layout, batch, interpret)
+                        if path != "jax":
+                            mism, rel, same = check(tree, tree_layout, batch, interpret, levels)
                             cells = [str(mism), f"{rel:.1e}", str(same)]
-                        step = step_fn(path, tree_layout, batch, interpret)
+                        step = step_fn(kind, tree_layout, batch, interpret, levels or "match")
 
                         @jax.jit
                         def run(carry, step=step):

@@ -17,7 +17,9 @@ one kernel, and the write (the B leaves and all their ancestors) another:
   nodes touched below from their K children. A child touched at the level below is taken from
   the values this program computed for it (the last of the B entries that touched it), not
   read back from memory, so no barrier between a level's stores and the next level's loads is
-  needed and duplicates (which carry equal values) are harmless.
+  needed and duplicates (which carry equal values) are harmless. That matching is a [B, K, B]
+  tensor per level; ``levels="barrier"`` instead reads the children back from memory after a
+  barrier between levels, with [B, K] tensors only (the same tree).
 
 Same layout and float32 operations as the reference: in Pallas' interpreter (the CPU) the
 walk's leaves are bit-equal to `sum_tree`'s, and a write's tree too but for the sums, which
@@ -130,9 +132,24 @@ def _reduce_children(children: list[jax.Array], positions: jax.Array) -> list[ja
 
 
 def _update_kernel(
-    tree_in_ref, index_ref, scaled_ref, key_ref, write_ref, tree_ref, *, offsets, depth, branching
+    tree_in_ref,
+    index_ref,
+    scaled_ref,
+    key_ref,
+    write_ref,
+    tree_ref,
+    *,
+    offsets,
+    depth,
+    branching,
+    levels,
+    interpret,
 ):
-    """Writes B leaves of ``tree_ref`` (aliased to ``tree_in_ref``) and their ancestors."""
+    """Writes B leaves of ``tree_ref`` (aliased to ``tree_in_ref``) and their ancestors.
+
+    ``levels``: "match" takes the children this program wrote from its own values ([B, K, B]
+    matching, no barrier); "barrier" reads them back from memory after a barrier between
+    levels ([B, K] tensors only; the interpreter runs the program in order and needs none)."""
     del tree_in_ref  # the same buffer as tree_ref
     k = branching
     positions = jnp.arange(k, dtype=jnp.int32)[None, :]
@@ -161,6 +178,14 @@ def _update_kernel(
     for level in range(depth - 1, -1, -1):
         node = node // k
         child = node[:, None] * k + positions  # [B, K] within level + 1
+        if levels == "barrier":
+            if not interpret:
+                pltriton.debug_barrier()  # the level below's stores, seen by every thread
+            children = [tree_ref[offsets[level + 1] + child, channel] for channel in range(4)]
+            values = _reduce_children(children, positions)
+            for channel, value in enumerate(values):
+                tree_ref[offsets[level] + node, channel] = value
+            continue
         match = child[:, :, None] == touched[None, None, :]  # [B, K, B]
         # the last entry that touched the child, as the reference's scatter keeps the last
         # write (written duplicates carry equal values anyway)
@@ -177,7 +202,9 @@ def _update_kernel(
         touched = node
 
 
-@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"), donate_argnums=0)
+@functools.partial(
+    jax.jit, static_argnames=("tree_layout", "interpret", "levels"), donate_argnums=0
+)
 def update(
     tree: jax.Array,
     tree_layout: TreeLayout,
@@ -186,6 +213,7 @@ def update(
     key: jax.Array,
     keep: jax.Array | None = None,
     interpret: bool = True,
+    levels: str = "match",
 ) -> jax.Array:
     """`sum_tree.update` in one Pallas kernel, in place (``tree`` is donated and aliased).
 
@@ -198,10 +226,15 @@ def update(
       keep: optional [B] bool; where True that leaf is not written (its ancestors are
         recomputed, which leaves them as they are).
       interpret: the Pallas interpreter (CPU; default) or a compiled kernel (a GPU, Triton).
+      levels: how a level reads the children written below it: "match" (default) from the
+        program's own values, "barrier" from memory after a barrier (smaller tensors, for the
+        GPU compile's sake; the same tree).
 
     Returns:
       The new tree, equal to ``sum_tree.update(tree, tree_layout, index, scaled, key, keep)``.
     """
+    if levels not in ("match", "barrier"):
+        raise ValueError(f"levels={levels!r} is not allowed; expected match or barrier")
     batch = index.shape[0]
     padded = _padded(batch)
     write = jnp.ones((batch,), jnp.int32) if keep is None else (~keep).astype(jnp.int32)
@@ -214,6 +247,8 @@ def update(
         offsets=tree_layout.offsets,
         depth=tree_layout.depth,
         branching=tree_layout.branching,
+        levels=levels,
+        interpret=interpret,
     )
     return pl.pallas_call(
         kernel,

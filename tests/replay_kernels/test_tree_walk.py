@@ -7,6 +7,7 @@ prefix-sum interval's midpoint."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -100,7 +101,8 @@ def assert_same_tree(got, expected, tree_layout):
 )
 @example(capacity=1, branching=2, fill=1.0, seed=0)
 @example(capacity=10_000, branching=32, fill=0.5, seed=1)
-def test_kernel_update_equals_the_reference_update(capacity, branching, fill, seed):
+@pytest.mark.parametrize("levels", ["match", "barrier"])
+def test_kernel_update_equals_the_reference_update(levels, capacity, branching, fill, seed):
     """Then a sample from the written tree lands on the same leaves too."""
     tree, tree_layout, _, _ = random_tree(capacity, branching, seed, fill)
     rng = np.random.default_rng(seed + 2)
@@ -112,7 +114,7 @@ def test_kernel_update_equals_the_reference_update(capacity, branching, fill, se
     key[-4:] = key[0]
     args = (jnp.asarray(index, jnp.int32), jnp.asarray(scaled), jnp.asarray(key))
     expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
-    got = kernel_update(jnp.array(tree), tree_layout, *args)
+    got = kernel_update(jnp.array(tree), tree_layout, *args, levels=levels)
     assert_same_tree(got, expected, tree_layout)
     target = targets_of(expected, seed)
     np.testing.assert_array_equal(
@@ -129,7 +131,10 @@ def test_kernel_update_equals_the_reference_update(capacity, branching, fill, se
     seed=st.integers(0, 2**16),
 )
 @example(capacity=10_000, branching=32, batch=32, seed=7)
-def test_kernel_update_with_kept_entries_equals_the_reference(capacity, branching, batch, seed):
+@pytest.mark.parametrize("levels", ["match", "barrier"])
+def test_kernel_update_with_kept_entries_equals_the_reference(
+    levels, capacity, branching, batch, seed
+):
     """A kept entry (``keep`` True) writes nothing, also where it shares a slot with a written
     one; any batch size (the kernel pads to a power of two)."""
     tree, tree_layout, _, _ = random_tree(capacity, branching, seed, 0.5)
@@ -153,5 +158,15 @@ def test_kernel_update_with_kept_entries_equals_the_reference(capacity, branchin
         jnp.asarray(keep),
     )
     expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
-    got = kernel_update(jnp.array(tree), tree_layout, *args)
+    got = kernel_update(jnp.array(tree), tree_layout, *args, levels=levels)
     assert_same_tree(got, expected, tree_layout)
+
+
+def test_an_unknown_levels_setting_is_refused():
+    tree_layout = sum_tree.layout(8, 2)
+    slots = jnp.zeros((2,), jnp.int32)
+    ones = jnp.ones((2,), jnp.float32)
+    with pytest.raises(ValueError) as refused:
+        kernel_update(sum_tree.init(tree_layout), tree_layout, slots, ones, ones, levels="scan")
+    first_line = str(refused.value).splitlines()[0]  # jax appends a note on its traceback
+    assert first_line == "levels='scan' is not allowed; expected match or barrier"
