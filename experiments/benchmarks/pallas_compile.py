@@ -4,8 +4,8 @@ The GPU benchmarks' `replay_kernels=pallas` rows were all cut by their time limi
 printing a row (RESULTS.md, 2026-12-21). Each case here lowers and compiles one kernel call (the
 walk or the write, at a batch, branching, capacity and Triton warp count) in its own subprocess
 under ``--timeout``, so a slow case costs its timeout and the table still says which kernel and
-which shape is slow. On a machine without a GPU the
-cases are lowered for CUDA only (no compile: that needs the GPU's Triton).
+which shape is slow. On a machine without a GPU the cases are lowered for CUDA only (no
+compile: that needs the GPU's Triton).
 
 Usage::
 

@@ -182,20 +182,17 @@ def _update_kernel(
             if not interpret:
                 pltriton.debug_barrier()  # the level below's stores, seen by every thread
             children = [tree_ref[offsets[level + 1] + child, channel] for channel in range(4)]
-            values = _reduce_children(children, positions)
-            for channel, value in enumerate(values):
-                tree_ref[offsets[level] + node, channel] = value
-            continue
-        match = child[:, :, None] == touched[None, None, :]  # [B, K, B]
-        # the last entry that touched the child, as the reference's scatter keeps the last
-        # write (written duplicates carry equal values anyway)
-        last = jnp.max(jnp.where(match, lanes, -1), axis=2)  # [B, K], -1: not touched
-        pick = lanes == last[:, :, None]
-        children = []
-        for channel in range(4):
-            stored = tree_ref[offsets[level + 1] + child, channel]
-            mine = jnp.sum(jnp.where(pick, values[channel][None, None, :], 0.0), axis=2)
-            children.append(jnp.where(last >= 0, mine, stored))
+        else:
+            match = child[:, :, None] == touched[None, None, :]  # [B, K, B]
+            # the last entry that touched the child, as the reference's scatter keeps the last
+            # write (written duplicates carry equal values anyway)
+            last = jnp.max(jnp.where(match, lanes, -1), axis=2)  # [B, K], -1: not touched
+            pick = lanes == last[:, :, None]
+            children = []
+            for channel in range(4):
+                stored = tree_ref[offsets[level + 1] + child, channel]
+                mine = jnp.sum(jnp.where(pick, values[channel][None, None, :], 0.0), axis=2)
+                children.append(jnp.where(last >= 0, mine, stored))
         values = _reduce_children(children, positions)
         for channel, value in enumerate(values):
             tree_ref[offsets[level] + node, channel] = value
