@@ -5,8 +5,9 @@ of B targets, on a tree of N leaves; the step is run ``--steps`` times inside on
 `lax.scan`, as the training loop runs it, so the time per step is what a step adds to the loop
 (kernel launches included, no host dispatch). Before timing, the kernels' results are checked
 on this backend against the reference: the walk's leaves on the reference's tree (mismatches
-counted: the kernels may sum in another order) and the tree after a write (largest relative
-difference of the sums; the other channels must be equal).
+counted: the kernels may sum in another order; both walks are also counted against a float64
+walk of the same float32 leaves) and the tree after a write (largest relative difference of
+the sums; the other channels must be equal).
 
 Usage::
 
@@ -37,7 +38,7 @@ def make_tree(capacity: int, branching: int, seed: int = 0):
     return tree, tree_layout
 
 
-def step_fn(path: str, tree_layout, batch: int, interpret: bool, levels: str = "match"):
+def step_fn(path: str, tree_layout, batch: int, interpret: bool, levels: str = "barrier"):
     """One write of B leaves and one walk of B draws, by ``path`` ('jax' or 'pallas'; the
     write's ``levels`` as in `replay_kernels.update`)."""
 
@@ -63,16 +64,30 @@ def step_fn(path: str, tree_layout, batch: int, interpret: bool, levels: str = "
     return step
 
 
+def exact_walk(tree, tree_layout, target) -> np.ndarray:
+    """The leaves of ``target`` by float64 prefix sums of the float32 leaves (no rounding in
+    the walk): S(i-1) <= u < S(i)."""
+    leaves = np.asarray(tree)[tree_layout.leaf_offset :, sum_tree.SUM].astype(np.float64)
+    prefix = np.cumsum(leaves[: tree_layout.capacity])
+    leaf = np.searchsorted(prefix, np.asarray(target, np.float64), side="right")
+    return np.minimum(leaf, tree_layout.capacity - 1)
+
+
 def check(
-    tree, tree_layout, batch: int, interpret: bool, levels: str = "match"
-) -> tuple[int, float, bool]:
-    """(walk mismatches of 4096 draws, max relative sum difference after a write, other
-    channels equal) of the kernels against the reference, on this backend."""
+    tree, tree_layout, batch: int, interpret: bool, levels: str = "barrier"
+) -> tuple[str, float, bool]:
+    """(walk mismatches of 4096 draws: kernel vs reference, reference vs float64, kernel vs
+    float64; max relative sum difference after a write; other channels equal) of the kernels
+    against the reference, on this backend."""
     key = jax.random.key(1)
     target = jax.random.uniform(key, (4096,)) * sum_tree.root(tree)[sum_tree.SUM]
     ref = jax.jit(sum_tree.find_prefix_sum, static_argnums=1)(tree, tree_layout, target)
     got = replay_kernels.find_prefix_sum(tree, tree_layout, target, interpret=interpret)
-    mismatches = int(jnp.sum(ref != got))
+    exact = exact_walk(tree, tree_layout, target)
+    ref, got = np.asarray(ref), np.asarray(got)
+    mismatches = (
+        f"{int(np.sum(ref != got))}; {int(np.sum(ref != exact))}; {int(np.sum(got != exact))}"
+    )
     index = jax.random.randint(jax.random.key(2), (batch,), 0, tree_layout.capacity)
     scaled = jax.random.uniform(jax.random.key(3), (batch,), minval=0.1, maxval=2.0)
     expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, index, scaled, scaled)
@@ -94,15 +109,15 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=0.5)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--interpret", action="store_true", help="Pallas interpreter (CPU)")
-    p.add_argument("--levels", default="match", help="the Pallas write's levels: match,barrier")
+    p.add_argument("--levels", default="barrier", help="the Pallas write's levels: barrier,match")
     args = p.parse_args()
     interpret = args.interpret or jax.default_backend() == "cpu"
     for line in benchtools.machine_lines():
         print(line)
     print(f"pallas: {'interpreter' if interpret else 'compiled'}; {args.steps} steps per call")
     print(
-        "| N | K | B | path | µs per step | walk mismatches / 4096 | max rel. sum diff | "
-        "other channels equal | compile + first call (s) |"
+        "| N | K | B | path | µs per step | walk mismatches / 4096: kernel-ref; ref-f64; "
+        "kernel-f64 | max rel. sum diff | other channels equal | compile + first call (s) |"
     )
     print("|---:|---:|---:|---|---:|---:|---:|---|---:|")
     for size in (int(float(s)) for s in args.sizes.split(",")):
@@ -116,8 +131,8 @@ def main() -> None:
                     try:
                         if path != "jax":
                             mism, rel, same = check(tree, tree_layout, batch, interpret, levels)
-                            cells = [str(mism), f"{rel:.1e}", str(same)]
-                        step = step_fn(kind, tree_layout, batch, interpret, levels or "match")
+                            cells = [mism, f"{rel:.1e}", str(same)]
+                        step = step_fn(kind, tree_layout, batch, interpret, levels or "barrier")
 
                         @jax.jit
                         def run(carry, step=step):

@@ -14,12 +14,12 @@ one kernel, and the write (the B leaves and all their ancestors) another:
   program's [B, K] tensors would grow its Triton compile with B);
 - write: stores the B leaf rows (an entry that ``keep`` leaves stores its slot's row as it
   ends), then per level, bottom up, recomputes the parents of the
-  nodes touched below from their K children. A child touched at the level below is taken from
-  the values this program computed for it (the last of the B entries that touched it), not
-  read back from memory, so no barrier between a level's stores and the next level's loads is
-  needed and duplicates (which carry equal values) are harmless. That matching is a [B, K, B]
-  tensor per level; ``levels="barrier"`` instead reads the children back from memory after a
-  barrier between levels, with [B, K] tensors only (the same tree).
+  nodes touched below from their K children, read back from memory after a barrier between
+  a level's stores and the next level's loads ([B, K] tensors; duplicates carry equal values,
+  so their stores are harmless). ``levels="match"`` instead takes a child touched at the level
+  below from the values this program computed for it (the last of the B entries that touched
+  it), with no barrier: a [B, K, B] tensor per level, a much larger program for Triton to
+  compile (the same tree).
 
 Same layout and float32 operations as the reference: in Pallas' interpreter (the CPU) the
 walk's leaves are bit-equal to `sum_tree`'s, and a write's tree too but for the sums, which
@@ -210,7 +210,7 @@ def update(
     key: jax.Array,
     keep: jax.Array | None = None,
     interpret: bool = True,
-    levels: str = "match",
+    levels: str = "barrier",
 ) -> jax.Array:
     """`sum_tree.update` in one Pallas kernel, in place (``tree`` is donated and aliased).
 
@@ -223,9 +223,9 @@ def update(
       keep: optional [B] bool; where True that leaf is not written (its ancestors are
         recomputed, which leaves them as they are).
       interpret: the Pallas interpreter (CPU; default) or a compiled kernel (a GPU, Triton).
-      levels: how a level reads the children written below it: "match" (default) from the
-        program's own values, "barrier" from memory after a barrier (smaller tensors, for the
-        GPU compile's sake; the same tree).
+      levels: how a level reads the children written below it: "barrier" (default) from
+        memory after a barrier, "match" from the program's own values ([B, K, B] tensors, a
+        slow Triton compile; the same tree).
 
     Returns:
       The new tree, equal to ``sum_tree.update(tree, tree_layout, index, scaled, key, keep)``.
