@@ -7,8 +7,9 @@ tenth of it, `progress_steps`) and ``finish_block`` (the row), so that progress 
 tenth of a block; at other widths the row's reductions would then see their inputs in another
 layout (one ulp off in the mean loss), so the block stays one program, ``train_block``. The
 sweep's ``init`` and the others are lowered one after the other (tracing holds Python's lock)
-and compiled in that order in one background thread (XLA's compile releases the lock), so
-the compiles overlap the lowering of the later programs and the running of the earlier ones;
+and compiled in background threads (XLA's compile releases the lock; one thread, in order, on
+a CPU backend, `compile_threads`), so the compiles overlap the lowering of the later programs
+and the running of the earlier ones;
 each compiled program is kept by `fper_jax.program_cache`, so the next launch loads it
 without tracing. `StagedRun` calls the progress callback after every training call, while a
 block's evaluation runs after it (or waits for its program to finish compiling). The metrics
@@ -18,6 +19,7 @@ equal `loop.make_sweep`'s ``run`` bit for bit on CPU.
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -48,6 +50,19 @@ def conform(compiled, *args):
         args,
         expected,
     )
+
+
+def compile_threads(platform: str, n_programs: int, cpus: int | None = None) -> int:
+    """Threads that compile a sweep's programs: one on a CPU backend (in order, overlapping
+    the lowering and running of the others: XLA:CPU's compile uses several threads of its own,
+    and on a 2-core CPU programs compiled at once only contend), else one per program where
+    the host has two cores for each (an accelerator's compile is mostly single-threaded host
+    work, so the programs compile side by side; RESULTS.md has both measurements)."""
+    if platform == "cpu":
+        return 1
+    if cpus is None:
+        cpus = os.cpu_count() or 1
+    return max(1, min(n_programs, cpus // 2))
 
 
 class SweepPrograms:
@@ -86,10 +101,8 @@ class SweepPrograms:
         with self._lock:
             if len(self._futures) == len(self.names):
                 return
-            # one compile thread: in order, overlapping the lowering and running of the others
-            # (four at once took 203 s against 131 s one after the other, halfcheetah, loaded
-            # 2-core CPU; XLA:CPU's compile uses several threads of its own)
-            pool = concurrent.futures.ThreadPoolExecutor(1, "fper-compile")
+            threads = compile_threads(self.mesh.devices.flat[0].platform, len(self.names))
+            pool = concurrent.futures.ThreadPoolExecutor(threads, "fper-compile")
             avals = jax.tree.map(self._runs_aval, (keys, hps))
             hps_aval = avals[1]
             if "init" not in self._futures:

@@ -79,6 +79,23 @@ def test_progress_steps_divide_the_evaluation_interval():
     assert programs.progress_steps(1005) == 1005  # a tenth would not divide it
 
 
+@pytest.mark.parametrize(
+    ("platform", "n_programs", "cpus", "threads"),
+    [
+        ("cpu", 4, 64, 1),  # XLA:CPU compiles with threads of its own: one program at a time
+        ("gpu", 4, 16, 4),  # one per program
+        ("gpu", 3, 16, 3),
+        ("gpu", 4, 6, 3),  # two cores per compile
+        ("gpu", 4, 2, 1),
+        ("gpu", 4, 1, 1),
+    ],
+)
+def test_compile_threads_follow_the_backend_and_the_hosts_cores(
+    platform, n_programs, cpus, threads
+):
+    assert programs.compile_threads(platform, n_programs, cpus) == threads
+
+
 def test_program_key_covers_config_runs_and_name():
     devices = jax.devices()[:1]
     key = program_cache.program_key("init", TINY, 4, devices)

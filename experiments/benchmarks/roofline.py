@@ -21,7 +21,11 @@ from step 1, a null evaluation env), at run widths R in ``--widths`` with ``run_
   unfused ops; parameters, tuples, get-tuple-element, bitcasts and constants are free),
   counted through nested conditionals (every branch, though one runs) and loops but not
   inside fusions. On the CPU these are
-  XLA:CPU's fusions, not the GPU's kernels: run it on the GPU for those.
+  XLA:CPU's fusions, not the GPU's kernels: run it on the GPU for those. By part: each
+  kernel's innermost user source line (its stack frame in the HLO's metadata) names it
+  replay (``fper_jax/replay*``), agent (act + learn: ``fper_jax/agents``, flax, optax), env
+  or loop; copies that XLA inserts carry no frame (unattributed). ``--attribute-hlo`` counts
+  them in HLO files written earlier by ``--hlo-dir``, with no compile.
 * by hand: parameter counts x 4 bytes x passes (the model below), the activations, and FLOPs
   2 x MACs of every matmul.
 
@@ -33,6 +37,8 @@ Usage::
 
     python experiments/benchmarks/roofline.py                      # widths 1,64,1024
     python experiments/benchmarks/roofline.py --widths 1,64 --target-copy select
+    python experiments/benchmarks/roofline.py --widths 1 --replay-kernels pallas --hlo-dir h
+    python experiments/benchmarks/roofline.py --attribute-hlo h/sweep_R1.hlo.txt
 """
 
 from __future__ import annotations
@@ -90,12 +96,24 @@ FREE_OPS = {
 }
 
 
+# Where a kernel's source line lies (its innermost user frame) -> the step's part.
+PARTS = (
+    ("fper_jax/replay", "replay"),
+    ("fper_jax/agents/", "agent (act + learn)"),
+    ("/flax/", "agent (act + learn)"),
+    ("/optax/", "agent (act + learn)"),
+    ("fper_jax/envs/", "env"),
+    ("fper_jax/", "loop"),
+)
+
+
 # ----------------------------------------------------------------------------- the program
 
 
-def cartpole_config(chunk: int) -> TrainConfig:
+def cartpole_config(chunk: int, replay_kernels: str = "jax") -> TrainConfig:
     """train_throughput.py's CartPole setting at run width 0 (all runs in one vmap)."""
     return TrainConfig(
+        replay_kernels=replay_kernels,
         env="cartpole",
         batch_size=BATCH,
         capacity=CAPACITY,
@@ -157,9 +175,9 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def sweep_program(runs: int, chunk: int):
+def sweep_program(runs: int, chunk: int, replay_kernels: str = "jax"):
     """(jitted sweep run, abstract states, abstract hps) of ``runs`` CartPole runs."""
-    config = cartpole_config(chunk)
+    config = cartpole_config(chunk, replay_kernels)
     env = envs.make("cartpole")
     init, run = loop.make_sweep(config, env=env, eval_env=benchtools.null_env(env.spec))
     traced = TracedConfig()
@@ -289,10 +307,80 @@ def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
     return counts
 
 
+_FRAME = re.compile(r"stack_frame_id=(\d+)")
+
+
+def source_files(hlo: str) -> dict[int, str]:
+    """{stack frame id: the file of that frame} from the module's ``FileNames``,
+    ``FileLocations`` and ``StackFrames`` tables (a frame's own location is its innermost,
+    user-code line: JAX leaves its internal frames out)."""
+    tables: dict[str, dict[int, str]] = {}
+    section = None
+    for line in hlo.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            section, tables[line] = line, {}
+        elif section and line.strip() and line.split(" ", 1)[0].isdigit():
+            number, rest = line.split(" ", 1)
+            tables[section][int(number)] = rest
+        else:
+            section = None
+    files = {i: name.strip('"') for i, name in tables.get("FileNames", {}).items()}
+    location_file = {
+        i: int(re.search(r"file_name_id=(\d+)", rest).group(1))
+        for i, rest in tables.get("FileLocations", {}).items()
+    }
+    return {
+        i: files[location_file[int(re.search(r"file_location_id=(\d+)", rest).group(1))]]
+        for i, rest in tables.get("StackFrames", {}).items()
+    }
+
+
+def part_of(path: str | None) -> str:
+    """The step part (`PARTS`) of a source file; ``unattributed`` for none."""
+    if path is None:
+        return "unattributed"
+    return next((part for key, part in PARTS if key in path), "other")
+
+
+def kernels_by_part(
+    computations: dict[str, list[str]], name: str, frames: dict[int, str]
+) -> Counter:
+    """The kernels `count_kernels` counts in ``name``, by the step part of their source line (a
+    fusion's own metadata, else its fused computation's root's); conditionals and loops are
+    counted through, not themselves."""
+    counts: Counter = Counter()
+    for line in computations.get(name, []):
+        parsed = parse_instruction(line)
+        if parsed is None or parsed[0] in FREE_OPS:
+            continue
+        opcode, rest = parsed
+        if opcode in ("conditional", "while", "call"):
+            for sub in called(
+                rest,
+                "branch_computations",
+                "true_computation",
+                "false_computation",
+                "body",
+                "condition",
+                "to_apply",
+            ):
+                counts.update(kernels_by_part(computations, sub, frames))
+            continue
+        frame = _FRAME.search(line)
+        if frame is None and opcode == "fusion":
+            fused = called(rest, "calls")
+            roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
+            frame = _FRAME.search(roots[0]) if roots else None
+        counts[part_of(frames.get(int(frame.group(1))) if frame else None)] += 1
+    return counts
+
+
 # ----------------------------------------------------------------------------- parts alone
 
 
-def part_programs(runs: int, parts: tuple[str, ...]) -> dict[str, tuple[Callable, tuple]]:
+def part_programs(
+    runs: int, parts: tuple[str, ...], replay_kernels: str = "jax"
+) -> dict[str, tuple[Callable, tuple]]:
     """One call of each of ``parts`` (learn, replay add+sample+update, act+env), vmapped over
     ``runs``: {name: (jitted function, abstract arguments)}."""
     config = cartpole_config(500)
@@ -309,7 +397,7 @@ def part_programs(runs: int, parts: tuple[str, ...]) -> dict[str, tuple[Callable
     )
     key = jax.random.PRNGKey(0)
     agent_state = jax.eval_shape(agent.init, key, jnp.zeros(OBS_DIM), hp.agent)
-    buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example))
+    buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example, kernels=replay_kernels))
     env_state, obs = jax.eval_shape(env.reset, key)
     batch = Transition(
         jnp.zeros((BATCH, OBS_DIM)),
@@ -419,7 +507,11 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 
 
 def analyse_width(
-    runs: int, chunk: int, paths: tuple[str, str], hlo_dir: str | None = None
+    runs: int,
+    chunk: int,
+    paths: tuple[str, str],
+    hlo_dir: str | None = None,
+    replay_kernels: str = "jax",
 ) -> dict[str, Any]:
     """Cost analysis of the step and of learn under every `SETTINGS` entry; the kernel count
     of the whole sweep program and the other parts under ``paths``."""
@@ -427,33 +519,54 @@ def analyse_width(
     out: dict[str, Any] = {"runs": runs, "step": {}, "learn": {}}
     for label, setting in SETTINGS.items():
         use_dqn_paths(*setting)
-        run, states, hps = sweep_program(runs, chunk)
+        run, states, hps = sweep_program(runs, chunk, replay_kernels)
         body, avals = step_body(run, states, hps, chunk)
         step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
         out["step"][label] = cost(step)
         fn, args = part_programs(runs, parts=("learn",))["learn"]
         out["learn"][label] = cost(fn.lower(*args).compile())
     use_dqn_paths(*paths)
-    run, states, hps = sweep_program(runs, chunk)
+    run, states, hps = sweep_program(runs, chunk, replay_kernels)
     full = run.lower(states, hps, chunk).compile()
     hlo = full.as_text()
     if hlo_dir:
         os.makedirs(hlo_dir, exist_ok=True)
         with open(os.path.join(hlo_dir, f"sweep_R{runs}.hlo.txt"), "w") as f:
             f.write(hlo)
-    computations = split_computations(hlo)
-    try:
-        kernels = count_kernels(computations, train_step_while_body(computations, chunk))
-    except RuntimeError as error:  # an HLO printed unlike XLA 0.10's: keep the cost analysis
-        print(f"kernel count failed at R={runs}: {error}", flush=True)
-        kernels = Counter()
-    out["kernels"] = dict(kernels.most_common())
-    out["kernels_total"] = sum(kernels.values())
+    out.update(kernel_counts(hlo, chunk, runs))
     out["parts"] = {}
-    for name, (fn, args) in part_programs(runs, parts=("replay", "act+env")).items():
+    parts = part_programs(runs, ("replay", "act+env"), replay_kernels)
+    for name, (fn, args) in parts.items():
         out["parts"][name] = cost(fn.lower(*args).compile())
     out["compile_s"] = time.perf_counter() - started
     return out
+
+
+def kernel_counts(hlo: str, chunk: int, runs: int) -> dict[str, Any]:
+    """Kernels of one train step (the inner scan's body) of a sweep's optimized HLO: by kind,
+    their total, and by the step part of their source line."""
+    computations = split_computations(hlo)
+    try:
+        body = train_step_while_body(computations, chunk)
+    except RuntimeError as error:  # an HLO printed unlike XLA 0.10's: keep the cost analysis
+        print(f"kernel count failed at R={runs}: {error}", flush=True)
+        return {"kernels": {}, "kernels_total": 0, "kernels_by_part": {}}
+    kernels = count_kernels(computations, body)
+    by_part = kernels_by_part(computations, body, source_files(hlo))
+    return {
+        "kernels": dict(kernels.most_common()),
+        "kernels_total": sum(kernels.values()),
+        "kernels_by_part": dict(by_part.most_common()),
+    }
+
+
+def kernel_lines(result: dict[str, Any]) -> list[str]:
+    kernels = ", ".join(f"{k} {v}" for k, v in result["kernels"].items())
+    parts = ", ".join(f"{k} {v}" for k, v in result["kernels_by_part"].items())
+    return [
+        f"kernels per step (inner scan body): {result['kernels_total']} ({kernels})",
+        f"kernels per step by part (conditionals counted through, every branch): {parts}",
+    ]
 
 
 def print_width(result: dict[str, Any], hand: dict[str, dict[str, float]]) -> None:
@@ -482,8 +595,7 @@ def print_width(result: dict[str, Any], hand: dict[str, dict[str, float]]) -> No
             for us in bounds_us(c["bytes"], c["flops"]).values()
         ]
         print(f"| {label} | " + " | ".join(cells) + " |")
-    kernels = ", ".join(f"{k} {v}" for k, v in result["kernels"].items())
-    print(f"\nkernels per step (inner scan body): {result['kernels_total']} ({kernels})")
+    print("\n" + "\n".join(kernel_lines(result)))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -493,6 +605,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_dqn_path_args(p)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--hlo-dir", default=None, help="write each width's optimized HLO here")
+    p.add_argument(
+        "--replay-kernels",
+        choices=("jax", "pallas"),
+        default="jax",
+        help="the replay tree's kernels (TrainConfig.replay_kernels); Pallas kernels carry no "
+        "cost analysis, so their bytes and FLOPs are missing from the rows",
+    )
+    p.add_argument(
+        "--attribute-hlo",
+        default=None,
+        help="comma list of HLO files written by --hlo-dir: only count their kernels by part",
+    )
     args = p.parse_args(argv)
     if args.chunk == 2:
         raise SystemExit("--chunk must not be 2 (the outer scan of the traced run has 2 blocks)")
@@ -501,6 +625,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    if args.attribute_hlo:
+        for path in args.attribute_hlo.split(","):
+            with open(path) as f:
+                print(
+                    f"{path}:\n  "
+                    + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, 0)))
+                )
+        return
     use_dqn_paths(args.target_copy, args.online_forward)
     print("# Roofline of the CartPole DQN train step\n")
     for line in benchtools.machine_lines():
@@ -508,7 +640,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
-        f"{args.online_forward}"
+        f"{args.online_forward}; replay kernels: {args.replay_kernels}"
     )
     hand_by_setting = {
         "old": by_hand("select", "always"),
@@ -524,7 +656,11 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     for runs in [int(x) for x in args.widths.split(",") if x.strip()]:
         result = analyse_width(
-            runs, args.chunk, (args.target_copy, args.online_forward), args.hlo_dir
+            runs,
+            args.chunk,
+            (args.target_copy, args.online_forward),
+            args.hlo_dir,
+            args.replay_kernels,
         )
         results.append(result)
         print_width(result, hand_by_setting)
@@ -534,6 +670,7 @@ def main(argv: list[str] | None = None) -> None:
                 "devices": [str(d) for d in jax.devices()],
                 "target_copy": args.target_copy,
                 "online_forward": args.online_forward,
+                "replay_kernels": args.replay_kernels,
                 "by_hand_per_run_update": hand_by_setting,
                 "widths": results,
             }

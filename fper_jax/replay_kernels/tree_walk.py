@@ -118,6 +118,14 @@ def find_prefix_sum(
     return leaf[:batch]
 
 
+def _pick(mask: jax.Array, values: jax.Array, axis: int) -> jax.Array:
+    """The value of ``values`` where ``mask`` holds along ``axis`` (at most one; 0 where none),
+    moved as int32 bits: float arithmetic (a masked float sum) would flush a denormal to 0."""
+    bits = jax.lax.bitcast_convert_type(values, jnp.int32)
+    picked = jnp.sum(jnp.where(mask, bits, 0), axis=axis)
+    return jax.lax.bitcast_convert_type(picked, jnp.float32)
+
+
 def _reduce_children(children: list[jax.Array], positions: jax.Array) -> list[jax.Array]:
     """Four [B, K] channels of children -> four [B] channels of parents: sum, min, and the
     (TD_MIN, TD_ARGMIN) of the child of lowest TD_MIN (first among ties), as `sum_tree`."""
@@ -126,8 +134,8 @@ def _reduce_children(children: list[jax.Array], positions: jax.Array) -> list[ja
     return [
         jnp.sum(children[SUM], axis=1),
         jnp.min(children[MIN], axis=1),
-        jnp.min(children[TD_MIN], axis=1),
-        jnp.sum(jnp.where(hit, children[TD_ARGMIN], 0.0), axis=1),  # exact: one term
+        _pick(hit, children[TD_MIN], axis=1),
+        _pick(hit, children[TD_ARGMIN], axis=1),
     ]
 
 
@@ -168,7 +176,7 @@ def _update_kernel(
     pick = lanes[0] == writer[:, None]
     values = []
     for channel, value in enumerate(written):
-        new = jnp.sum(jnp.where(pick, value[None, :], 0.0), axis=1)  # exact: one term
+        new = _pick(pick, value[None, :], axis=1)
         values.append(jnp.where(writer >= 0, new, tree_ref[leaf, channel]))
     for channel, value in enumerate(values):
         tree_ref[leaf, channel] = value
@@ -191,7 +199,7 @@ def _update_kernel(
             children = []
             for channel in range(4):
                 stored = tree_ref[offsets[level + 1] + child, channel]
-                mine = jnp.sum(jnp.where(pick, values[channel][None, None, :], 0.0), axis=2)
+                mine = _pick(pick, values[channel][None, None, :], axis=2)
                 children.append(jnp.where(last >= 0, mine, stored))
         values = _reduce_children(children, positions)
         for channel, value in enumerate(values):
@@ -199,9 +207,7 @@ def _update_kernel(
         touched = node
 
 
-@functools.partial(
-    jax.jit, static_argnames=("tree_layout", "interpret", "levels"), donate_argnums=0
-)
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))
 def update(
     tree: jax.Array,
     tree_layout: TreeLayout,
@@ -212,7 +218,9 @@ def update(
     interpret: bool = True,
     levels: str = "barrier",
 ) -> jax.Array:
-    """`sum_tree.update` in one Pallas kernel, in place (``tree`` is donated and aliased).
+    """`sum_tree.update` in one Pallas kernel, its output aliased to ``tree``: in place within
+    a jitted program that does not read ``tree`` after it (``tree`` is not donated: a call on
+    its own leaves it valid, as the reference's does).
 
     Args:
       tree: [size, 4] float32.

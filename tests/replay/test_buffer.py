@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from fper_jax import replay
+from tests.replay.kernels import KERNELS
 from tests.replay.reference import ReferenceFPER
 
 BATCH = 4
@@ -74,7 +75,7 @@ def test_random_sequences_match_reference(
         pointer_rule=pointer_rule,
     )
     ref = ReferenceFPER(capacity, mu, alpha, eps, lifetime_pointer, pointer_rule)
-    state = replay.init(capacity, item_of(0.0), branching=branching)
+    state = replay.init(capacity, item_of(0.0), branching=branching, kernels=KERNELS)
     add, sample, update = ADD, SAMPLE, UPDATE
     key = jax.random.PRNGKey(seed)
     next_value = 1.0
@@ -108,7 +109,7 @@ def test_random_sequences_match_reference(
 
 def test_lifetime_pointer_overwrites_lowest_td_slot():
     hp = replay.make_hparams(mu=0.9, eps=1e-6, lifetime_pointer=True)
-    state = replay.init(4, item_of(0.0))
+    state = replay.init(4, item_of(0.0), kernels=KERNELS)
     for v in range(4):
         state = replay.add(state, item_of(float(v + 1)), hp)
     state = replay.update(state, jnp.arange(4), jnp.array([0.5, -0.05, 2.0, 0.3]), hp)
@@ -128,7 +129,7 @@ def filled_state(capacity, n_filled, alpha, seed=0):
     """A buffer with n_filled slots of known, distinct priorities."""
     # eps = 0 (make_hparams refuses it) so the expected priorities are exactly |td|^alpha
     hp = replay.make_hparams(alpha=alpha).replace(eps=jnp.float32(0.0))
-    state = replay.init(capacity, item_of(0.0))
+    state = replay.init(capacity, item_of(0.0), kernels=KERNELS)
     add = jax.jit(replay.add)
     for v in range(n_filled):
         state = add(state, item_of(float(v)), hp)
@@ -221,7 +222,7 @@ def test_vmap_over_variants_equals_runs_one_by_one():
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *hps)
 
     def run(hp, key):
-        state = replay.init(16, item_of(0.0))
+        state = replay.init(16, item_of(0.0), kernels=KERNELS)
 
         def step(state, inputs):
             t, key = inputs
@@ -260,7 +261,7 @@ def test_jitted_step_does_not_recompile():
         batch = replay.sample(state, key, 8, hp, 0.4)
         return replay.update(state, batch.indices, batch.weights, hp)
 
-    state = replay.init(32, item_of(0.0))
+    state = replay.init(32, item_of(0.0), kernels=KERNELS)
     state = step(state, jax.random.PRNGKey(0), replay.make_hparams(mu=0.9))
     state = step(state, jax.random.PRNGKey(1), replay.make_hparams(mu=0.5, combined=True))
     state = step(state, jax.random.PRNGKey(2), replay.make_hparams(lifetime_pointer=True))

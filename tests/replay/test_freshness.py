@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fper_jax import replay
+from tests.replay.kernels import KERNELS
 from tests.replay.reference import ReferenceFPER
 
 ADD = jax.jit(replay.add)
@@ -23,7 +24,7 @@ def item_of(value):
 
 def run_sequence(capacity, hp, ref, rng, steps, batch=3):
     """Random adds and updates (random slots, signed td) on the buffer and the reference."""
-    state = replay.init(capacity, item_of(0.0))
+    state = replay.init(capacity, item_of(0.0), kernels=KERNELS)
     for t in range(steps):
         if ref.size == 0 or rng.random() < 0.5:
             state = ADD(state, item_of(float(t)), hp)
@@ -39,7 +40,7 @@ def run_sequence(capacity, hp, ref, rng, steps, batch=3):
 
 def test_stamps_and_ages_count_adds():
     hp = replay.make_hparams(lifetime_pointer=True)
-    state = replay.init(3, item_of(0.0))
+    state = replay.init(3, item_of(0.0), kernels=KERNELS)
     for v in range(5):  # slots 0, 1, 2, then the pointer's: slot 0 twice (all |td| tie)
         state = ADD(state, item_of(float(v)), hp)
     assert int(state.added) == 5
@@ -74,7 +75,7 @@ def test_freshness_matches_numpy(seed, capacity, lifetime_pointer, pointer_rule,
 
 def test_freshness_is_nan_on_an_empty_buffer_and_vmaps():
     hp = replay.make_hparams()
-    empty = replay.init(8, item_of(0.0))
+    empty = replay.init(8, item_of(0.0), kernels=KERNELS)
     got = FRESHNESS(empty, hp)
     assert math.isnan(float(got.mean_age)) and math.isnan(float(got.newest_share))
     one = ADD(empty, item_of(1.0), hp)
@@ -87,7 +88,7 @@ def test_freshness_is_nan_on_an_empty_buffer_and_vmaps():
 def test_newest_share_ranks_by_stamp_not_by_slot():
     """Under the pointer, the newest slot need not be the highest one."""
     hp = replay.make_hparams(alpha=1.0, eps=1e-6, lifetime_pointer=True)
-    state = replay.init(10, item_of(0.0))
+    state = replay.init(10, item_of(0.0), kernels=KERNELS)
     for v in range(10):
         state = ADD(state, item_of(float(v)), hp)
     td = jnp.asarray([1.0, 1.0, 1.0, 0.01, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
@@ -124,7 +125,7 @@ def test_the_two_rules_evict_different_slots():
     evicted = {}
     for rule in ("td", "priority"):
         hp = replay.make_hparams(mu=0.5, lifetime_pointer=True, pointer_rule=rule)
-        state = replay.init(4, item_of(0.0))
+        state = replay.init(4, item_of(0.0), kernels=KERNELS)
         for v in range(4):
             state = ADD(state, item_of(float(v)), hp)
         state = UPDATE(state, jnp.arange(4), jnp.asarray([0.3, 0.2, 0.4, 0.5]), hp)
@@ -136,7 +137,7 @@ def test_the_two_rules_evict_different_slots():
 
 def test_rule_is_traced_one_program_runs_both():
     def evict(hp):
-        state = replay.init(4, item_of(0.0))
+        state = replay.init(4, item_of(0.0), kernels=KERNELS)
         for v in range(4):
             state = replay.add(state, item_of(float(v)), hp)
         state = replay.update(state, jnp.arange(4), jnp.asarray([0.3, 0.2, 0.4, 0.5]), hp)

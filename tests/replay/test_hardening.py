@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from fper_jax import replay
 from fper_jax.replay import sum_tree
+from tests.replay.kernels import KERNELS
 from tests.replay.reference import ReferenceFPER
 
 BATCH = 4
@@ -48,7 +49,7 @@ def make_hp(variant, alpha=0.6, eps=1e-3):
 
 def filled(capacity, n, hp, td=None):
     """A buffer of ``capacity`` slots with ``n`` adds and, if given, one update of slots [0, n)."""
-    state = replay.init(capacity, item_of(0.0))
+    state = replay.init(capacity, item_of(0.0), kernels=KERNELS)
     for v in range(n):
         state = ADD(state, item_of(float(v + 1)), hp)
     if td is not None:
@@ -150,7 +151,7 @@ def bad_indices(rng, n, capacity):
 
 def run_bad_sequence(rng, capacity, branching, hp, steps, extreme=False, ref=None):
     """Random add / sample / update with bad inputs, from an empty buffer; checks every step."""
-    state = replay.init(capacity, item_of(0.0), branching=branching)
+    state = replay.init(capacity, item_of(0.0), branching=branching, kernels=KERNELS)
     key = jax.random.PRNGKey(int(rng.integers(2**31)))
     value = 1.0
     for _ in range(steps):
@@ -251,7 +252,8 @@ def test_extreme_finite_priorities_keep_the_root_finite(seed, shape, variant, al
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_sample_on_an_empty_buffer_returns_zero_weights_at_slot_zero(variant):
     hp = make_hp(variant)
-    empty = replay.init(8, item_of(7.0))  # K = 32: the descent used to end on padding leaf 31
+    # K = 32: the descent used to end on padding leaf 31
+    empty = replay.init(8, item_of(7.0), kernels=KERNELS)
     batch = SAMPLE(empty, jax.random.PRNGKey(0), 6, hp, 0.4)
     np.testing.assert_array_equal(np.asarray(batch.indices), np.zeros(6))
     np.testing.assert_array_equal(np.asarray(batch.probs), np.zeros(6))
@@ -317,7 +319,7 @@ def test_indices_outside_the_filled_slots_are_ignored():
 
 def test_update_of_an_empty_buffer_changes_nothing_but_the_counter():
     hp = make_hp("per")
-    empty = replay.init(8, item_of(0.0))
+    empty = replay.init(8, item_of(0.0), kernels=KERNELS)
     after = UPDATE(empty, jnp.asarray([0, 1, -1, 8]), jnp.asarray([1.0, np.nan, 2.0, np.inf]), hp)
     assert int(after.nonfinite_td) == 2
     assert_same_state(after.replace(nonfinite_td=empty.nonfinite_td), empty)
@@ -346,7 +348,7 @@ def test_one_slot_update_keeps_the_row_when_masked():
 
 @pytest.mark.parametrize("branching", [2, 32])
 def test_tree_update_drops_kept_entries(branching):
-    lay = sum_tree.layout(10, branching)
+    lay = sum_tree.layout(10, branching, kernels=KERNELS)
     tree = sum_tree.update(
         sum_tree.init(lay), lay, jnp.arange(10), jnp.arange(1.0, 11.0), jnp.arange(10.0)
     )
@@ -366,7 +368,7 @@ def test_tree_update_drops_kept_entries(branching):
 
 
 def test_mass_clips_only_outside_float32s_usable_range():
-    lay = sum_tree.layout(1000)
+    lay = sum_tree.layout(1000, kernels=KERNELS)
     usable = jnp.asarray([1e-30, 2.5e-4, 1.0, 3.0, 1e30], jnp.float32)
     np.testing.assert_array_equal(np.asarray(sum_tree.mass(lay, usable)), np.asarray(usable))
     edges = jnp.asarray([0.0, 1e-45, np.inf, F32_MAX], jnp.float32)
@@ -394,7 +396,7 @@ def test_guards_are_traced_and_vmap_over_variants():
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *hps)
 
     def run(hp, key):
-        state = replay.init(8, item_of(0.0))
+        state = replay.init(8, item_of(0.0), kernels=KERNELS)
 
         def step(state, inputs):
             t, key = inputs

@@ -7,6 +7,7 @@ import pytest
 
 from fper_jax.replay import sum_tree
 from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN
+from tests.replay.kernels import KERNELS
 
 LAYOUTS = [(1, 2), (5, 2), (7, 3), (10, 32), (33, 4), (1000, 32), (1024, 2)]
 
@@ -33,7 +34,7 @@ def assert_invariants(tree, tree_layout):
 
 @pytest.mark.parametrize(("capacity", "branching"), LAYOUTS)
 def test_layout_covers_capacity(capacity, branching):
-    tree_layout = sum_tree.layout(capacity, branching)
+    tree_layout = sum_tree.layout(capacity, branching, kernels=KERNELS)
     assert tree_layout.level_sizes[0] == 1
     assert tree_layout.level_sizes[-1] >= capacity
     assert tree_layout.level_sizes[-1] - capacity < branching
@@ -60,7 +61,7 @@ def test_layout_rejects_bad_branching():
 
 @pytest.mark.parametrize(("capacity", "branching"), LAYOUTS)
 def test_batched_updates_match_numpy(capacity, branching):
-    tree_layout = sum_tree.layout(capacity, branching)
+    tree_layout = sum_tree.layout(capacity, branching, kernels=KERNELS)
     rng = np.random.default_rng(capacity * 31 + branching)
     tree = sum_tree.init(tree_layout)
     scaled_ref = np.zeros(capacity)
@@ -86,7 +87,7 @@ def test_batched_updates_match_numpy(capacity, branching):
 
 
 def test_pointer_breaks_ties_at_lowest_index():
-    tree_layout = sum_tree.layout(20, 4)
+    tree_layout = sum_tree.layout(20, 4, kernels=KERNELS)
     ones = jnp.ones(20)
     tree = sum_tree.update(sum_tree.init(tree_layout), tree_layout, jnp.arange(20), ones, ones * 3)
     assert int(sum_tree.pointer(tree)) == 0
@@ -98,7 +99,7 @@ def test_pointer_breaks_ties_at_lowest_index():
 def test_root_does_not_drift_after_a_million_updates():
     """10^6 random float32 leaf writes; the root stays the float64 sum of the leaves."""
     capacity, batch, n_batches = 10_000, 250, 4_000
-    tree_layout = sum_tree.layout(capacity)
+    tree_layout = sum_tree.layout(capacity, kernels=KERNELS)
 
     def body(tree, key):
         k_idx, k_val, k_scale = jax.random.split(key, 3)
@@ -124,7 +125,7 @@ def filled_tree(tree_layout, scaled):
 
 @pytest.mark.parametrize(("capacity", "branching"), [(7, 2), (100, 32), (1000, 8)])
 def test_prefix_sum_matches_searchsorted(capacity, branching):
-    tree_layout = sum_tree.layout(capacity, branching)
+    tree_layout = sum_tree.layout(capacity, branching, kernels=KERNELS)
     rng = np.random.default_rng(7)
     leaves = rng.random(capacity).astype(np.float32)
     leaves[rng.random(capacity) < 0.3] = 0.0  # zero-mass slots must never be returned
@@ -144,7 +145,7 @@ def test_prefix_sum_matches_searchsorted(capacity, branching):
 
 
 def test_prefix_sum_at_or_past_total_lands_on_last_positive_leaf():
-    tree_layout = sum_tree.layout(10, 4)
+    tree_layout = sum_tree.layout(10, 4, kernels=KERNELS)
     leaves = jnp.array([0.5, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     tree = filled_tree(tree_layout, leaves)
     total = float(sum_tree.root(tree)[SUM])

@@ -170,3 +170,22 @@ def test_an_unknown_levels_setting_is_refused():
         kernel_update(sum_tree.init(tree_layout), tree_layout, slots, ones, ones, levels="scan")
     first_line = str(refused.value).splitlines()[0]  # jax appends a note on its traceback
     assert first_line == "levels='scan' is not allowed; expected match or barrier"
+
+
+@pytest.mark.parametrize("levels", ["match", "barrier"])
+def test_kernel_update_keeps_denormal_keys_and_leaves_its_input_valid(levels):
+    """Eviction keys down to float32's smallest denormal are stored bit for bit, in the leaves
+    and in the (TD_MIN, TD_ARGMIN) of every ancestor, as the reference's scatter stores them (a
+    float select would flush them to 0); and the input tree is still readable afterwards."""
+    tree_layout = sum_tree.layout(40, 4)
+    tree = sum_tree.init(tree_layout)
+    tiny = np.float32(1.4e-45)  # the smallest denormal
+    index = jnp.asarray([3, 17, 38, 20], jnp.int32)
+    scaled = jnp.asarray([1.0, 2.0, 0.5, 3.0], jnp.float32)
+    key = jnp.asarray([tiny, 2 * tiny, 1e-39, 0.25], jnp.float32)
+    expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, index, scaled, key)
+    got = kernel_update(tree, tree_layout, index, scaled, key, levels=levels)
+    assert_same_tree(got, expected, tree_layout)
+    assert np.asarray(sum_tree.root(got))[sum_tree.TD_MIN] == tiny
+    assert int(sum_tree.pointer(got)) == 3
+    np.testing.assert_array_equal(np.asarray(tree), np.asarray(sum_tree.init(tree_layout)))
