@@ -131,7 +131,7 @@ class TrainConfig:
     replay_kernels: str = setting(
         "jax",
         "the replay tree's write and sample walk: jax, or pallas (one Pallas kernel each; "
-        "Triton on a GPU, the interpreter on a CPU)",
+        "the interpreter on a CPU; Triton on a GPU, experimental there: README)",
     )
     run_width: int | None = setting(
         None,

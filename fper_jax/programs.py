@@ -56,12 +56,13 @@ def compile_threads(platform: str, n_programs: int, cpus: int | None = None) -> 
     """Threads that compile a sweep's programs: one on a CPU backend (in order, overlapping
     the lowering and running of the others: XLA:CPU's compile uses several threads of its own,
     and on a 2-core CPU programs compiled at once only contend), else one per program where
-    the host has two cores for each (an accelerator's compile is mostly single-threaded host
-    work, so the programs compile side by side; RESULTS.md has both measurements)."""
+    the host has two cores for each (``cpus``: this process's usable cores by default), so an
+    accelerator's programs compile side by side (RESULTS.md has both measurements)."""
     if platform == "cpu":
         return 1
     if cpus is None:
-        cpus = os.cpu_count() or 1
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        cpus = cpus or 1
     return max(1, min(n_programs, cpus // 2))
 
 

@@ -533,7 +533,7 @@ def analyse_width(
         os.makedirs(hlo_dir, exist_ok=True)
         with open(os.path.join(hlo_dir, f"sweep_R{runs}.hlo.txt"), "w") as f:
             f.write(hlo)
-    out.update(kernel_counts(hlo, chunk, runs))
+    out.update(kernel_counts(hlo, chunk, f"R={runs}"))
     out["parts"] = {}
     parts = part_programs(runs, ("replay", "act+env"), replay_kernels)
     for name, (fn, args) in parts.items():
@@ -542,14 +542,15 @@ def analyse_width(
     return out
 
 
-def kernel_counts(hlo: str, chunk: int, runs: int) -> dict[str, Any]:
-    """Kernels of one train step (the inner scan's body) of a sweep's optimized HLO: by kind,
-    their total, and by the step part of their source line."""
+def kernel_counts(hlo: str, chunk: int, source: str) -> dict[str, Any]:
+    """Kernels of one train step (the inner scan's body, a ``while`` of ``chunk`` iterations)
+    of a sweep's optimized HLO: by kind, their total, and by the step part of their source
+    line. ``source`` names the HLO in a failure's message."""
     computations = split_computations(hlo)
     try:
         body = train_step_while_body(computations, chunk)
     except RuntimeError as error:  # an HLO printed unlike XLA 0.10's: keep the cost analysis
-        print(f"kernel count failed at R={runs}: {error}", flush=True)
+        print(f"kernel count failed for {source}: {error}", flush=True)
         return {"kernels": {}, "kernels_total": 0, "kernels_by_part": {}}
     kernels = count_kernels(computations, body)
     by_part = kernels_by_part(computations, body, source_files(hlo))
@@ -615,7 +616,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--attribute-hlo",
         default=None,
-        help="comma list of HLO files written by --hlo-dir: only count their kernels by part",
+        help="comma list of HLO files written by --hlo-dir: only count their kernels by part "
+        "(with the --chunk they were written with)",
     )
     args = p.parse_args(argv)
     if args.chunk == 2:
@@ -630,7 +632,7 @@ def main(argv: list[str] | None = None) -> None:
             with open(path) as f:
                 print(
                     f"{path}:\n  "
-                    + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, 0)))
+                    + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
                 )
         return
     use_dqn_paths(args.target_copy, args.online_forward)

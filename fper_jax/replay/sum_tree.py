@@ -86,7 +86,7 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "ja
 
     Args:
       capacity: number of leaves, any integer in [1, 2^24] (not only powers of ``branching``).
-      branching: children per node, >= 2.
+      branching: children per node, >= 2 (a power of two for ``kernels="pallas"``).
       kernels: how `update` and `find_prefix_sum` run, one of ``KERNELS`` (see `TreeLayout`).
 
     Returns:
@@ -101,6 +101,11 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "ja
         raise ValueError(f"branching must be an int >= 2, got {branching!r}")
     if kernels not in KERNELS:
         raise ValueError(f"kernels must be one of {', '.join(KERNELS)}, got {kernels!r}")
+    if kernels == "pallas" and branching & (branching - 1):
+        raise ValueError(
+            f"kernels='pallas' needs a power-of-two branching (Triton's tensor shapes), "
+            f"got {branching}"
+        )
     depth = 1
     while branching**depth < capacity:
         depth += 1

@@ -9,3 +9,8 @@ from fper_jax.replay import sum_tree
 KERNELS = os.environ.get("FPER_TEST_KERNELS", "jax")
 if KERNELS not in sum_tree.KERNELS:
     raise ValueError(f"FPER_TEST_KERNELS={KERNELS!r}; expected one of {sum_tree.KERNELS}")
+
+
+def supported(branching: int) -> bool:
+    """Whether ``KERNELS`` takes this branching (the Pallas kernels: powers of two only)."""
+    return KERNELS != "pallas" or branching & (branching - 1) == 0

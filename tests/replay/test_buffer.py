@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from fper_jax import replay
-from tests.replay.kernels import KERNELS
+from tests.replay.kernels import KERNELS, supported
 from tests.replay.reference import ReferenceFPER
 
 BATCH = 4
@@ -58,7 +58,7 @@ def assert_matches(state, ref):
     alpha=st.sampled_from([0.6, 1.0]),
     lifetime_pointer=st.booleans(),
     combined=st.booleans(),
-    branching=st.sampled_from([2, 3, 32]),
+    branching=st.sampled_from([k for k in (2, 3, 32) if supported(k)]),
     pointer_rule=st.sampled_from(["td", "priority"]),
 )
 def test_random_sequences_match_reference(

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from fper_jax import replay
 from fper_jax.replay import sum_tree
-from tests.replay.kernels import KERNELS
+from tests.replay.kernels import KERNELS, supported
 from tests.replay.reference import ReferenceFPER
 
 BATCH = 4
@@ -32,7 +32,7 @@ VARIANTS = {
 }
 # (capacity, branching): one slot; binary; the capacity 8 under K = 32 (24 padding
 # leaves); 9 = 3^2 (no padding leaf at all); 13 under K = 2 (three padding leaves)
-SHAPES = [(1, 32), (5, 2), (8, 32), (9, 3), (13, 2)]
+SHAPES = [(c, k) for c, k in [(1, 32), (5, 2), (8, 32), (9, 3), (13, 2)] if supported(k)]
 
 ADD = jax.jit(replay.add)
 SAMPLE = jax.jit(replay.sample, static_argnums=2)

@@ -7,9 +7,13 @@ import pytest
 
 from fper_jax.replay import sum_tree
 from fper_jax.replay.sum_tree import MIN, SUM, TD_ARGMIN, TD_MIN
-from tests.replay.kernels import KERNELS
+from tests.replay.kernels import KERNELS, supported
 
-LAYOUTS = [(1, 2), (5, 2), (7, 3), (10, 32), (33, 4), (1000, 32), (1024, 2)]
+LAYOUTS = [
+    (c, k)
+    for c, k in [(1, 2), (5, 2), (7, 3), (10, 32), (33, 4), (1000, 32), (1024, 2)]
+    if supported(k)
+]
 
 
 def assert_invariants(tree, tree_layout):

@@ -48,6 +48,18 @@ def test_pallas_buffer_samples_what_the_jax_buffer_samples():
     assert int(np.asarray(state_jax.nonfinite_td).sum()) > 0  # the guard was exercised
 
 
+def test_the_kernels_refuse_a_branching_that_is_not_a_power_of_two():
+    """Triton's tensors ([B, K] per level) must have power-of-two shapes: refused at the
+    layout, with a line that says so, not deep in the kernels' GPU lowering."""
+    with pytest.raises(ValueError) as refused:
+        sum_tree.layout(10, 3, "pallas")
+    assert str(refused.value) == (
+        "kernels='pallas' needs a power-of-two branching (Triton's tensor shapes), got 3"
+    )
+    assert sum_tree.layout(10, 3).branching == 3  # the pure-JAX tree takes any K >= 2
+    assert sum_tree.layout(10, 4, "pallas").branching == 4
+
+
 def test_unknown_kernels_are_refused():
     with pytest.raises(ValueError, match="kernels must be one of jax, pallas, got 'triton'"):
         sum_tree.layout(10, 4, "triton")

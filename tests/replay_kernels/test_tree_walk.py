@@ -176,7 +176,7 @@ def test_an_unknown_levels_setting_is_refused():
 def test_kernel_update_keeps_denormal_keys_and_leaves_its_input_valid(levels):
     """Eviction keys down to float32's smallest denormal are stored bit for bit, in the leaves
     and in the (TD_MIN, TD_ARGMIN) of every ancestor, as the reference's scatter stores them (a
-    float select would flush them to 0); and the input tree is still readable afterwards."""
+    masked float sum would flush them to 0); and the input tree is still readable afterwards."""
     tree_layout = sum_tree.layout(40, 4)
     tree = sum_tree.init(tree_layout)
     tiny = np.float32(1.4e-45)  # the smallest denormal
