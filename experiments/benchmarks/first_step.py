@@ -30,6 +30,27 @@ from pathlib import Path
 
 PROGRESS = re.compile(rb"(\d[\d,]*)/\d[\d,]* ")  # the bar's "done/total" steps
 
+# ``python -m fper_jax.train`` with `fper_jax.programs.compile_threads` fixed at N (argv[1]):
+# the module is patched as it is imported, so the CLI imports everything in its own order.
+FIXED_THREADS = """
+import importlib.util, runpy, sys
+threads = int(sys.argv.pop(1))
+class Patch:
+    def find_spec(self, name, path=None, target=None):
+        if name != "fper_jax.programs":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+        def exec_module(module):
+            run(module)
+            module.compile_threads = lambda *args, **kwargs: threads
+        spec.loader.exec_module = exec_module
+        return spec
+sys.meta_path.insert(0, Patch())
+runpy.run_module("fper_jax.train", run_name="__main__", alter_sys=True)
+"""
+
 
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of process ``pid`` so far, all its threads (Linux), or None."""
@@ -41,14 +62,18 @@ def cpu_seconds(pid: int) -> float | None:
 
 
 def first_progress_seconds(
-    argv: list[str], out: Path, finish: bool, limit: float
+    argv: list[str], out: Path, finish: bool, limit: float, compile_threads: int | None = None
 ) -> tuple[float | None, float | None, float | None, str]:
     """(seconds to the first nonzero progress line, seconds to the first metrics.csv, the
-    launch's CPU seconds at its first progress line, the output's tail) of one launch."""
+    launch's CPU seconds at its first progress line, the output's tail) of one launch;
+    ``compile_threads`` fixes `fper_jax.programs.compile_threads` (None: the CLI's own)."""
     leader, follower = pty.openpty()
     start = time.perf_counter()
+    launcher = ["-m", "fper_jax.train"]
+    if compile_threads is not None:
+        launcher = ["-c", FIXED_THREADS, str(compile_threads)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fper_jax.train", *argv, f"out={out}"],
+        [sys.executable, *launcher, *argv, f"out={out}"],
         stdin=subprocess.DEVNULL,
         stdout=follower,
         stderr=follower,
@@ -94,16 +119,24 @@ def main() -> None:
     parser.add_argument("--launches", type=int, default=2)
     parser.add_argument("--finish", action="store_true")
     parser.add_argument("--limit", type=float, default=1800.0, help="seconds before giving up")
+    parser.add_argument(
+        "--compile-threads",
+        type=int,
+        default=None,
+        help="fix the CLI's compile threads (programs.compile_threads) at N, for a baseline",
+    )
     parser.add_argument("argv", nargs="*", help="CLI key=value arguments")
     args = parser.parse_args()
     cache = args.cache or tempfile.mkdtemp(prefix="fper-cc-")
     root = Path(tempfile.mkdtemp(prefix="fper-first-step-"))
     print(f"command: python -m fper_jax.train {' '.join(args.argv)} compile_cache={cache}")
+    if args.compile_threads is not None:
+        print(f"compile threads fixed at {args.compile_threads}")
     print(f"load before: {os.getloadavg()[0]:.2f}")
     for i in range(args.launches):
         argv = [*args.argv, f"compile_cache={cache}"]
         progress, metrics, cpu, tail = first_progress_seconds(
-            argv, root / f"run{i}", args.finish, args.limit
+            argv, root / f"run{i}", args.finish, args.limit, args.compile_threads
         )
         shown = ["none" if s is None else f"{s:.1f} s" for s in (progress, metrics, cpu)]
         print(
