@@ -26,7 +26,8 @@ walk's leaves are bit-equal to `sum_tree`'s, and a write's tree too but for the 
 XLA may add in another order (within depth * K ulps; tested). Compiled for a GPU (Triton) the
 walk's sums may be added in another order as well, so a draw at a prefix-sum boundary can
 land on the neighbouring leaf. B is padded to a power of two (Triton's tensor shapes):
-padded draws are dropped, padded writes masked.
+padded draws are dropped, padded writes masked; a write of more than ``WRITE_BLOCK`` entries
+runs in blocks of that many, one program after the other, so its [B, B] matching stays small.
 """
 
 from __future__ import annotations
@@ -53,6 +54,10 @@ _TRITON = pltriton.CompilerParams(num_warps=4, num_stages=1)
 
 WALK_BLOCK = 32
 """Draws per program of the walk (B of the paper's DQN): [32, K] tensors per level."""
+
+WRITE_BLOCK = 128
+"""Most entries one program of the write takes (its slot matching is [B, B]); a larger batch
+is written in blocks of this many, one program after the other (the same tree)."""
 
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
@@ -243,10 +248,6 @@ def update(
     batch = index.shape[0]
     padded = _padded(batch)
     write = jnp.ones((batch,), jnp.int32) if keep is None else (~keep).astype(jnp.int32)
-
-    def pad(x, dtype):
-        return jnp.pad(x.astype(dtype), (0, padded - batch))
-
     kernel = functools.partial(
         _update_kernel,
         offsets=tree_layout.offsets,
@@ -255,16 +256,28 @@ def update(
         levels=levels,
         interpret=interpret,
     )
-    return pl.pallas_call(
+    call = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct(tree.shape, tree.dtype),
         input_output_aliases={0: 0},
         interpret=interpret,
         compiler_params=_TRITON,
-    )(
-        tree,
-        pad(index, jnp.int32),
-        pad(scaled, tree.dtype),
-        pad(key, tree.dtype),
-        pad(write, jnp.int32),  # padded entries: 0, not written
     )
+    # padded entries: write 0, not written
+    blocks = 1 if padded <= WRITE_BLOCK else -(-batch // WRITE_BLOCK)
+    size = padded if blocks == 1 else blocks * WRITE_BLOCK
+    entries = [
+        jnp.pad(x.astype(dtype), (0, size - batch)).reshape(blocks, size // blocks)
+        for x, dtype in (
+            (index, jnp.int32),
+            (scaled, tree.dtype),
+            (key, tree.dtype),
+            (write, jnp.int32),
+        )
+    ]
+    if blocks == 1:
+        return call(tree, *(x[0] for x in entries))
+    # block after block: each recomputes its leaves' ancestors from the children as they are
+    # then, so every ancestor is recomputed after its last change (written duplicates carry
+    # equal values, so the blocks' order does not matter)
+    return jax.lax.fori_loop(0, blocks, lambda i, tree: call(tree, *(x[i] for x in entries)), tree)

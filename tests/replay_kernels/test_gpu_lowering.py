@@ -88,3 +88,23 @@ def test_the_walk_compiles_one_program_for_any_batch_above_a_block():
     one, two, wide = lowered(block), lowered(2 * block), lowered(4096)
     assert (one[1], two[1], wide[1]) == (1, 2, 4096 // block)
     assert wide[0] == two[0]
+
+
+def test_a_wide_write_runs_the_program_of_one_block_in_a_loop():
+    """A write of 1000 entries runs, in a loop, the very Triton program of a one-block
+    (`WRITE_BLOCK`) write, so its compile does not grow with the batch ([B, B] matching)."""
+    layout = sum_tree.layout(10_000, 32)
+    tree = jax.ShapeDtypeStruct((layout.size, 4), jnp.float32)
+
+    def lowered(batch):
+        slots = jax.ShapeDtypeStruct((batch,), jnp.int32)
+        draws = jax.ShapeDtypeStruct((batch,), jnp.float32)
+        fn = jax.jit(lambda t, i, p, k: tree_walk.update(t, layout, i, p, k, interpret=False))
+        text = fn.trace(tree, slots, draws, draws).lower(lowering_platforms=("cuda",)).as_text()
+        return re.findall(r'ir = "(.*?)"', text), "stablehlo.while" in text
+
+    block, block_loop = lowered(tree_walk.WRITE_BLOCK)
+    wide, wide_loop = lowered(1000)
+    assert len(block) == len(wide) == 1
+    assert wide == block
+    assert (block_loop, wide_loop) == (False, True)

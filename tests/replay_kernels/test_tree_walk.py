@@ -12,7 +12,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fper_jax.replay import sum_tree
-from fper_jax.replay_kernels import find_prefix_sum
+from fper_jax.replay_kernels import find_prefix_sum, tree_walk
 from fper_jax.replay_kernels import update as kernel_update
 
 BATCH = 64
@@ -189,3 +189,25 @@ def test_kernel_update_keeps_denormal_keys_and_leaves_its_input_valid(levels):
     assert np.asarray(sum_tree.root(got))[sum_tree.TD_MIN] == tiny
     assert int(sum_tree.pointer(got)) == 3
     np.testing.assert_array_equal(np.asarray(tree), np.asarray(sum_tree.init(tree_layout)))
+
+
+@pytest.mark.parametrize("levels", ["match", "barrier"])
+def test_a_write_larger_than_a_block_runs_in_blocks_and_equals_the_reference(levels):
+    """More entries than `WRITE_BLOCK`: written block after block, with duplicates and kept
+    entries across blocks, the tree equals the reference's."""
+    capacity, batch = 500, 2 * tree_walk.WRITE_BLOCK + 37
+    tree, tree_layout, _, _ = random_tree(capacity, 8, 11, 0.5)
+    rng = np.random.default_rng(12)
+    index = rng.integers(0, capacity, batch)
+    index[-1] = index[0]  # a duplicate in another block
+    keep = rng.random(batch) < 0.2
+    table = rng.lognormal(0.0, 2.0, capacity).astype(np.float32)  # duplicates: equal values
+    args = (
+        jnp.asarray(index, jnp.int32),
+        jnp.asarray(table[index]),
+        jnp.asarray(table[index] / 2),
+        jnp.asarray(keep),
+    )
+    expected = jax.jit(sum_tree.update, static_argnums=1)(tree, tree_layout, *args)
+    got = kernel_update(tree, tree_layout, *args, levels=levels)
+    assert_same_tree(got, expected, tree_layout)
