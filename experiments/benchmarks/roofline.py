@@ -49,7 +49,7 @@ import os
 import re
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
@@ -279,32 +279,37 @@ def train_step_while_body(computations: dict[str, list[str]], chunk: int) -> str
     return bodies[0]
 
 
-def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
-    """Kernel-launching instructions of computation ``name`` and the conditionals, loops and
-    calls inside it (not inside fusions), by kind: ``fusion``, ``custom-call`` (e.g. GEMMs),
-    the opcode of other unfused ops, and ``conditional`` / ``while`` themselves."""
-    counts: Counter = Counter()
+CONTROL_FLOW = ("conditional", "while", "call")
+SUB_COMPUTATIONS = (
+    "branch_computations",
+    "true_computation",
+    "false_computation",
+    "body",
+    "condition",
+    "to_apply",
+)
+
+
+def launches(computations: dict[str, list[str]], name: str) -> Iterator[tuple[str, str, str]]:
+    """(opcode, rest of the line, line) of every instruction of computation ``name`` that
+    launches work, and of the conditionals, loops and calls inside it (not inside fusions),
+    each control-flow instruction before those of the computations it calls."""
     for line in computations.get(name, []):
         parsed = parse_instruction(line)
-        if parsed is None:
+        if parsed is None or parsed[0] in FREE_OPS:
             continue
         opcode, rest = parsed
-        if opcode in FREE_OPS:
-            continue
-        counts[opcode] += 1
-        if opcode in ("conditional", "while", "call"):
-            subs = called(
-                rest,
-                "branch_computations",
-                "true_computation",
-                "false_computation",
-                "body",
-                "condition",
-                "to_apply",
-            )
-            for sub in subs:
-                counts.update(count_kernels(computations, sub))
-    return counts
+        yield opcode, rest, line
+        if opcode in CONTROL_FLOW:
+            for sub in called(rest, *SUB_COMPUTATIONS):
+                yield from launches(computations, sub)
+
+
+def count_kernels(computations: dict[str, list[str]], name: str) -> Counter:
+    """Kernel-launching instructions of computation ``name`` (`launches`), by kind:
+    ``fusion``, ``custom-call`` (e.g. GEMMs), the opcode of other unfused ops, and
+    ``conditional`` / ``while`` themselves."""
+    return Counter(opcode for opcode, _, _ in launches(computations, name))
 
 
 _FRAME = re.compile(r"stack_frame_id=(\d+)")
@@ -349,22 +354,8 @@ def kernels_by_part(
     fusion's own metadata, else its fused computation's root's); conditionals and loops are
     counted through, not themselves."""
     counts: Counter = Counter()
-    for line in computations.get(name, []):
-        parsed = parse_instruction(line)
-        if parsed is None or parsed[0] in FREE_OPS:
-            continue
-        opcode, rest = parsed
-        if opcode in ("conditional", "while", "call"):
-            for sub in called(
-                rest,
-                "branch_computations",
-                "true_computation",
-                "false_computation",
-                "body",
-                "condition",
-                "to_apply",
-            ):
-                counts.update(kernels_by_part(computations, sub, frames))
+    for opcode, rest, line in launches(computations, name):
+        if opcode in CONTROL_FLOW:
             continue
         frame = _FRAME.search(line)
         if frame is None and opcode == "fusion":

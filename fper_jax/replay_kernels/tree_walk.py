@@ -264,10 +264,10 @@ def update(
         compiler_params=_TRITON,
     )
     # padded entries: write 0, not written
-    blocks = 1 if padded <= WRITE_BLOCK else -(-batch // WRITE_BLOCK)
-    size = padded if blocks == 1 else blocks * WRITE_BLOCK
+    block = min(padded, WRITE_BLOCK)
+    blocks = -(-batch // block)
     entries = [
-        jnp.pad(x.astype(dtype), (0, size - batch)).reshape(blocks, size // blocks)
+        jnp.pad(x.astype(dtype), (0, blocks * block - batch)).reshape(blocks, block)
         for x, dtype in (
             (index, jnp.int32),
             (scaled, tree.dtype),

@@ -34,11 +34,11 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
     def write(tree, index, scaled, key):
         return tree_walk.update(tree, layout, index, scaled, key, interpret=False)
 
-    def write_synced(tree, index, scaled, key):
-        return tree_walk.update(tree, layout, index, scaled, key, interpret=False, levels="barrier")
+    def write_matched(tree, index, scaled, key):
+        return tree_walk.update(tree, layout, index, scaled, key, interpret=False, levels="match")
 
     four = (tree, slots, draws, draws)
-    for fn, args in ((walk, (tree, draws)), (write, four), (write_synced, four)):
+    for fn, args in ((walk, (tree, draws)), (write, four), (write_matched, four)):
         lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
         assert custom_calls(lowered) == [TRITON]
         assert "grid_x = 1 : i32" in lowered.as_text()  # one program for the whole batch
