@@ -160,13 +160,58 @@ def _update_kernel(*refs, offsets, depth, branching, levels, interpret, widths):
     none)."""
     entries_ref = refs[1 + len(widths)]
     tree_ref, *array_refs = refs[2 + len(widths) :]  # the inputs' buffers
+    index = entries_ref[:, 0]
+    columns = []
+    column = 4
+    for width in widths:
+        columns.append([entries_ref[:, column + position] for position in range(width)])
+        column += width
+    write_slots(
+        tree_ref,
+        index,
+        entries_ref[:, 3] != 0,
+        entries_ref[:, 1],
+        entries_ref[:, 2],
+        array_refs,
+        columns,
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        levels=levels,
+        interpret=interpret,
+    )
+
+
+def write_slots(
+    tree_ref,
+    index,
+    write,
+    scaled_bits,
+    key_bits,
+    array_refs,
+    columns,
+    *,
+    offsets,
+    depth,
+    branching,
+    levels,
+    interpret,
+):
+    """The write's body, inside a kernel: stores the leaves at ``index`` [B] (int32 slots)
+    where ``write`` [B] (bool; ``scaled_bits`` and ``key_bits`` [B] the new p^alpha and key as
+    int32 bits) and the rows of ``array_refs`` [N, width] (``columns``: per array, its row's
+    values as [B] int32 bits, one per position), then every ancestor, level by level (see
+    `_update_kernel` for ``levels``).
+
+    Returns:
+      The [B] lane of the entry whose values each entry's slot ends with (-1: the slot is not
+      written) and the root's four channels, each [B] (equal lanes).
+    """
     k = branching
     positions = jnp.arange(k, dtype=jnp.int32)[None, :]
-    index = entries_ref[:, 0]
     lanes = jnp.arange(index.shape[0], dtype=jnp.int32)[None, None, :]
-    write = entries_ref[:, 3] != 0
     index_bits = jax.lax.bitcast_convert_type(index.astype(jnp.float32), jnp.int32)
-    written = [entries_ref[:, 1], entries_ref[:, 1], entries_ref[:, 2], index_bits]
+    written = [scaled_bits, scaled_bits, key_bits, index_bits]
     leaf = offsets[-1] + index
     # Every entry stores the row its slot ends with: that of the last written entry of the same
     # slot (as the reference's scatter), else the slot's old row. Entries of one slot then store
@@ -177,18 +222,16 @@ def _update_kernel(*refs, offsets, depth, branching, levels, interpret, widths):
     pick = lanes[0] == writer[:, None]
 
     def stored_row(bits, old):
-        new = jax.lax.bitcast_convert_type(_pick(pick, bits[None, :], axis=1), old.dtype)
+        new = _pick(pick, bits[None, :], axis=1)
+        new = new != 0 if old.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(new, old.dtype)
         return jnp.where(writer >= 0, new, old)
 
     values = [stored_row(bits, tree_ref[leaf, channel]) for channel, bits in enumerate(written)]
     for channel, value in enumerate(values):
         tree_ref[leaf, channel] = value
-    column = 4
-    for array_ref, width in zip(array_refs, widths, strict=True):
-        for position in range(width):
-            row = stored_row(entries_ref[:, column + position], array_ref[index, position])
-            array_ref[index, position] = row
-        column += width
+    for array_ref, bits in zip(array_refs, columns, strict=True):
+        for position, row_bits in enumerate(bits):
+            array_ref[index, position] = stored_row(row_bits, array_ref[index, position])
     # touched[b]: the node of the level below whose new values this program holds (-1: none)
     touched = jnp.where(writer >= 0, index, -1)
     node = index
@@ -204,20 +247,22 @@ def _update_kernel(*refs, offsets, depth, branching, levels, interpret, widths):
             # the last entry that touched the child, as the reference's scatter keeps the last
             # write (written duplicates carry equal values anyway)
             last = jnp.max(jnp.where(match, lanes, -1), axis=2)  # [B, K], -1: not touched
-            pick = lanes == last[:, :, None]
+            pick_child = lanes == last[:, :, None]
             children = []
             for channel in range(4):
                 stored = tree_ref[offsets[level + 1] + child, channel]
-                mine = _pick(pick, values[channel][None, None, :], axis=2)
+                mine = _pick(pick_child, values[channel][None, None, :], axis=2)
                 children.append(jnp.where(last >= 0, mine, stored))
         values = _reduce_children(children, positions)
         for channel, value in enumerate(values):
             tree_ref[offsets[level] + node, channel] = value
         touched = node
+    return writer, values
 
 
-ROW_DTYPES = (jnp.float32, jnp.int32, jnp.uint32)
-"""Dtypes of the slot arrays the write takes (moved as int32 bits)."""
+ROW_DTYPES = (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)
+"""Dtypes of the slot arrays the write takes (moved as int32 bits; bool as 0 or 1, which Triton
+loads and stores as bytes)."""
 
 MAX_ROW_WIDTH = 64
 """Most values per slot of a slot array the write takes (one gather and scatter each)."""
@@ -276,7 +321,7 @@ def update(
         if not writes_rows(array):
             raise ValueError(
                 f"a slot array of {array.dtype}{list(array.shape)} is not written by the kernel:"
-                f" its dtype must be one of float32, int32, uint32 and a slot at most "
+                f" its dtype must be one of float32, int32, uint32, bool and a slot at most "
                 f"{MAX_ROW_WIDTH} values"
             )
     batch = index.shape[0]
@@ -308,7 +353,10 @@ def update(
     )
 
     def bits(x, dtype):
-        return jax.lax.bitcast_convert_type(x.astype(dtype).reshape(batch, -1), jnp.int32)
+        x = x.astype(dtype).reshape(batch, -1)
+        if dtype == jnp.bool_:
+            return x.astype(jnp.int32)
+        return jax.lax.bitcast_convert_type(x, jnp.int32)
 
     columns = [
         bits(index, jnp.int32),

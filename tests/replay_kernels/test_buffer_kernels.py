@@ -16,14 +16,16 @@ CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 2
 
 def run(kernels):
     hp = replay.make_hparams(mu=0.9, alpha=0.6, eps=1e-6, lifetime_pointer=True)
-    # obs, action, scale: written in the tree's kernel; done (bool) and image (more than
-    # MAX_ROW_WIDTH values a slot): by XLA beside it. An item may give a leaf in another dtype
-    # (action: bool) or a shape that broadcasts to its slot (scale, image: a scalar)
+    # obs, action, scale, done (bool): written in the tree's kernel; level (int8) and image
+    # (more than MAX_ROW_WIDTH values a slot): by XLA beside it. An item may give a leaf in
+    # another dtype (action: bool) or a shape that broadcasts to its slot (scale, image: a
+    # scalar)
     example = dict(
         obs=jnp.zeros(4),
         action=jnp.zeros((), jnp.int32),
         scale=jnp.zeros(3),
         done=jnp.zeros((), bool),
+        level=jnp.zeros((), jnp.int8),
         image=jnp.zeros((9, 9)),
     )
 
@@ -36,6 +38,7 @@ def run(kernels):
                 action=obs[0] > 0,
                 scale=obs[3],
                 done=obs[1] > 0,
+                level=(obs[1] * 10).astype(jnp.int8),
                 image=obs[2],
             )
             state = replay.add(state, item, hp)

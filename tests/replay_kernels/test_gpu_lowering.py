@@ -37,20 +37,28 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
     def write_matched(tree, index, scaled, key):
         return tree_walk.update(tree, layout, index, scaled, key, interpret=False, levels="match")
 
-    def write_rows(tree, index, scaled, key, obs, count):
-        rows = (jnp.zeros((32, 17)), jnp.zeros((32,), jnp.int32))
+    def write_rows(tree, index, scaled, key, obs, count, done):
+        rows = (jnp.zeros((32, 17)), jnp.zeros((32,), jnp.int32), jnp.zeros((32,), bool))
         return tree_walk.update(
-            tree, layout, index, scaled, key, interpret=False, arrays=(obs, count), rows=rows
+            tree,
+            layout,
+            index,
+            scaled,
+            key,
+            interpret=False,
+            arrays=(obs, count, done),
+            rows=rows,
         )
 
     four = (tree, slots, draws, draws)
     obs = jax.ShapeDtypeStruct((capacity, 17), jnp.float32)  # a width that is not a power of 2
     count = jax.ShapeDtypeStruct((capacity,), jnp.int32)
+    done = jax.ShapeDtypeStruct((capacity,), jnp.bool_)
     for fn, args in (
         (walk, (tree, draws)),
         (write, four),
         (write_matched, four),
-        (write_rows, (*four, obs, count)),
+        (write_rows, (*four, obs, count, done)),
     ):
         lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
         assert custom_calls(lowered) == [TRITON]

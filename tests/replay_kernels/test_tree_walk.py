@@ -222,9 +222,10 @@ def test_a_write_larger_than_a_block_runs_in_blocks_and_equals_the_reference(lev
 @example(capacity=37, batch=tree_walk.WRITE_BLOCK + 9, seed=3)  # two blocks
 @pytest.mark.parametrize("levels", ["match", "barrier"])
 def test_kernel_update_writes_the_slot_arrays_rows(levels, capacity, batch, seed):
-    """The rows of other slot arrays (float32 [N, 3], int32 [N], uint32 [N, 2]) written at the
-    tree's slots in the same kernel: each array equals ``array.at[index].set(row)`` where not
-    kept, bit for bit (a denormal and a NaN payload included), and the tree the reference's."""
+    """The rows of other slot arrays (float32 [N, 3], int32 [N], uint32 [N, 2], bool [N])
+    written at the tree's slots in the same kernel: each array equals
+    ``array.at[index].set(row)`` where not kept, bit for bit (a denormal and a NaN payload
+    included), and the tree the reference's."""
     tree, tree_layout, _, _ = random_tree(capacity, 4, seed, 0.5)
     rng = np.random.default_rng(seed + 5)
     index = rng.integers(0, capacity, batch)
@@ -234,12 +235,14 @@ def test_kernel_update_writes_the_slot_arrays_rows(levels, capacity, batch, seed
         rng.normal(size=(capacity, 3)).astype(np.float32),
         rng.integers(-9, 9, capacity).astype(np.int32),
         rng.integers(0, 2**32, (capacity, 2), dtype=np.uint32),
+        rng.random(capacity) < 0.5,
     )
     # duplicates carry equal rows: rows drawn per slot
     tables = (
         rng.normal(size=(capacity, 3)).astype(np.float32),
         rng.integers(-9, 9, capacity).astype(np.int32),
         rng.integers(0, 2**32, (capacity, 2), dtype=np.uint32),
+        rng.random(capacity) < 0.5,
     )
     tables[0][0] = [np.float32(1.4e-45), np.float32(np.nan), -0.0]
     rows = tuple(table[index] for table in tables)
@@ -260,17 +263,20 @@ def test_kernel_update_writes_the_slot_arrays_rows(levels, capacity, batch, seed
     for array, row, out in zip(arrays, rows, written, strict=True):
         want = jnp.asarray(array).at[dropped].set(jnp.asarray(row), mode="drop")
         assert out.dtype == array.dtype and out.shape == array.shape
-        np.testing.assert_array_equal(
-            jax.lax.bitcast_convert_type(out, jnp.int32),
-            jax.lax.bitcast_convert_type(want, jnp.int32),
-        )
+        if out.dtype == jnp.bool_:
+            np.testing.assert_array_equal(out, want)
+        else:
+            np.testing.assert_array_equal(
+                jax.lax.bitcast_convert_type(out, jnp.int32),
+                jax.lax.bitcast_convert_type(want, jnp.int32),
+            )
 
 
 def test_kernel_update_refuses_a_slot_array_it_cannot_write():
     tree_layout = sum_tree.layout(8, 2)
     slots = jnp.zeros((2,), jnp.int32)
     ones = jnp.ones((2,), jnp.float32)
-    done = jnp.zeros((8,), bool)
+    level = jnp.zeros((8,), jnp.int8)
     with pytest.raises(ValueError) as refused:
         kernel_update(
             sum_tree.init(tree_layout),
@@ -278,12 +284,12 @@ def test_kernel_update_refuses_a_slot_array_it_cannot_write():
             slots,
             ones,
             ones,
-            arrays=(done,),
-            rows=(done[:2],),
+            arrays=(level,),
+            rows=(level[:2],),
         )
     assert str(refused.value).splitlines()[0] == (
-        "a slot array of bool[8] is not written by the kernel: its dtype must be one of "
-        "float32, int32, uint32 and a slot at most 64 values"
+        "a slot array of int8[8] is not written by the kernel: its dtype must be one of "
+        "float32, int32, uint32, bool and a slot at most 64 values"
     )
 
 
@@ -306,16 +312,16 @@ def test_kernel_update_refuses_rows_of_another_shape():
 @pytest.mark.parametrize("kernels", ["jax", "pallas"])
 def test_update_with_rows_writes_every_array_on_either_path(kernels):
     """`sum_tree.update_with_rows`: the kernel's arrays and the ones XLA writes beside it
-    (bool; more than MAX_ROW_WIDTH values a slot) end as ``array.at[index].set(row)``."""
+    (int8; more than MAX_ROW_WIDTH values a slot) end as ``array.at[index].set(row)``."""
     tree_layout = sum_tree.layout(20, 4, kernels)
     tree = sum_tree.init(tree_layout)
     index = jnp.asarray([3, 7, 3, 19], jnp.int32)
     keep = jnp.asarray([False, True, False, False])
     scaled = jnp.asarray([1.0, 2.0, 1.0, 4.0], jnp.float32)
-    arrays = (jnp.zeros((20, 2)), jnp.zeros((20,), bool), jnp.zeros((20, 65), jnp.int32))
+    arrays = (jnp.zeros((20, 2)), jnp.zeros((20,), jnp.int8), jnp.zeros((20, 65), jnp.int32))
     rows = (
         jnp.asarray([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0]]),
-        jnp.asarray([True, True, True, False]),
+        jnp.asarray([7, -3, 7, 1], jnp.int8),
         jnp.arange(4 * 65, dtype=jnp.int32).reshape(4, 65).at[2].set(jnp.arange(65)),
     )
     rows = (rows[0], rows[1], rows[2].at[0].set(rows[2][2]))  # slot 3's duplicates equal
