@@ -276,16 +276,19 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     Returns:
       The new state.
     """
+    # as a scatter would take them: the buffer's structure, dtypes and slot shapes
+    item_rows = jax.tree.map(
+        lambda buf, x: jnp.broadcast_to(jnp.asarray(x, buf.dtype), buf.shape[1:]),
+        state.items,
+        item,
+    )
+    if state.layout.kernels == "pallas":
+        return _add_in_kernel(state, item_rows, hp)
     full = state.size == state.capacity
     at_pointer = full & hp.lifetime_pointer
     slot = jnp.where(at_pointer, state.pointer, state.cursor).astype(jnp.int32)
     rows = {
-        # as a scatter would take them: the buffer's structure, dtypes and slot shapes
-        "items": jax.tree.map(
-            lambda buf, x: jnp.broadcast_to(jnp.asarray(x, buf.dtype), buf.shape[1:])[None],
-            state.items,
-            item,
-        ),
+        "items": jax.tree.map(lambda row: row[None], item_rows),
         "count": jnp.zeros((1,), jnp.int32),
         "inserted": (state.added + 1)[None],
     }
@@ -297,6 +300,60 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     )
     return _write_slots(
         state, slot[None], state.max_priority[None], state.max_td_abs[None], hp, rows=rows
+    )
+
+
+def _add_in_kernel(state: ReplayState, item_rows: Any, hp: ReplayHParams) -> ReplayState:
+    """`add` as one Pallas kernel (`replay_kernels.add_item`), item leaves that the kernel does
+    not write (`replay_kernels.writes_rows`) scattered beside it: the same state (the tree's
+    sums within float32 rounding)."""
+    from fper_jax import replay_kernels
+
+    leaves, tree_def = jax.tree.flatten(state.items)
+    rows = jax.tree.leaves(item_rows)
+    fused = [i for i, leaf in enumerate(leaves) if replay_kernels.writes_rows(leaf)]
+
+    def kernel(arrays, fused_leaves, fused_rows, settings, counters, interpret):
+        return replay_kernels.add_item(
+            state.layout, arrays, fused_leaves, fused_rows, settings, counters, interpret=interpret
+        )
+
+    arrays = (state.tree, state.priority, state.td_abs, state.count, state.inserted)
+    settings = (
+        hp.lifetime_pointer,
+        state.max_priority,
+        state.max_td_abs,
+        hp.alpha,
+        hp.pointer_rule == POINTER_PRIORITY,
+    )
+    counters = (state.cursor, state.size, state.pointer, state.added)
+    arrays, written, counters = sum_tree.run_kernel(
+        kernel,
+        arrays,
+        tuple(leaves[i] for i in fused),
+        tuple(rows[i] for i in fused),
+        settings,
+        counters,
+    )
+    tree, priority, td_abs, count, inserted = arrays
+    cursor, size, newest, added, pointer = counters
+    items = list(leaves)
+    for i, leaf in zip(fused, written, strict=True):
+        items[i] = leaf
+    for i in set(range(len(leaves))) - set(fused):
+        items[i] = leaves[i].at[newest[None]].set(rows[i][None], mode="promise_in_bounds")
+    return state.replace(
+        items=jax.tree.unflatten(tree_def, items),
+        tree=tree,
+        priority=priority,
+        td_abs=td_abs,
+        count=count,
+        inserted=inserted,
+        cursor=cursor,
+        size=size,
+        newest=newest,
+        added=added,
+        pointer=pointer,
     )
 
 
@@ -327,6 +384,10 @@ def sample(
       ``Sample`` with [B] indices, probs, weights and the gathered items.
     """
     k_prio, k_unif = jax.random.split(key)
+    if state.layout.kernels == "pallas":
+        offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
+        uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
+        return _sample_in_kernel(state, offsets, uniform, hp, beta)
     total = sum_tree.root(state.tree)[sum_tree.SUM]
     # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
     strata = jnp.where(hp.combined, max(batch_size - 1, 1), batch_size)
@@ -357,6 +418,34 @@ def sample(
     probs = jnp.where(filled, probs, 0.0)
     weights = jnp.where(filled, weights, 0.0)
     items = jax.tree.map(lambda buf: buf[indices], state.items)
+    return Sample(indices=indices, items=items, probs=probs, weights=weights)
+
+
+def _sample_in_kernel(
+    state: ReplayState, offsets: jax.Array, uniform: jax.Array, hp: ReplayHParams, beta: ArrayLike
+) -> Sample:
+    """`sample`'s walk, reads and gathers as one Pallas kernel (`replay_kernels.sample_batch`)
+    from its random draws, item leaves that the kernel does not take gathered beside it."""
+    from fper_jax import replay_kernels
+
+    leaves, tree_def = jax.tree.flatten(state.items)
+    fused = [i for i, leaf in enumerate(leaves) if replay_kernels.writes_rows(leaf)]
+
+    def kernel(tree, fused_leaves, offsets, uniform, settings, interpret):
+        return replay_kernels.sample_batch(
+            state.layout, tree, fused_leaves, offsets, uniform, settings, interpret=interpret
+        )
+
+    settings = (hp.prioritized, hp.combined, state.newest, state.size, jnp.asarray(beta))
+    indices, probs, weights, rows = sum_tree.run_kernel(
+        kernel, state.tree, tuple(leaves[i] for i in fused), offsets, uniform, settings
+    )
+    items = [None] * len(leaves)
+    for i, row in zip(fused, rows, strict=True):
+        items[i] = row
+    for i in set(range(len(leaves))) - set(fused):
+        items[i] = leaves[i][indices]
+    items = jax.tree.unflatten(tree_def, items)
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
 
 
@@ -425,41 +514,67 @@ def update(
     """
     indices = indices.astype(jnp.int32)
     apply = jnp.asarray(apply, bool)
+    if state.layout.kernels == "pallas":
+        from fper_jax import replay_kernels
+
+        if indices.shape[0] <= replay_kernels.WRITE_BLOCK:  # one program of the write
+            return _update_in_kernel(state, indices, td, hp, apply)
     td_abs_batch = jnp.abs(td).astype(jnp.float32)
     finite = jnp.isfinite(td_abs_batch)
     in_range = (indices >= 0) & (indices < state.size)
     valid = apply & in_range & finite
     slot = jnp.where(in_range, indices, 0)  # an ignored entry's slot only feeds dropped writes
     td_abs_batch = jnp.where(valid, td_abs_batch, 0.0)
-    rows = None
-    if state.layout.kernels == "pallas":
-        # the counts after the batch at its slots, without a scatter: the tree's kernel
-        # writes them (where a valid entry has the slot, as the scatter-add changes)
-        same = (slot[:, None] == slot[None, :]) & valid[None, :]
-        count_at = state.count[slot] + jnp.sum(same, axis=1, dtype=jnp.int32)
-        count = state.count
-        rows = {"count": count_at}
-    else:
-        count = state.count.at[slot].add(valid.astype(jnp.int32))
-        count_at = count[slot]
+    count = state.count.at[slot].add(valid.astype(jnp.int32))
+    count_at = count[slot]
     fresh_priority = hp.mu ** count_at.astype(jnp.float32) * td_abs_batch + hp.eps
     # an entry writes the values of the last valid entry of its slot; slots without one are
     # not written (no read of the stored values: see the module docstring on in-place writes)
     last, written = _last_valid_occurrence(slot, valid)
     priority, td_abs = fresh_priority[last], td_abs_batch[last]
-    new_state = _write_slots(
-        state.replace(count=count), slot, priority, td_abs, hp, keep=~written, rows=rows
-    )
-    if state.layout.kernels == "pallas":
-        # the running maximum from the priorities as written (a valid entry's slot holds its
-        # priority): XLA would recompute the batch's priorities, and their gather of the
-        # counts, after the kernel that writes the counts in place, and so copy the counts
-        priority = new_state.priority[slot]
+    new_state = _write_slots(state.replace(count=count), slot, priority, td_abs, hp, keep=~written)
     max_priority, max_td_abs, nonfinite_td = _running_totals(
         state, jnp.where(valid, priority, 0.0), td_abs_batch, apply & ~finite
     )
     return new_state.replace(
         max_priority=max_priority, max_td_abs=max_td_abs, nonfinite_td=nonfinite_td
+    )
+
+
+def _update_in_kernel(
+    state: ReplayState, indices: jax.Array, td: jax.Array, hp: ReplayHParams, apply: jax.Array
+) -> ReplayState:
+    """`update` as one Pallas kernel (`replay_kernels.update_priorities`): the same state (the
+    tree's sums within float32 rounding)."""
+    from fper_jax import replay_kernels
+
+    def kernel(arrays, index, td, settings, totals, interpret):
+        return replay_kernels.update_priorities(
+            state.layout, arrays, index, td, settings, totals, interpret=interpret
+        )
+
+    arrays = (state.tree, state.priority, state.td_abs, state.count)
+    settings = (
+        apply,
+        state.size,
+        hp.mu,
+        hp.alpha,
+        hp.eps,
+        hp.pointer_rule == POINTER_PRIORITY,
+    )
+    totals = (state.max_priority, state.max_td_abs, state.nonfinite_td)
+    arrays, totals, pointer = sum_tree.run_kernel(kernel, arrays, indices, td, settings, totals)
+    tree, priority, td_abs, count = arrays
+    max_priority, max_td_abs, nonfinite_td = totals
+    return state.replace(
+        tree=tree,
+        priority=priority,
+        td_abs=td_abs,
+        count=count,
+        max_priority=max_priority,
+        max_td_abs=max_td_abs,
+        nonfinite_td=nonfinite_td,
+        pointer=pointer,
     )
 
 

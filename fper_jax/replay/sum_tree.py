@@ -116,7 +116,7 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "ja
     return TreeLayout(capacity, branching, level_sizes, offsets, kernels)
 
 
-def _pallas(kernel, *operands):
+def run_kernel(kernel, *operands):
     """``kernel(*operands, interpret=...)``: Pallas' interpreter where the program is lowered
     for a CPU, the compiled kernel elsewhere. Chosen when lowering (not by the default
     backend), so a program lowered for a GPU, also on a machine without one, gets the kernel."""
@@ -220,7 +220,7 @@ def update(
                 tree, tree_layout, index, scaled, key, keep, interpret=interpret
             )
 
-        return _pallas(write, tree, index, scaled, key)
+        return run_kernel(write, tree, index, scaled, key)
     if index.shape[0] == 1:
         # a one-row scatter lowers to a dynamic-update-slice, after which XLA copies the whole
         # array at every level; a duplicated row (equal values, so harmless) keeps it in place
@@ -278,7 +278,7 @@ def update_with_rows(
             )
 
         keep_in = jnp.zeros(index.shape, bool) if keep is None else keep
-        tree, written = _pallas(
+        tree, written = run_kernel(
             write,
             tree,
             index,
@@ -326,7 +326,7 @@ def find_prefix_sum(tree: jax.Array, tree_layout: TreeLayout, target: jax.Array)
         def walk(tree, target, interpret):
             return replay_kernels.find_prefix_sum(tree, tree_layout, target, interpret=interpret)
 
-        return _pallas(walk, tree, target)
+        return run_kernel(walk, tree, target)
     node = jnp.zeros(target.shape, jnp.int32)
     remaining = target
     k = tree_layout.branching

@@ -64,9 +64,16 @@ is written in blocks of this many, one program after the other (the same tree)."
 
 def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
     """tree_ref [size, 4] float32, target_ref [B] float32 -> out_ref [B] int32 leaf indices."""
+    out_ref[...] = walk(
+        tree_ref, target_ref[...], offsets=offsets, depth=depth, branching=branching
+    )
+
+
+def walk(tree_ref, remaining, *, offsets, depth, branching):
+    """The walk's body, inside a kernel: the [B] int32 leaves of the [B] float32 targets
+    ``remaining`` (`find_prefix_sum`)."""
     k = branching
     positions = jnp.arange(k, dtype=jnp.int32)[None, :]
-    remaining = target_ref[...]
     node = jnp.zeros(remaining.shape, jnp.int32)
     for level in range(depth):
         child_mass = tree_ref[offsets[level + 1] + node[:, None] * k + positions, SUM]  # [B, K]
@@ -82,7 +89,7 @@ def _walk_kernel(tree_ref, target_ref, out_ref, *, offsets, depth, branching):
         exclusive = jnp.sum(jnp.where(hit, inclusive - child_mass, 0.0), axis=1)
         remaining = jnp.maximum(remaining - exclusive, 0.0)
         node = node * k + child
-    out_ref[...] = node
+    return node
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))

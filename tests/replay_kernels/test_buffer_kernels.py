@@ -1,6 +1,7 @@
 """The replay buffer with ``kernels="pallas"`` (interpret mode) against the pure-JAX buffer:
-a vmapped FPER + lifetime-pointer run of adds, samples and priority updates past the fill,
-with a non-finite TD error now and then, samples the same slots at every step and ends with
+vmapped runs (FPER + lifetime pointer under either rule, CER, uniform) of adds, samples and
+priority updates past the fill, with a non-finite TD error now and then, sample the same slots
+with the same weights and items (the probabilities within rounding) at every step and end with
 the same state (tree sums within float32 rounding)."""
 
 import jax
@@ -8,14 +9,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import config, replay
+from fper_jax import config, replay, replay_kernels
 from fper_jax.replay import sum_tree
 
-CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 2
+CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 4
 
 
-def run(kernels):
-    hp = replay.make_hparams(mu=0.9, alpha=0.6, eps=1e-6, lifetime_pointer=True)
+def run(kernels, batch_size=BATCH, steps=STEPS):
+    # runs: FPER + lifetime pointer evicting by |delta| (the paper) and by priority, CER, and
+    # uniform sampling
+    hp = replay.make_hparams(
+        mu=0.9,
+        alpha=0.6,
+        eps=1e-6,
+        prioritized=jnp.asarray([True, True, True, False]),
+        combined=jnp.asarray([False, False, True, False]),
+        lifetime_pointer=jnp.asarray([True, True, False, False]),
+        pointer_rule=jnp.asarray([0, 1, 0, 0]),
+    )
+    hp = jax.tree.map(lambda x: jnp.broadcast_to(x, (RUNS,)), hp)
     # obs, action, scale, done (bool): written in the tree's kernel; level (int8) and image
     # (more than MAX_ROW_WIDTH values a slot): by XLA beside it. An item may give a leaf in
     # another dtype (action: bool) or a shape that broadcasts to its slot (scale, image: a
@@ -29,7 +41,7 @@ def run(kernels):
         image=jnp.zeros((9, 9)),
     )
 
-    def one(key):
+    def one(key, hp):
         def body(state, key):
             k_obs, k_sample, k_td = jax.random.split(key, 3)
             obs = jax.random.normal(k_obs, (4,))
@@ -42,27 +54,52 @@ def run(kernels):
                 image=obs[2],
             )
             state = replay.add(state, item, hp)
-            batch = replay.sample(state, k_sample, BATCH, hp, 0.4)
-            td = jax.random.normal(k_td, (BATCH,))
+            batch = replay.sample(state, k_sample, batch_size, hp, 0.4)
+            td = jax.random.normal(k_td, (batch_size,))
             td = td.at[0].set(jnp.where(jax.random.uniform(k_td) < 0.05, jnp.nan, td[0]))
             state = replay.update(state, batch.indices, td, hp)
-            return state, batch.indices
+            return state, batch
 
         state = replay.init(CAPACITY, example, 8, kernels)
-        return jax.lax.scan(body, state, jax.random.split(key, STEPS))
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
 
-    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), RUNS))
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), RUNS), hp)
 
 
-def test_pallas_buffer_samples_what_the_jax_buffer_samples():
-    (state_jax, indices_jax), (state_pallas, indices_pallas) = run("jax"), run("pallas")
-    np.testing.assert_array_equal(indices_pallas, indices_jax)
+@pytest.mark.parametrize(
+    "batch_size, steps",
+    [(BATCH, STEPS), (replay_kernels.WRITE_BLOCK + 3, 40)],  # one kernel; the blocked write
+)
+def test_pallas_buffer_samples_what_the_jax_buffer_samples(batch_size, steps):
+    (state_jax, batch_jax), (state_pallas, batch_pallas) = (
+        run(kernels, batch_size, steps) for kernels in ("jax", "pallas")
+    )
+    # probs divide by the root's sum, within rounding; the rest bit for bit
+    np.testing.assert_allclose(batch_pallas.probs, batch_jax.probs, rtol=1e-5)
+    batch_pallas, batch_jax = batch_pallas._replace(probs=0), batch_jax._replace(probs=0)
+    for sampled, want in zip(
+        jax.tree.leaves(batch_pallas), jax.tree.leaves(batch_jax), strict=True
+    ):
+        np.testing.assert_array_equal(sampled, want)
     tree_jax, tree_pallas = np.asarray(state_jax.tree), np.asarray(state_pallas.tree)
     np.testing.assert_array_equal(tree_pallas[..., sum_tree.MIN :], tree_jax[..., sum_tree.MIN :])
     np.testing.assert_allclose(
         tree_pallas[..., sum_tree.SUM], tree_jax[..., sum_tree.SUM], rtol=1e-5
     )
-    for name in ("priority", "td_abs", "count", "inserted", "pointer", "nonfinite_td"):
+    for name in (
+        "priority",
+        "td_abs",
+        "count",
+        "inserted",
+        "pointer",
+        "cursor",
+        "size",
+        "newest",
+        "added",
+        "max_priority",
+        "max_td_abs",
+        "nonfinite_td",
+    ):
         np.testing.assert_array_equal(getattr(state_pallas, name), getattr(state_jax, name), name)
     for name, stored in state_jax.items.items():
         np.testing.assert_array_equal(state_pallas.items[name], stored, name)

@@ -12,7 +12,7 @@ import pytest
 
 from fper_jax import loop, presets
 from fper_jax.replay import sum_tree
-from fper_jax.replay_kernels import tree_walk
+from fper_jax.replay_kernels import buffer_kernels, tree_walk
 
 TRITON = "__gpu$xla.gpu.triton"
 
@@ -50,15 +50,39 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
             rows=rows,
         )
 
+    def update_priorities(tree, priority, td_abs, count, index, td):
+        settings = (True, 100, 0.9, 0.6, 1e-6, False)
+        return buffer_kernels.update_priorities(
+            layout, (tree, priority, td_abs, count), index, td, settings, (1.0, 1.0, 0), False
+        )
+
+    def add_item(tree, priority, td_abs, count, obs, done):
+        arrays = (tree, priority, td_abs, count, count)
+        rows = (jnp.zeros((17,)), jnp.zeros((), bool))
+        settings = (True, 1.0, 1.0, 0.6, False)
+        return buffer_kernels.add_item(
+            layout, arrays, (obs, done), rows, settings, (3, 100, 0, 100), False
+        )
+
+    def sample_batch(tree, obs, done, offset, uniform):
+        settings = (True, False, 0, 100, 0.4)
+        return buffer_kernels.sample_batch(
+            layout, tree, (obs, done), offset, uniform, settings, False
+        )
+
     four = (tree, slots, draws, draws)
     obs = jax.ShapeDtypeStruct((capacity, 17), jnp.float32)  # a width that is not a power of 2
     count = jax.ShapeDtypeStruct((capacity,), jnp.int32)
     done = jax.ShapeDtypeStruct((capacity,), jnp.bool_)
+    priority = jax.ShapeDtypeStruct((capacity,), jnp.float32)
     for fn, args in (
         (walk, (tree, draws)),
         (write, four),
         (write_matched, four),
         (write_rows, (*four, obs, count, done)),
+        (update_priorities, (tree, priority, priority, count, slots, draws)),
+        (add_item, (tree, priority, priority, count, obs, done)),
+        (sample_batch, (tree, obs, done, draws, slots)),
     ):
         lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
         assert custom_calls(lowered) == [TRITON]

@@ -1,0 +1,486 @@
+"""A replay buffer's writes, each as one Pallas kernel: `fper_jax.replay.add` (Algorithm 1,
+lines 8-11) and `fper_jax.replay.update` (lines 14-16), with their bookkeeping.
+
+Around the tree's write kernel (`tree_walk.update`) the pure-JAX add and update are a handful of
+small XLA kernels each (the cursor, size and slot; packing the entries; the running maxima; the
+pointer read); at one run on a GPU each is a launch of about the cost of its work. Here one
+program takes the entries (an update's slots and TD errors, or an add's transition, with the
+buffer's scalars, packed as int32 columns: one XLA fusion) and does it all.
+
+`update_priorities`:
+
+- ignores an entry outside [0, size) or of non-finite |delta| (as the reference), and counts
+  the non-finite ones where ``apply``;
+- C(j) = the slot's count plus the valid entries of its slot (the scatter-add, as [B, B]
+  matching), p_j = mu^C(j) |delta_j| + eps (Eq. 12), the leaf's mass and eviction key;
+- writes, as `tree_walk.write_slots`, the values of each slot's last valid entry, then every
+  ancestor;
+- the running maxima of the written priorities and the valid |delta|, and the root's slot
+  of lowest key (the pointer).
+
+`add_item`: the slot (the cursor, or the pointer once full with the lifetime pointer on), the
+transition's leaves, count 0, the insertion stamp, the running maxima as priority and |delta|,
+the tree, and the new cursor, size, newest slot, add count and pointer.
+
+Same float32 operations as the reference: in Pallas' interpreter (the CPU) every field but the
+tree's sums is bit-equal to the pure-JAX buffer's, and the sums within rounding (`tree_walk`).
+An update of at most `tree_walk.WRITE_BLOCK` entries (one program; the buffer takes its other
+path for more).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from fper_jax.replay.sum_tree import MIN, MIN_MASS, SUM, TD_ARGMIN, TreeLayout, max_mass
+from fper_jax.replay_kernels.tree_walk import (
+    _TRITON,
+    WALK_BLOCK,
+    WRITE_BLOCK,
+    _padded,
+    _pick,
+    walk,
+    write_slots,
+)
+
+# the entries' int32 columns (floats as bits); a scalar's column holds it in every real row
+INDEX, TD, APPLY, SIZE, MU, ALPHA, EPS, BY_PRIORITY, MAX_PRIORITY, MAX_TD_ABS, NONFINITE = range(11)
+COLUMNS = 11
+
+_INT32_MAX = int(jnp.iinfo(jnp.int32).max)
+
+
+def _as_float(bits: jax.Array) -> jax.Array:
+    return jax.lax.bitcast_convert_type(bits, jnp.float32)
+
+
+def _as_bits(x: jax.Array) -> jax.Array:
+    return jax.lax.bitcast_convert_type(x, jnp.int32)
+
+
+def _bits_of(x: jax.Array) -> jax.Array:
+    """A float32, int32, uint32 or bool array as int32 (bits; bool as 0 or 1)."""
+    return x.astype(jnp.int32) if x.dtype == jnp.bool_ else _as_bits(x)
+
+
+def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, largest_mass):
+    """refs: the inputs tree [size, 4], priority, td_abs [N, 1] float32 and count [N, 1]
+    int32 (aliased to the first four outputs) and the entries [B, COLUMNS] int32; then the
+    outputs: those four, and max_priority, max_td_abs [1] float32, nonfinite_td and pointer
+    [1] int32."""
+    entries_ref = refs[4]
+    tree_ref, priority_ref, td_abs_ref, count_ref = refs[5:9]
+    max_priority_ref, max_td_abs_ref, nonfinite_ref, pointer_ref = refs[9:]
+
+    def scalar(column):
+        return entries_ref[0, column]  # row 0 is a real entry (B >= 1)
+
+    index = entries_ref[:, INDEX]
+    td_abs = jnp.abs(_as_float(entries_ref[:, TD]))
+    apply = entries_ref[:, APPLY] != 0  # 0 in the padding rows
+    finite = jnp.isfinite(td_abs)
+    in_range = (index >= 0) & (index < scalar(SIZE))
+    valid = apply & in_range & finite
+    slot = jnp.where(in_range, index, 0)  # an ignored entry's slot only feeds dropped writes
+    td_abs = jnp.where(valid, td_abs, 0.0)
+    same = (slot[:, None] == slot[None, :]) & valid[None, :]  # [B, B]
+    count = count_ref[slot, 0] + jnp.sum(same.astype(jnp.int32), axis=1)
+    mu = _as_float(entries_ref[:, MU])
+    priority = mu ** count.astype(jnp.float32) * td_abs + _as_float(entries_ref[:, EPS])
+    scaled = jnp.clip(priority ** _as_float(entries_ref[:, ALPHA]), MIN_MASS, largest_mass)
+    key = jnp.where(entries_ref[:, BY_PRIORITY] != 0, priority, td_abs)
+    writer, root = write_slots(
+        tree_ref,
+        slot,
+        valid,
+        _as_bits(scaled),
+        _as_bits(key),
+        (priority_ref, td_abs_ref, count_ref),
+        ([_as_bits(priority)], [_as_bits(td_abs)], [count]),
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        levels=levels,
+        interpret=interpret,
+    )
+    # a valid entry's slot holds the priority of the slot's last valid entry
+    lanes = jnp.arange(index.shape[0], dtype=jnp.int32)
+    stored = _as_float(_pick(lanes[None, :] == writer[:, None], _as_bits(priority)[None, :], 1))
+    old_max_priority = _as_float(scalar(MAX_PRIORITY))
+    max_priority = jnp.maximum(old_max_priority, jnp.max(jnp.where(valid, stored, 0.0)))
+    max_td_abs = jnp.maximum(_as_float(scalar(MAX_TD_ABS)), jnp.max(td_abs))
+    bad = jnp.sum((apply & ~finite).astype(jnp.int32))
+    old_bad = scalar(NONFINITE)
+    nonfinite = jnp.where(old_bad > _INT32_MAX - bad, _INT32_MAX, old_bad + bad)
+    max_priority_ref[...] = jnp.broadcast_to(max_priority, (1,))
+    max_td_abs_ref[...] = jnp.broadcast_to(max_td_abs, (1,))
+    nonfinite_ref[...] = jnp.broadcast_to(nonfinite, (1,))
+    # every lane holds the root (all B entries descend to it)
+    pointer_ref[...] = jnp.broadcast_to(jnp.max(root[TD_ARGMIN]).astype(jnp.int32), (1,))
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))
+def update_priorities(
+    tree_layout: TreeLayout,
+    arrays: tuple[jax.Array, jax.Array, jax.Array, jax.Array],
+    index: jax.Array,
+    td: jax.Array,
+    settings: tuple[jax.Array, ...],
+    totals: tuple[jax.Array, jax.Array, jax.Array],
+    interpret: bool = True,
+    levels: str = "barrier",
+) -> tuple[tuple[jax.Array, ...], tuple[jax.Array, ...], jax.Array]:
+    """`fper_jax.replay.update`'s writes in one kernel, its slot arrays aliased to the outputs.
+
+    Args:
+      tree_layout: the tree's static layout.
+      arrays: the buffer's tree [size, 4] float32, priority [N] float32, td_abs [N] float32 and
+        count [N] int32.
+      index: [B] int slots (any value: those outside [0, size) are ignored), B <=
+        `tree_walk.WRITE_BLOCK`.
+      td: [B] TD errors (any sign; non-finite ones are ignored and counted).
+      settings: [] scalars apply (bool), size (int32), mu, alpha, eps (float32) and
+        by_priority (bool: the eviction key is p, else |delta|).
+      totals: [] max_priority, max_td_abs (float32) and nonfinite_td (int32) before the batch.
+      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+      levels: the write's ``levels`` (`tree_walk.update`).
+
+    Returns:
+      The new (tree, priority, td_abs, count), (max_priority, max_td_abs, nonfinite_td) and
+      the pointer, [] int32.
+    """
+    batch = index.shape[0]
+    if batch > WRITE_BLOCK:
+        raise ValueError(f"a batch of {batch} entries; the kernel takes at most {WRITE_BLOCK}")
+    tree, priority, td_abs, count = arrays
+    apply, size, mu, alpha, eps, by_priority = settings
+    max_priority, max_td_abs, nonfinite_td = totals
+
+    def column(x, dtype):
+        return _bits_of(jnp.broadcast_to(jnp.asarray(x).astype(dtype), (batch,)))
+
+    columns = [
+        column(index, jnp.int32),
+        column(td, jnp.float32),
+        column(apply, jnp.bool_),
+        column(size, jnp.int32),
+        column(mu, jnp.float32),
+        column(alpha, jnp.float32),
+        column(eps, jnp.float32),
+        column(by_priority, jnp.bool_),
+        column(max_priority, jnp.float32),
+        column(max_td_abs, jnp.float32),
+        column(nonfinite_td, jnp.int32),
+    ]
+    # padding rows: apply 0, so ignored
+    entries = jnp.pad(jnp.stack(columns, axis=1), ((0, _padded(batch) - batch), (0, 0)))
+    slot_arrays = (tree, priority[:, None], td_abs[:, None], count[:, None])
+    kernel = functools.partial(
+        _priorities_kernel,
+        offsets=tree_layout.offsets,
+        depth=tree_layout.depth,
+        branching=tree_layout.branching,
+        levels=levels,
+        interpret=interpret,
+        largest_mass=max_mass(tree_layout),
+    )
+    scalar = [jax.ShapeDtypeStruct((1,), dtype) for dtype in (jnp.float32,) * 2 + (jnp.int32,) * 2]
+    outputs = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + scalar,
+        input_output_aliases={i: i for i in range(4)},
+        interpret=interpret,
+        compiler_params=_TRITON,
+    )(*slot_arrays, entries)
+    tree, priority, td_abs, count, max_priority, max_td_abs, nonfinite_td, pointer = outputs
+    return (
+        (tree, priority[:, 0], td_abs[:, 0], count[:, 0]),
+        (max_priority[0], max_td_abs[0], nonfinite_td[0]),
+        pointer[0],
+    )
+
+
+# an add's columns, then the transition's leaves' bits
+(
+    ADD_WRITE,
+    ADD_CURSOR,
+    ADD_SIZE,
+    ADD_POINTER,
+    ADD_ADDED,
+    ADD_LIFETIME_POINTER,
+    ADD_MAX_PRIORITY,
+    ADD_MAX_TD_ABS,
+    ADD_ALPHA,
+    ADD_BY_PRIORITY,
+) = range(10)
+ADD_COLUMNS = 10
+
+
+def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capacity, widths):
+    """refs: the inputs tree [size, 4], priority, td_abs [N, 1] float32, count, inserted
+    [N, 1] int32 and the leaves [N, width] (aliased to the first outputs), the entries
+    [2, ADD_COLUMNS + sum(widths)] int32 (row 0 the transition, row 1 padding); then the
+    outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each."""
+    arrays = 5 + len(widths)
+    entries_ref = refs[arrays]
+    tree_ref, *array_refs = refs[arrays + 1 : 2 * arrays + 1]
+    cursor_ref, size_ref, newest_ref, added_ref, pointer_ref = refs[2 * arrays + 1 :]
+
+    def scalar(column):
+        return entries_ref[0, column]
+
+    cursor, size, added = scalar(ADD_CURSOR), scalar(ADD_SIZE), scalar(ADD_ADDED)
+    at_pointer = (size == capacity) & (scalar(ADD_LIFETIME_POINTER) != 0)
+    slot = jnp.where(at_pointer, scalar(ADD_POINTER), cursor)
+    write = entries_ref[:, ADD_WRITE] != 0
+    index = jnp.where(write, slot, slot)  # [2]: the padding row has the slot too, unwritten
+    priority = _as_float(entries_ref[:, ADD_MAX_PRIORITY])
+    td_abs = _as_float(entries_ref[:, ADD_MAX_TD_ABS])
+    scaled = jnp.clip(priority ** _as_float(entries_ref[:, ADD_ALPHA]), MIN_MASS, largest_mass)
+    key = jnp.where(entries_ref[:, ADD_BY_PRIORITY] != 0, priority, td_abs)
+    columns = [
+        [_as_bits(priority)],
+        [_as_bits(td_abs)],
+        [jnp.zeros_like(index)],
+        [jnp.where(write, added + 1, 0)],
+    ]
+    column = ADD_COLUMNS
+    for width in widths:
+        columns.append([entries_ref[:, column + position] for position in range(width)])
+        column += width
+    _, root = write_slots(
+        tree_ref,
+        index,
+        write,
+        _as_bits(scaled),
+        _as_bits(key),
+        array_refs,
+        columns,
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        levels="barrier",
+        interpret=interpret,
+    )
+    cursor_ref[...] = jnp.broadcast_to(jnp.where(at_pointer, cursor, (cursor + 1) % capacity), (1,))
+    size_ref[...] = jnp.broadcast_to(jnp.minimum(size + 1, capacity), (1,))
+    newest_ref[...] = jnp.broadcast_to(slot, (1,))
+    added_ref[...] = jnp.broadcast_to(added + 1, (1,))
+    pointer_ref[...] = jnp.broadcast_to(jnp.max(root[TD_ARGMIN]).astype(jnp.int32), (1,))
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
+def add_item(
+    tree_layout: TreeLayout,
+    arrays: tuple[jax.Array, ...],
+    leaves: tuple[jax.Array, ...],
+    rows: tuple[jax.Array, ...],
+    settings: tuple[jax.Array, ...],
+    counters: tuple[jax.Array, ...],
+    interpret: bool = True,
+) -> tuple[tuple[jax.Array, ...], tuple[jax.Array, ...], tuple[jax.Array, ...]]:
+    """`fper_jax.replay.add`'s writes in one kernel, its slot arrays aliased to the outputs.
+
+    Args:
+      tree_layout: the tree's static layout.
+      arrays: the buffer's tree [size, 4] float32, priority, td_abs [N] float32, count and
+        inserted [N] int32.
+      leaves: the transition's slot arrays [N, ...] (`tree_walk.writes_rows` each).
+      rows: their new rows, [...] each (the slot's shape and dtype).
+      settings: [] scalars lifetime_pointer (bool), max_priority, max_td_abs, alpha (float32)
+        and by_priority (bool: the eviction key is p, else |delta|).
+      counters: [] int32 cursor, size, pointer and added before the add.
+      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+
+    Returns:
+      The new arrays and leaves, and (cursor, size, newest, added, pointer), [] int32 each.
+    """
+    lifetime_pointer, max_priority, max_td_abs, alpha, by_priority = settings
+    cursor, size, pointer, added = counters
+
+    def column(x, dtype):
+        return _bits_of(jnp.asarray(x).astype(dtype).reshape(1, -1))
+
+    scalars = [
+        column(True, jnp.bool_),
+        column(cursor, jnp.int32),
+        column(size, jnp.int32),
+        column(pointer, jnp.int32),
+        column(added, jnp.int32),
+        column(lifetime_pointer, jnp.bool_),
+        column(max_priority, jnp.float32),
+        column(max_td_abs, jnp.float32),
+        column(alpha, jnp.float32),
+        column(by_priority, jnp.bool_),
+    ]
+    items = [column(row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)]
+    entries = jnp.pad(jnp.concatenate(scalars + items, axis=1), ((0, 1), (0, 0)))
+    widths = tuple(math.prod(leaf.shape[1:]) for leaf in leaves)
+    tree, *slot_arrays = arrays
+    slot_arrays = [tree, *(x[:, None] for x in slot_arrays)]
+    slot_arrays += [leaf.reshape(leaf.shape[0], w) for leaf, w in zip(leaves, widths, strict=True)]
+    kernel = functools.partial(
+        _add_kernel,
+        offsets=tree_layout.offsets,
+        depth=tree_layout.depth,
+        branching=tree_layout.branching,
+        interpret=interpret,
+        largest_mass=max_mass(tree_layout),
+        capacity=tree_layout.capacity,
+        widths=widths,
+    )
+    outputs = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
+        + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5,
+        input_output_aliases={i: i for i in range(len(slot_arrays))},
+        interpret=interpret,
+        compiler_params=_TRITON,
+    )(*slot_arrays, entries)
+    tree, priority, td_abs, count, inserted, *written = outputs[: len(slot_arrays)]
+    written = tuple(x.reshape(leaf.shape) for x, leaf in zip(written, leaves, strict=True))
+    counters = tuple(x[0] for x in outputs[len(slot_arrays) :])
+    return (tree, priority[:, 0], td_abs[:, 0], count[:, 0], inserted[:, 0]), written, counters
+
+
+# a sample's columns (floats as bits)
+(
+    DRAW_OFFSET,
+    DRAW_UNIFORM,
+    DRAW_PRIORITIZED,
+    DRAW_COMBINED,
+    DRAW_NEWEST,
+    DRAW_SIZE,
+    DRAW_BETA,
+) = range(7)
+DRAW_COLUMNS = 7
+
+
+def _sample_kernel(*refs, offsets, depth, branching, leaf_offset, batch, widths):
+    """refs: the tree [size, 4] float32, the leaves [N, width] and the draws
+    [B_padded, DRAW_COLUMNS] int32; then the outputs: this program's block of indices [block]
+    int32, probs and weights [block] float32, and the leaves' rows [B_padded, width] (whole
+    arrays, as the draws: a program reads and stores its block's rows)."""
+    leaves = len(widths)
+    tree_ref, leaf_refs, draws_ref = refs[0], refs[1 : 1 + leaves], refs[1 + leaves]
+    indices_ref, probs_ref, weights_ref = refs[2 + leaves : 5 + leaves]
+    row_refs = refs[5 + leaves :]
+
+    def scalar(column):
+        return draws_ref[0, column]  # row 0 is a real draw (B >= 1)
+
+    block = indices_ref.shape[0]
+    position = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)  # [block]
+    prioritized = scalar(DRAW_PRIORITIZED) != 0
+    combined = scalar(DRAW_COMBINED) != 0
+    size = scalar(DRAW_SIZE)
+    total = tree_ref[0, SUM]
+    # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
+    strata = jnp.where(combined, max(batch - 1, 1), batch)
+    segment = total / strata
+    targets = (position.astype(jnp.float32) + _as_float(draws_ref[position, DRAW_OFFSET])) * segment
+    by_priority = walk(tree_ref, targets, offsets=offsets, depth=depth, branching=branching)
+    indices = jnp.where(prioritized, by_priority, draws_ref[position, DRAW_UNIFORM])
+    indices = jnp.where(combined & (position == batch - 1), scalar(DRAW_NEWEST), indices)
+    min_scaled = tree_ref[0, MIN]
+    scaled = tree_ref[leaf_offset + indices, SUM]
+    indices = tree_ref[leaf_offset + indices, TD_ARGMIN].astype(jnp.int32)
+    filled_size = jnp.maximum(size, 1).astype(jnp.float32)
+    probs = jnp.where(prioritized, jnp.minimum(scaled / total, 1.0), 1.0 / filled_size)
+    beta = _as_float(scalar(DRAW_BETA))
+    weights = jnp.where(prioritized, jnp.minimum((min_scaled / scaled) ** beta, 1.0), 1.0)
+    filled = indices < size  # readback of an unfilled or padding leaf gives slot 0
+    indices = jnp.where(filled, indices, 0)
+    indices_ref[...] = indices
+    probs_ref[...] = jnp.where(filled, probs, 0.0)
+    weights_ref[...] = jnp.where(filled, weights, 0.0)
+    for leaf_ref, row_ref, width in zip(leaf_refs, row_refs, widths, strict=True):
+        for column in range(width):
+            row_ref[position, column] = leaf_ref[indices, column]
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
+def sample_batch(
+    tree_layout: TreeLayout,
+    tree: jax.Array,
+    leaves: tuple[jax.Array, ...],
+    offset: jax.Array,
+    uniform: jax.Array,
+    settings: tuple[jax.Array, ...],
+    interpret: bool = True,
+) -> tuple[jax.Array, jax.Array, jax.Array, tuple[jax.Array, ...]]:
+    """`fper_jax.replay.sample`'s draws, reads and gathers in one kernel (one program per
+    `tree_walk.WALK_BLOCK` draws).
+
+    Args:
+      tree_layout: the tree's static layout.
+      tree: [size, 4] float32.
+      leaves: the transitions' slot arrays [N, ...] (`tree_walk.writes_rows` each).
+      offset: [B] float32 in [0, 1), each draw's place in its stratum.
+      uniform: [B] int32 slots in [0, max(size, 1)), the draws without priorities.
+      settings: [] scalars prioritized, combined (bool), newest, size (int32), beta (float32).
+      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+
+    Returns:
+      [B] indices (int32), probs and weights (float32), and each leaf's [B, ...] rows.
+    """
+    batch = offset.shape[0]
+    padded = _padded(batch)
+    block = min(padded, WALK_BLOCK)
+    prioritized, combined, newest, size, beta = settings
+
+    def column(x, dtype):
+        return _bits_of(jnp.broadcast_to(jnp.asarray(x).astype(dtype), (batch,)))
+
+    columns = [
+        column(offset, jnp.float32),
+        column(uniform, jnp.int32),
+        column(prioritized, jnp.bool_),
+        column(combined, jnp.bool_),
+        column(newest, jnp.int32),
+        column(size, jnp.int32),
+        column(beta, jnp.float32),
+    ]
+    draws = jnp.pad(jnp.stack(columns, axis=1), ((0, padded - batch), (0, 0)))  # padding dropped
+    widths = tuple(math.prod(leaf.shape[1:]) for leaf in leaves)
+    flat = [leaf.reshape(leaf.shape[0], width) for leaf, width in zip(leaves, widths, strict=True)]
+    kernel = functools.partial(
+        _sample_kernel,
+        offsets=tree_layout.offsets,
+        depth=tree_layout.depth,
+        branching=tree_layout.branching,
+        leaf_offset=tree_layout.leaf_offset,
+        batch=batch,
+        widths=widths,
+    )
+
+    def whole(shape):
+        return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
+
+    per_draw = pl.BlockSpec((block,), lambda i: (i,))
+    outputs = pl.pallas_call(
+        kernel,
+        out_shape=[
+            jax.ShapeDtypeStruct((padded,), jnp.int32),
+            jax.ShapeDtypeStruct((padded,), jnp.float32),
+            jax.ShapeDtypeStruct((padded,), jnp.float32),
+            *(jax.ShapeDtypeStruct((padded, x.shape[1]), x.dtype) for x in flat),
+        ],
+        grid=(padded // block,),
+        in_specs=[
+            whole(tree.shape),
+            *(whole(x.shape) for x in flat),
+            whole(draws.shape),
+        ],
+        out_specs=[per_draw, per_draw, per_draw, *(whole((padded, x.shape[1])) for x in flat)],
+        interpret=interpret,
+        compiler_params=_TRITON,
+    )(tree, *flat, draws)
+    indices, probs, weights, *rows = (x[:batch] for x in outputs)
+    rows = tuple(x.reshape(batch, *leaf.shape[1:]) for x, leaf in zip(rows, leaves, strict=True))
+    return indices, probs, weights, rows
