@@ -3,7 +3,7 @@
 #   WHAT="mjx first compile eval" BUDGET=560 bash experiments/benchmarks/gpu_batch.sh
 # WHAT picks the steps (issue 17: mjx first compile eval launch (LLIM); issue 22: pcomp kern tput
 # roof ptest jtest (the replay contract tests on the Pallas / jax path; PFILES, PK, PLIM) roofp
-# tputp tcmp told (tcmp with the code in OLD) cmdbuf;
+# tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -40,17 +40,17 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
          done ;;
   roofp) step 120 python $B/roofline.py --widths 1 --replay-kernels pallas --hlo-dir "$OUT/hlo_pallas"
          step 30 python $B/roofline.py --attribute-hlo "$OUT/hlo_pallas/sweep_R1.hlo.txt" ;;
-  tcmp) for K in jax pallas; do  # CartPole at 1 and 64 runs on either tree path, one machine
-          step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64 --no-env-only \
-            --replay-kernels $K
+  tcmp) for K in jax pallas; do  # CartPole at CMP_RUNS (1,64) runs on either replay path
+          step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
+            --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K
         done ;;
   told) PYTHONPATH="${OLD:-.cmp_old}:${PYTHONPATH:-}" step 20 python -P -c \
           "import fper_jax; print('old tree:', fper_jax.__file__)"
         for K in jax pallas; do  # CartPole at 1 and 64 runs with an earlier tree (OLD: a folder
           # holding an earlier commit's fper_jax/ and experiments/benchmarks/, e.g. git archive)
-          PYTHONPATH="${OLD:-.cmp_old}:${PYTHONPATH:-}" step 100 python \
-            "${OLD:-.cmp_old}/$B/train_throughput.py" --only cartpole --cartpole-runs 1,64 \
-            --no-env-only --replay-kernels $K
+          PYTHONPATH="${OLD:-.cmp_old}:${PYTHONPATH:-}" step ${CMP_LIM:-100} python \
+            "${OLD:-.cmp_old}/$B/train_throughput.py" --only cartpole \
+            --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K
         done ;;
   tputp) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
            --no-env-only --replay-kernels pallas ;;

@@ -198,7 +198,8 @@ def init(
       capacity: number of slots N (a static Python int >= 1).
       example_item: one transition (pytree of arrays); only its shapes and dtypes are used.
       branching: children per tree node (static; 2 gives binary trees).
-      kernels: the tree's write and walk: ``"jax"`` or ``"pallas"`` (`sum_tree.TreeLayout`).
+      kernels: ``"jax"`` (gathers and scatters) or ``"pallas"``: `add`, `sample` and `update`
+        as one Pallas kernel each (`fper_jax.replay_kernels`; the interpreter on a CPU).
 
     Returns:
       ``ReplayState`` with zeroed storage and empty trees.

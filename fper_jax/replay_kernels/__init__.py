@@ -1,5 +1,7 @@
-"""Pallas kernels for the replay buffer's sum tree (issue 22, item 3), beside the pure-JAX
-reference in `fper_jax.replay.sum_tree`, which stays the path on CPU and the fallback."""
+"""Pallas kernels for the replay buffer (issue 22, item 3): the sum tree's walk and write
+(`tree_walk`) and the buffer's add, sample and update, one kernel each (`buffer_kernels`),
+beside the pure-JAX reference in `fper_jax.replay`, which stays the default path and the
+fallback (on a CPU the kernels run in Pallas' interpreter)."""
 
 from fper_jax.replay_kernels.buffer_kernels import add_item, sample_batch, update_priorities
 from fper_jax.replay_kernels.tree_walk import WRITE_BLOCK, find_prefix_sum, update, writes_rows
