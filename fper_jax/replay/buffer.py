@@ -515,6 +515,8 @@ def update(
     """
     indices = indices.astype(jnp.int32)
     apply = jnp.asarray(apply, bool)
+    if indices.shape[0] == 0:
+        return state  # no entries: nothing to count, write or refresh
     if state.layout.kernels == "pallas":
         from fper_jax import replay_kernels
 

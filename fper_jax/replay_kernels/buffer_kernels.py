@@ -22,8 +22,11 @@ buffer's scalars, packed as int32 columns: one XLA fusion) and does it all.
 transition's leaves, count 0, the insertion stamp, the running maxima as priority and |delta|,
 the tree, and the new cursor, size, newest slot, add count and pointer.
 
-Same float32 operations as the reference: in Pallas' interpreter (the CPU) every field but the
-tree's sums is bit-equal to the pure-JAX buffer's, and the sums within rounding (`tree_walk`).
+Same float32 operations as the reference: in Pallas' interpreter (the CPU), within a jitted
+program, every field but the tree's sums is bit-equal to the pure-JAX buffer's, and the sums
+within rounding (`tree_walk`). (Run op by op, the pure-JAX update rounds mu^C |delta| and eps
+apart where the compiled kernel fuses them into one multiply-add: an ulp apart.) A sample's
+program is compiled for its batch size (its strata and CER's last draw).
 An update of at most `tree_walk.WRITE_BLOCK` entries (one program; the buffer takes its other
 path for more).
 """
@@ -155,8 +158,8 @@ def update_priorities(
       the pointer, [] int32.
     """
     batch = index.shape[0]
-    if batch > WRITE_BLOCK:
-        raise ValueError(f"a batch of {batch} entries; the kernel takes at most {WRITE_BLOCK}")
+    if not 1 <= batch <= WRITE_BLOCK:
+        raise ValueError(f"a batch of {batch} entries; the kernel takes 1 to {WRITE_BLOCK}")
     tree, priority, td_abs, count = arrays
     apply, size, mu, alpha, eps, by_priority = settings
     max_priority, max_td_abs, nonfinite_td = totals

@@ -276,10 +276,10 @@ MAX_ROW_WIDTH = 64
 
 
 def writes_rows(array: jax.Array) -> bool:
-    """Whether `update` takes ``array`` [N, ...] among its slot arrays (`ROW_DTYPES`, at most
+    """Whether `update` takes ``array`` [N, ...] among its slot arrays (`ROW_DTYPES`, 1 to
     `MAX_ROW_WIDTH` values per slot)."""
     width = math.prod(array.shape[1:])
-    return array.dtype in ROW_DTYPES and array.ndim >= 1 and width <= MAX_ROW_WIDTH
+    return array.dtype in ROW_DTYPES and array.ndim >= 1 and 1 <= width <= MAX_ROW_WIDTH
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))

@@ -15,7 +15,7 @@ from fper_jax.replay import sum_tree
 CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 4
 
 
-def run(kernels, batch_size=BATCH, steps=STEPS):
+def run(kernels, capacity, batch_size, steps):
     # runs: FPER + lifetime pointer evicting by |delta| (the paper) and by priority, CER, and
     # uniform sampling
     hp = replay.make_hparams(
@@ -60,19 +60,20 @@ def run(kernels, batch_size=BATCH, steps=STEPS):
             state = replay.update(state, batch.indices, td, hp)
             return state, batch
 
-        state = replay.init(CAPACITY, example, 8, kernels)
+        state = replay.init(capacity, example, 8, kernels)
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), RUNS), hp)
 
 
 @pytest.mark.parametrize(
-    "batch_size, steps",
-    [(BATCH, STEPS), (replay_kernels.WRITE_BLOCK + 3, 40)],  # one kernel; the blocked write
+    "capacity, batch_size, steps",
+    # one kernel each; the blocked write and a sample of 5 programs, past the fill
+    [(CAPACITY, BATCH, STEPS), (48, replay_kernels.WRITE_BLOCK + 3, 60)],
 )
-def test_pallas_buffer_samples_what_the_jax_buffer_samples(batch_size, steps):
+def test_pallas_buffer_samples_what_the_jax_buffer_samples(capacity, batch_size, steps):
     (state_jax, batch_jax), (state_pallas, batch_pallas) = (
-        run(kernels, batch_size, steps) for kernels in ("jax", "pallas")
+        run(kernels, capacity, batch_size, steps) for kernels in ("jax", "pallas")
     )
     # probs divide by the root's sum, within rounding; the rest bit for bit
     np.testing.assert_allclose(batch_pallas.probs, batch_jax.probs, rtol=1e-5)
@@ -104,6 +105,24 @@ def test_pallas_buffer_samples_what_the_jax_buffer_samples(batch_size, steps):
     for name, stored in state_jax.items.items():
         np.testing.assert_array_equal(state_pallas.items[name], stored, name)
     assert int(np.asarray(state_jax.nonfinite_td).sum()) > 0  # the guard was exercised
+
+
+@pytest.mark.parametrize("kernels", ["jax", "pallas"])
+def test_an_update_of_no_entries_changes_nothing(kernels):
+    """B = 0: no count, priority, maximum or counter moves (the kernel's scalars would come
+    from a padding row)."""
+    hp = replay.make_hparams(mu=0.9)
+    state = replay.init(8, dict(obs=jnp.zeros(2), empty=jnp.zeros((0,))), kernels=kernels)
+    state = replay.add(state, dict(obs=jnp.ones(2), empty=jnp.zeros((0,))), hp)
+    state = jax.jit(replay.update)(state, jnp.asarray([0]), jnp.asarray([5.0]), hp)
+    after = jax.jit(replay.update)(state, jnp.zeros((0,), jnp.int32), jnp.zeros((0,)), hp)
+    for got, want in zip(jax.tree.leaves(after), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert float(after.max_priority) == pytest.approx(0.9 * 5.0 + 1e-6)  # Eq. 12, C = 1
+    # a leaf of no values a slot is gathered beside the kernels
+    batch = jax.jit(replay.sample, static_argnums=2)(after, jax.random.key(1), 3, hp, 0.4)
+    assert batch.items["empty"].shape == (3, 0)
+    np.testing.assert_array_equal(batch.items["obs"], np.ones((3, 2)))
 
 
 def test_the_kernels_refuse_a_branching_that_is_not_a_power_of_two():
