@@ -89,6 +89,56 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
         assert "grid_x = 1 : i32" in lowered.as_text()  # one program for the whole batch
 
 
+def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
+    """The buffer's kernels over 3 runs (a grid axis of runs) and a sample of 80 draws (4
+    programs of the walk's block a run) lower to one Triton program each."""
+    runs, batch, capacity = 3, 80, 1000
+    layout = sum_tree.layout(capacity, 8)
+
+    def stacked(shape, dtype=jnp.float32):
+        return jax.ShapeDtypeStruct((runs, *shape), dtype)
+
+    tree = stacked((layout.size, 4))
+    priority, count = stacked((capacity,)), stacked((capacity,), jnp.int32)
+    obs, done = stacked((capacity, 5)), stacked((capacity,), jnp.bool_)
+    scalar, flag = stacked(()), stacked((), jnp.bool_)
+
+    def update(tree, priority, count, index, td, mu):
+        settings = (True, 100, mu, 0.6, 1e-6, False)
+        return buffer_kernels.update_priorities(
+            layout, (tree, priority, priority, count), index, td, settings, (1.0, 1.0, 0), False
+        )
+
+    def add(tree, priority, count, obs, done, lifetime_pointer):
+        rows = (jnp.zeros((5,)), jnp.zeros((), bool))
+        settings = (lifetime_pointer, 1.0, 1.0, 0.6, False)
+        return buffer_kernels.add_item(
+            layout,
+            (tree, priority, priority, count, count),
+            (obs, done),
+            rows,
+            settings,
+            (3, 100, 0, 100),
+            False,
+        )
+
+    def sample(tree, obs, done, offset, uniform, beta):
+        settings = (True, True, 0, 100, beta)
+        return buffer_kernels.sample_batch(
+            layout, tree, (obs, done), offset, uniform, settings, False
+        )
+
+    for fn, args in (
+        (update, (tree, priority, count, stacked((32,), jnp.int32), stacked((32,)), scalar)),
+        (add, (tree, priority, count, obs, done, flag)),
+        (sample, (tree, obs, done, stacked((batch,)), stacked((batch,), jnp.int32), scalar)),
+    ):
+        lowered = jax.jit(jax.vmap(fn)).trace(*args).lower(lowering_platforms=("cuda",))
+        assert custom_calls(lowered) == [TRITON]
+    text = lowered.as_text()  # the sample's grid: 3 runs x 4 blocks of 32 (80 padded to 128)
+    assert sorted(re.findall(r"grid_[xyz] = (\d+) : i32", text)[:2]) == ["3", "4"]
+
+
 @pytest.mark.parametrize("run_width", [0, 1])
 def test_a_training_block_lowered_for_cuda_calls_the_kernels(run_width):
     config = dataclasses.replace(
