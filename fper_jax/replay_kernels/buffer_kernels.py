@@ -1,13 +1,24 @@
-"""A replay buffer's writes, each as one Pallas kernel: `fper_jax.replay.add` (Algorithm 1,
-lines 8-11) and `fper_jax.replay.update` (lines 14-16), with their bookkeeping.
+"""A replay buffer's add, sample and update, each as one Pallas kernel: `fper_jax.replay.add`
+(Algorithm 1, lines 8-11), `fper_jax.replay.sample` (Eq. 10-11) and `fper_jax.replay.update`
+(lines 14-16), with their bookkeeping.
 
-Around the tree's write kernel (`tree_walk.update`) the pure-JAX add and update are a handful of
-small XLA kernels each (the cursor, size and slot; packing the entries; the running maxima; the
-pointer read); at one run on a GPU each is a launch of about the cost of its work. Here one
-program takes the entries (an update's slots and TD errors, or an add's transition, with the
-buffer's scalars, packed as int32 columns: one XLA fusion) and does it all.
+Around the tree's kernels (`tree_walk`) the pure-JAX add, sample and update are a handful of
+small XLA kernels each (the cursor, size and slot; packing the entries; the probabilities and
+weights; the item gathers; the running maxima; the pointer read); at one run on a GPU each is a
+launch of about the cost of its work. Here one program takes the entries (an update's slots and
+TD errors, an add's transition or a sample's random draws, with the buffer's scalars, packed as
+int32 columns: one XLA fusion) and does it all.
 
-`update_priorities`:
+`add_item`: the slot (the cursor, or the pointer once full with the lifetime pointer on), the
+transition's leaves, count 0, the insertion stamp, the running maxima as priority and |delta|,
+the tree, and the new cursor, size, newest slot, add count and pointer.
+
+`sample_batch` (one program per `tree_walk.WALK_BLOCK` draws): the strata of the total mass and
+the walk, the uniform draw where not prioritized, CER's newest slot as the last draw, the leaf
+reads, probabilities and weights, the guard against unfilled slots, and the item gathers.
+
+`update_priorities` (at most `tree_walk.WRITE_BLOCK` entries, one program; the buffer takes its
+other path for more):
 
 - ignores an entry outside [0, size) or of non-finite |delta| (as the reference), and counts
   the non-finite ones where ``apply``;
@@ -18,17 +29,12 @@ buffer's scalars, packed as int32 columns: one XLA fusion) and does it all.
 - the running maxima of the written priorities and the valid |delta|, and the root's slot
   of lowest key (the pointer).
 
-`add_item`: the slot (the cursor, or the pointer once full with the lifetime pointer on), the
-transition's leaves, count 0, the insertion stamp, the running maxima as priority and |delta|,
-the tree, and the new cursor, size, newest slot, add count and pointer.
-
 Same float32 operations as the reference: in Pallas' interpreter (the CPU), within a jitted
-program, every field but the tree's sums is bit-equal to the pure-JAX buffer's, and the sums
-within rounding (`tree_walk`). (Run op by op, the pure-JAX update rounds mu^C |delta| and eps
-apart where the compiled kernel fuses them into one multiply-add: an ulp apart.) A sample's
-program is compiled for its batch size (its strata and CER's last draw).
-An update of at most `tree_walk.WRITE_BLOCK` entries (one program; the buffer takes its other
-path for more).
+program, every field but the tree's sums (and the probabilities divided by the root's sum) is
+bit-equal to the pure-JAX buffer's, and those within rounding (`tree_walk`). (Run op by op,
+the pure-JAX update rounds mu^C |delta| and eps apart where the compiled kernel fuses them into
+one multiply-add: an ulp apart.) A sample's program is compiled for its batch size (its strata
+and CER's last draw).
 """
 
 from __future__ import annotations
