@@ -304,15 +304,38 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     )
 
 
+def _kernel_leaves(items: Any) -> tuple[list[jax.Array], Any, list[int]]:
+    """The item leaves [N, ...], their structure, and the positions of those that the buffer's
+    kernels take (`replay_kernels.writes_rows`; XLA writes and gathers the others beside)."""
+    from fper_jax import replay_kernels
+
+    leaves, tree_def = jax.tree.flatten(items)
+    return (
+        leaves,
+        tree_def,
+        [i for i, leaf in enumerate(leaves) if replay_kernels.writes_rows(leaf)],
+    )
+
+
+def _merged(tree_def: Any, count: int, fused: list[int], in_kernel, beside) -> Any:
+    """The items' structure with leaf ``fused[j]`` from ``in_kernel[j]`` and every other leaf
+    ``i`` from ``beside(i)``."""
+    leaves = [None] * count
+    for i, leaf in zip(fused, in_kernel, strict=True):
+        leaves[i] = leaf
+    for i in set(range(count)) - set(fused):
+        leaves[i] = beside(i)
+    return jax.tree.unflatten(tree_def, leaves)
+
+
 def _add_in_kernel(state: ReplayState, item_rows: Any, hp: ReplayHParams) -> ReplayState:
     """`add` as one Pallas kernel (`replay_kernels.add_item`), item leaves that the kernel does
     not write (`replay_kernels.writes_rows`) scattered beside it: the same state (the tree's
     sums within float32 rounding)."""
     from fper_jax import replay_kernels
 
-    leaves, tree_def = jax.tree.flatten(state.items)
+    leaves, tree_def, fused = _kernel_leaves(state.items)
     rows = jax.tree.leaves(item_rows)
-    fused = [i for i, leaf in enumerate(leaves) if replay_kernels.writes_rows(leaf)]
 
     def kernel(arrays, fused_leaves, fused_rows, settings, counters, interpret):
         return replay_kernels.add_item(
@@ -338,13 +361,15 @@ def _add_in_kernel(state: ReplayState, item_rows: Any, hp: ReplayHParams) -> Rep
     )
     tree, priority, td_abs, count, inserted = arrays
     cursor, size, newest, added, pointer = counters
-    items = list(leaves)
-    for i, leaf in zip(fused, written, strict=True):
-        items[i] = leaf
-    for i in set(range(len(leaves))) - set(fused):
-        items[i] = leaves[i].at[newest[None]].set(rows[i][None], mode="promise_in_bounds")
+    items = _merged(
+        tree_def,
+        len(leaves),
+        fused,
+        written,
+        lambda i: leaves[i].at[newest[None]].set(rows[i][None], mode="promise_in_bounds"),
+    )
     return state.replace(
-        items=jax.tree.unflatten(tree_def, items),
+        items=items,
         tree=tree,
         priority=priority,
         td_abs=td_abs,
@@ -429,8 +454,7 @@ def _sample_in_kernel(
     from its random draws, item leaves that the kernel does not take gathered beside it."""
     from fper_jax import replay_kernels
 
-    leaves, tree_def = jax.tree.flatten(state.items)
-    fused = [i for i, leaf in enumerate(leaves) if replay_kernels.writes_rows(leaf)]
+    leaves, tree_def, fused = _kernel_leaves(state.items)
 
     def kernel(tree, fused_leaves, offsets, uniform, settings, interpret):
         return replay_kernels.sample_batch(
@@ -441,12 +465,7 @@ def _sample_in_kernel(
     indices, probs, weights, rows = sum_tree.run_kernel(
         kernel, state.tree, tuple(leaves[i] for i in fused), offsets, uniform, settings
     )
-    items = [None] * len(leaves)
-    for i, row in zip(fused, rows, strict=True):
-        items[i] = row
-    for i in set(range(len(leaves))) - set(fused):
-        items[i] = leaves[i][indices]
-    items = jax.tree.unflatten(tree_def, items)
+    items = _merged(tree_def, len(leaves), fused, rows, lambda i: leaves[i][indices])
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
 
 

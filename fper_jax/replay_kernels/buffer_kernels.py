@@ -40,7 +40,6 @@ and CER's last draw).
 from __future__ import annotations
 
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +52,9 @@ from fper_jax.replay_kernels.tree_walk import (
     WRITE_BLOCK,
     _padded,
     _pick,
+    entry_columns,
+    flat_slots,
+    layout_statics,
     walk,
     write_slots,
 )
@@ -70,11 +72,6 @@ def _as_float(bits: jax.Array) -> jax.Array:
 
 def _as_bits(x: jax.Array) -> jax.Array:
     return jax.lax.bitcast_convert_type(x, jnp.int32)
-
-
-def _bits_of(x: jax.Array) -> jax.Array:
-    """A float32, int32, uint32 or bool array as int32 (bits; bool as 0 or 1)."""
-    return x.astype(jnp.int32) if x.dtype == jnp.bool_ else _as_bits(x)
 
 
 def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, largest_mass):
@@ -170,30 +167,25 @@ def update_priorities(
     apply, size, mu, alpha, eps, by_priority = settings
     max_priority, max_td_abs, nonfinite_td = totals
 
-    def column(x, dtype):
-        return _bits_of(jnp.broadcast_to(jnp.asarray(x).astype(dtype), (batch,)))
-
     columns = [
-        column(index, jnp.int32),
-        column(td, jnp.float32),
-        column(apply, jnp.bool_),
-        column(size, jnp.int32),
-        column(mu, jnp.float32),
-        column(alpha, jnp.float32),
-        column(eps, jnp.float32),
-        column(by_priority, jnp.bool_),
-        column(max_priority, jnp.float32),
-        column(max_td_abs, jnp.float32),
-        column(nonfinite_td, jnp.int32),
+        (index, jnp.int32),
+        (td, jnp.float32),
+        (apply, jnp.bool_),
+        (size, jnp.int32),
+        (mu, jnp.float32),
+        (alpha, jnp.float32),
+        (eps, jnp.float32),
+        (by_priority, jnp.bool_),
+        (max_priority, jnp.float32),
+        (max_td_abs, jnp.float32),
+        (nonfinite_td, jnp.int32),
     ]
     # padding rows: apply 0, so ignored
-    entries = jnp.pad(jnp.stack(columns, axis=1), ((0, _padded(batch) - batch), (0, 0)))
+    entries = jnp.pad(entry_columns(batch, columns), ((0, _padded(batch) - batch), (0, 0)))
     slot_arrays = (tree, priority[:, None], td_abs[:, None], count[:, None])
     kernel = functools.partial(
         _priorities_kernel,
-        offsets=tree_layout.offsets,
-        depth=tree_layout.depth,
-        branching=tree_layout.branching,
+        **layout_statics(tree_layout),
         levels=levels,
         interpret=interpret,
         largest_mass=max_mass(tree_layout),
@@ -247,7 +239,7 @@ def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capac
     at_pointer = (size == capacity) & (scalar(ADD_LIFETIME_POINTER) != 0)
     slot = jnp.where(at_pointer, scalar(ADD_POINTER), cursor)
     write = entries_ref[:, ADD_WRITE] != 0
-    index = jnp.where(write, slot, slot)  # [2]: the padding row has the slot too, unwritten
+    index = jnp.broadcast_to(slot, write.shape)  # [2]: the padding row has it too, unwritten
     priority = _as_float(entries_ref[:, ADD_MAX_PRIORITY])
     td_abs = _as_float(entries_ref[:, ADD_MAX_TD_ABS])
     scaled = jnp.clip(priority ** _as_float(entries_ref[:, ADD_ALPHA]), MIN_MASS, largest_mass)
@@ -312,32 +304,26 @@ def add_item(
     lifetime_pointer, max_priority, max_td_abs, alpha, by_priority = settings
     cursor, size, pointer, added = counters
 
-    def column(x, dtype):
-        return _bits_of(jnp.asarray(x).astype(dtype).reshape(1, -1))
-
-    scalars = [
-        column(True, jnp.bool_),
-        column(cursor, jnp.int32),
-        column(size, jnp.int32),
-        column(pointer, jnp.int32),
-        column(added, jnp.int32),
-        column(lifetime_pointer, jnp.bool_),
-        column(max_priority, jnp.float32),
-        column(max_td_abs, jnp.float32),
-        column(alpha, jnp.float32),
-        column(by_priority, jnp.bool_),
+    columns = [
+        (True, jnp.bool_),
+        (cursor, jnp.int32),
+        (size, jnp.int32),
+        (pointer, jnp.int32),
+        (added, jnp.int32),
+        (lifetime_pointer, jnp.bool_),
+        (max_priority, jnp.float32),
+        (max_td_abs, jnp.float32),
+        (alpha, jnp.float32),
+        (by_priority, jnp.bool_),
+        *((row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)),
     ]
-    items = [column(row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)]
-    entries = jnp.pad(jnp.concatenate(scalars + items, axis=1), ((0, 1), (0, 0)))
-    widths = tuple(math.prod(leaf.shape[1:]) for leaf in leaves)
+    entries = jnp.pad(entry_columns(1, columns), ((0, 1), (0, 0)))
+    widths, flat_leaves = flat_slots(leaves)
     tree, *slot_arrays = arrays
-    slot_arrays = [tree, *(x[:, None] for x in slot_arrays)]
-    slot_arrays += [leaf.reshape(leaf.shape[0], w) for leaf, w in zip(leaves, widths, strict=True)]
+    slot_arrays = [tree, *(x[:, None] for x in slot_arrays), *flat_leaves]
     kernel = functools.partial(
         _add_kernel,
-        offsets=tree_layout.offsets,
-        depth=tree_layout.depth,
-        branching=tree_layout.branching,
+        **layout_statics(tree_layout),
         interpret=interpret,
         largest_mass=max_mass(tree_layout),
         capacity=tree_layout.capacity,
@@ -443,26 +429,20 @@ def sample_batch(
     block = min(padded, WALK_BLOCK)
     prioritized, combined, newest, size, beta = settings
 
-    def column(x, dtype):
-        return _bits_of(jnp.broadcast_to(jnp.asarray(x).astype(dtype), (batch,)))
-
     columns = [
-        column(offset, jnp.float32),
-        column(uniform, jnp.int32),
-        column(prioritized, jnp.bool_),
-        column(combined, jnp.bool_),
-        column(newest, jnp.int32),
-        column(size, jnp.int32),
-        column(beta, jnp.float32),
+        (offset, jnp.float32),
+        (uniform, jnp.int32),
+        (prioritized, jnp.bool_),
+        (combined, jnp.bool_),
+        (newest, jnp.int32),
+        (size, jnp.int32),
+        (beta, jnp.float32),
     ]
-    draws = jnp.pad(jnp.stack(columns, axis=1), ((0, padded - batch), (0, 0)))  # padding dropped
-    widths = tuple(math.prod(leaf.shape[1:]) for leaf in leaves)
-    flat = [leaf.reshape(leaf.shape[0], width) for leaf, width in zip(leaves, widths, strict=True)]
+    draws = jnp.pad(entry_columns(batch, columns), ((0, padded - batch), (0, 0)))  # padding dropped
+    widths, flat = flat_slots(leaves)
     kernel = functools.partial(
         _sample_kernel,
-        offsets=tree_layout.offsets,
-        depth=tree_layout.depth,
-        branching=tree_layout.branching,
+        **layout_statics(tree_layout),
         leaf_offset=tree_layout.leaf_offset,
         batch=batch,
         widths=widths,

@@ -48,6 +48,36 @@ def _padded(n: int) -> int:
     return max(2, pl.next_power_of_2(n))
 
 
+def layout_statics(tree_layout: TreeLayout) -> dict:
+    """The layout's levels as a kernel's static arguments (offsets, depth, branching)."""
+    return dict(
+        offsets=tree_layout.offsets, depth=tree_layout.depth, branching=tree_layout.branching
+    )
+
+
+def entry_columns(batch: int, values) -> jax.Array:
+    """A kernel's packed entries, [batch, columns] int32 (one input, so XLA packs them in one
+    kernel): each ``(x, dtype)`` of ``values`` cast to ``dtype`` (float32, int32, uint32 or
+    bool), a scalar broadcast to every entry, as int32 bits (bool as 0 or 1), one column per
+    value of an entry's row ([batch, ...] or, for a batch of 1, the row itself)."""
+
+    def bits(x, dtype):
+        x = jnp.asarray(x).astype(dtype)
+        x = (jnp.broadcast_to(x, (batch,)) if x.ndim == 0 else x).reshape(batch, -1)
+        if x.dtype == jnp.bool_:
+            return x.astype(jnp.int32)
+        return jax.lax.bitcast_convert_type(x, jnp.int32)
+
+    return jnp.concatenate([bits(x, dtype) for x, dtype in values], axis=1)
+
+
+def flat_slots(arrays) -> tuple[tuple[int, ...], list[jax.Array]]:
+    """The values per slot of slot arrays [N, ...] and their [N, width] views."""
+    widths = tuple(math.prod(array.shape[1:]) for array in arrays)
+    flat = [a.reshape(a.shape[0], width) for a, width in zip(arrays, widths, strict=True)]
+    return widths, flat
+
+
 # Triton, not Mosaic GPU (JAX's default for a GPU's Pallas kernels): Mosaic GPU copies each
 # whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
 # K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
@@ -113,12 +143,7 @@ def find_prefix_sum(
     padded = _padded(batch)
     block = min(padded, WALK_BLOCK)
     target = jnp.pad(target.astype(jnp.float32), (0, padded - batch))
-    kernel = functools.partial(
-        _walk_kernel,
-        offsets=tree_layout.offsets,
-        depth=tree_layout.depth,
-        branching=tree_layout.branching,
-    )
+    kernel = functools.partial(_walk_kernel, **layout_statics(tree_layout))
     draws = pl.BlockSpec((block,), lambda i: (i,))
     leaf = pl.pallas_call(
         kernel,
@@ -340,13 +365,10 @@ def update(
             )
     padded = _padded(batch)
     write = jnp.ones((batch,), jnp.int32) if keep is None else (~keep).astype(jnp.int32)
-    widths = tuple(math.prod(array.shape[1:]) for array in arrays)
-    flat_arrays = [a.reshape(a.shape[0], width) for a, width in zip(arrays, widths, strict=True)]
+    widths, flat_arrays = flat_slots(arrays)
     kernel = functools.partial(
         _update_kernel,
-        offsets=tree_layout.offsets,
-        depth=tree_layout.depth,
-        branching=tree_layout.branching,
+        **layout_statics(tree_layout),
         levels=levels,
         interpret=interpret,
         widths=widths,
@@ -359,23 +381,17 @@ def update(
         compiler_params=_TRITON,
     )
 
-    def bits(x, dtype):
-        x = x.astype(dtype).reshape(batch, -1)
-        if dtype == jnp.bool_:
-            return x.astype(jnp.int32)
-        return jax.lax.bitcast_convert_type(x, jnp.int32)
-
     columns = [
-        bits(index, jnp.int32),
-        bits(scaled, tree.dtype),
-        bits(key, tree.dtype),
-        bits(write, jnp.int32),
-        *(bits(row, array.dtype) for row, array in zip(rows, arrays, strict=True)),
+        (index, jnp.int32),
+        (scaled, tree.dtype),
+        (key, tree.dtype),
+        (write, jnp.int32),
+        *((row, array.dtype) for row, array in zip(rows, arrays, strict=True)),
     ]
     # padded entries: index 0, not written
     block = min(padded, WRITE_BLOCK)
     blocks = -(-batch // block)
-    entries = jnp.pad(jnp.concatenate(columns, axis=1), ((0, blocks * block - batch), (0, 0)))
+    entries = jnp.pad(entry_columns(batch, columns), ((0, blocks * block - batch), (0, 0)))
     entries = entries.reshape(blocks, block, entries.shape[1])
 
     def one_block(i, buffers):
