@@ -3,7 +3,8 @@
 #   WHAT="mjx first compile eval" BUDGET=560 bash experiments/benchmarks/gpu_batch.sh
 # WHAT picks the steps (issue 17: mjx first compile eval launch (LLIM); issue 22: pcomp kern tput
 # roof ptest jtest (the replay contract tests on the Pallas / jax path; PFILES, PK, PLIM) roofp
-# tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) cmdbuf;
+# tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) tflat roofflat
+# (tcmp and roofp with --flat-optimizer) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -52,6 +53,12 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
             "${OLD:-.cmp_old}/$B/train_throughput.py" --only cartpole \
             --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K
         done ;;
+  tflat) for K in jax pallas; do  # tcmp's rows with the DQN optimizer on one flat vector
+          step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
+            --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K --flat-optimizer
+        done ;;
+  roofflat) step 120 python $B/roofline.py --widths 1 --replay-kernels pallas --flat-optimizer \
+              --hlo-dir "$OUT/hlo_flat" ;;
   tputp) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
            --no-env-only --replay-kernels pallas ;;
   cmdbuf) CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"

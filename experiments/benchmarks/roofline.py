@@ -55,6 +55,7 @@ from typing import Any
 import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
+import optax
 from jax.extend import core as jex_core
 
 from fper_jax import (  # noqa: E402
@@ -127,7 +128,9 @@ def cartpole_config(chunk: int, replay_kernels: str = "jax") -> TrainConfig:
     )
 
 
-def use_dqn_paths(target_copy: str = "branch", online_forward: str = "when-double") -> None:
+def use_dqn_paths(
+    target_copy: str = "branch", online_forward: str = "when-double", flat_optimizer: bool = False
+) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
 
@@ -137,7 +140,14 @@ def use_dqn_paths(target_copy: str = "branch", online_forward: str = "when-doubl
     Double DQN) or ``always``: the old forward at every update. ``never`` (either): the
     program of a step on which the branch is not taken (no copy due, no Double DQN run), whose
     cost analysis is the cost of such a step; its results are wrong on the other steps.
+    ``flat_optimizer``: the optimizer through ``optax.flatten`` (one update of all parameters
+    as one vector) instead of one per parameter array.
     """
+    dueling_dqn.make_optimizer = (
+        (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
+        if flat_optimizer
+        else agent_base.make_optimizer
+    )
     if target_copy == "select":
         dueling_dqn.copy_when_due = lambda due, source, current, axis_name=None: (
             agent_base.select_tree(due, source, current)
@@ -173,6 +183,11 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="when-double",
         help="DQN online forward on s_t: only where some run is Double DQN, or the old always",
     )
+    parser.add_argument(
+        "--flat-optimizer",
+        action="store_true",
+        help="DQN optimizer on one flat vector of all parameters (optax.flatten), not per leaf",
+    )
 
 
 def sweep_program(runs: int, chunk: int, replay_kernels: str = "jax"):
@@ -203,7 +218,9 @@ def step_body(run: Callable, states: Any, hps: Any, chunk: int) -> tuple[Callabl
     """The inner scan's body (one train step of all runs) as a function, and its inputs'
     abstract values. The run is traced for 2 blocks, so only the inner scan has ``chunk``
     iterations (chunk must not be 2)."""
-    closed = jax.make_jaxpr(run, static_argnums=2)(states, hps, 2 * chunk)
+    # the jitted run's own trace: `make_jaxpr` would nest it, and jax refuses a nested jit's
+    # compiler options (`sharding.compiler_options`)
+    closed = run.trace(states, hps, 2 * chunk).jaxpr
     bodies = find_scan_bodies(closed.jaxpr, chunk)
     if len(bodies) != 1:
         raise RuntimeError(f"expected one scan of length {chunk}, found {len(bodies)}")
@@ -500,7 +517,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str],
+    paths: tuple[str, str, bool],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:
@@ -509,7 +526,7 @@ def analyse_width(
     started = time.perf_counter()
     out: dict[str, Any] = {"runs": runs, "step": {}, "learn": {}}
     for label, setting in SETTINGS.items():
-        use_dqn_paths(*setting)
+        use_dqn_paths(*setting, paths[2])
         run, states, hps = sweep_program(runs, chunk, replay_kernels)
         body, avals = step_body(run, states, hps, chunk)
         step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
@@ -626,14 +643,15 @@ def main(argv: list[str] | None = None) -> None:
                     + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
                 )
         return
-    use_dqn_paths(args.target_copy, args.online_forward)
+    use_dqn_paths(args.target_copy, args.online_forward, args.flat_optimizer)
     print("# Roofline of the CartPole DQN train step\n")
     for line in benchtools.machine_lines():
         print(line)
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
-        f"{args.online_forward}; replay kernels: {args.replay_kernels}"
+        f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; replay kernels: "
+        f"{args.replay_kernels}"
     )
     hand_by_setting = {
         "old": by_hand("select", "always"),
@@ -651,7 +669,7 @@ def main(argv: list[str] | None = None) -> None:
         result = analyse_width(
             runs,
             args.chunk,
-            (args.target_copy, args.online_forward),
+            (args.target_copy, args.online_forward, args.flat_optimizer),
             args.hlo_dir,
             args.replay_kernels,
         )

@@ -122,7 +122,7 @@ def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, larg
     max_td_abs = jnp.maximum(_as_float(scalar(MAX_TD_ABS)), jnp.max(td_abs))
     bad = jnp.sum((apply & ~finite).astype(jnp.int32))
     old_bad = scalar(NONFINITE)
-    nonfinite = jnp.where(old_bad > _INT32_MAX - bad, _INT32_MAX, old_bad + bad)
+    nonfinite = old_bad + jnp.minimum(bad, _INT32_MAX - old_bad)  # saturating, no select
     max_priority_ref[...] = jnp.broadcast_to(max_priority, (1,))
     max_td_abs_ref[...] = jnp.broadcast_to(max_td_abs, (1,))
     nonfinite_ref[...] = jnp.broadcast_to(nonfinite, (1,))
@@ -376,7 +376,9 @@ def _sample_kernel(*refs, offsets, depth, branching, leaf_offset, batch, widths)
     size = scalar(DRAW_SIZE)
     total = tree_ref[0, SUM]
     # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
-    strata = jnp.where(combined, max(batch - 1, 1), batch)
+    # (arithmetic, not a select: Triton compiles a scalar ``where`` of two constants to the
+    # condition itself, 0 or 1)
+    strata = batch - combined.astype(jnp.int32) * (batch - max(batch - 1, 1))
     segment = total / strata
     targets = (position.astype(jnp.float32) + _as_float(draws_ref[position, DRAW_OFFSET])) * segment
     by_priority = walk(tree_ref, targets, offsets=offsets, depth=depth, branching=branching)
