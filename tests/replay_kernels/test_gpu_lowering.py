@@ -1,6 +1,7 @@
 """The Pallas replay kernels lower for a GPU on a machine without one: each is one Triton
 program (not Mosaic GPU, JAX's default, which stages the whole tree in shared memory and
-cannot hold it), and a training block with ``replay_kernels="pallas"`` lowered for CUDA calls
+cannot hold it) with no select of constants in its body (which Pallas' Triton lowering
+miscompiles), and a training block with ``replay_kernels="pallas"`` lowered for CUDA calls
 them, while the same block lowered for the CPU runs them in the interpreter."""
 
 import dataclasses
@@ -9,6 +10,7 @@ import re
 import jax
 import jax.numpy as jnp
 import pytest
+from jax.extend import core as jex_core
 
 from fper_jax import loop, presets
 from fper_jax.replay import sum_tree
@@ -19,6 +21,34 @@ TRITON = "__gpu$xla.gpu.triton"
 
 def custom_calls(lowered) -> list[str]:
     return re.findall(r"custom_call @(\S+?)\(", lowered.as_text())
+
+
+def constant_selects(jaxpr, in_kernel=False, constants=frozenset(), call=None) -> list[str]:
+    """The ``select_n`` equations of the Pallas kernel bodies in ``jaxpr`` whose cases are all
+    constants (literals, also ones passed into a nested jit such as ``jnp.where``'s), as the
+    text of the equation or of the call that made it. Pallas' Triton lowering (jax 0.10, 0.11)
+    gives such constants the predicate's type, i1: ``where(c, 15, 16)`` compiles to ``c`` (seen
+    on an H100; the lowered IR reads ``arith.select %c, %true, %false : i1``). A select of a
+    constant and a variable compiles right."""
+
+    def constant(x):
+        return isinstance(x, jex_core.Literal) or x in constants
+
+    found = []
+    for eqn in jaxpr.eqns:
+        inside = in_kernel or eqn.primitive.name == "pallas_call"
+        if inside and eqn.primitive.name == "select_n" and all(map(constant, eqn.invars[1:])):
+            found.append(call or str(eqn))
+        nested_jit = eqn.primitive.name in ("jit", "pjit")  # its name by jax version
+        for sub in jex_core.jaxprs_in_params(eqn.params):
+            inner = getattr(sub, "jaxpr", sub)
+            # a nested jit's parameters bound to constants here
+            passed = frozenset(
+                v for v, x in zip(inner.invars, eqn.invars, strict=False) if constant(x)
+            )
+            line = f"{eqn.params.get('name')}{eqn.invars}" if nested_jit else call
+            found += constant_selects(inner, inside, passed if nested_jit else frozenset(), line)
+    return found
 
 
 @pytest.mark.parametrize("capacity, branching", [(10_000, 8), (1_000_000, 8), (10_000, 32)])
@@ -84,7 +114,9 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
         (add_item, (tree, priority, priority, count, obs, done)),
         (sample_batch, (tree, obs, done, draws, slots)),
     ):
-        lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+        traced = jax.jit(fn).trace(*args)
+        assert constant_selects(traced.jaxpr.jaxpr) == [], fn.__name__
+        lowered = traced.lower(lowering_platforms=("cuda",))
         assert custom_calls(lowered) == [TRITON]
         assert "grid_x = 1 : i32" in lowered.as_text()  # one program for the whole batch
 
