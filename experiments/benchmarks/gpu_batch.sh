@@ -4,7 +4,8 @@
 # WHAT picks the steps (issue 17: mjx first compile eval launch (LLIM); issue 22: pcomp kern tput
 # roof ptest jtest (the replay contract tests on the Pallas / jax path; PFILES, PK, PLIM) roofp
 # tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) tflat roofflat
-# (tcmp and roofp with --flat-optimizer) cmdbuf;
+# (tcmp and roofp with --flat-optimizer) pcli (the CLI on both replay paths, and the write of
+# 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -59,6 +60,15 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
         done ;;
   roofflat) step 120 python $B/roofline.py --widths 1 --replay-kernels pallas --flat-optimizer \
               --hlo-dir "$OUT/hlo_flat" ;;
+  pcli) for K in jax pallas; do  # the CLI on either replay path: CartPole as README, halfcheetah
+          step 150 python -m fper_jax.train env=cartpole replay_kernels=$K out="$OUT/cli_cp_$K" \
+            compile_cache=none
+          step 200 python -m fper_jax.train env=halfcheetah total_steps=4000 seeds=2 \
+            eval_every=2000 variant=[fper,fper_lp] replay_kernels=$K out="$OUT/cli_hc_$K" \
+            compile_cache=none
+        done
+        FPER_TEST_KERNELS=pallas step ${PLIM:-300} python -m pytest -p no:cacheprovider -q -rf \
+          --tb=short tests/replay/test_sum_tree.py -k "1000-8" ;;
   tputp) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
            --no-env-only --replay-kernels pallas ;;
   cmdbuf) CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
