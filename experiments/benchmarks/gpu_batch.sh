@@ -4,7 +4,8 @@
 # WHAT picks the steps (issue 17: mjx first compile eval launch (LLIM); issue 22: pcomp kern tput
 # roof ptest jtest (the replay contract tests on the Pallas / jax path; PFILES, PK, PLIM) roofp
 # tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) tflat roofflat
-# (tcmp and roofp with --flat-optimizer) pcli (the CLI on both replay paths, and the write of
+# (tcmp and roofp with --flat-optimizer) tvar (tcmp's rows with the flags in TARGS, on the
+# paths in TVAR_KERNELS) pcli (the CLI on both replay paths, and the write of
 # 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
@@ -57,6 +58,10 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   tflat) for K in jax pallas; do  # tcmp's rows with the DQN optimizer on one flat vector
           step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
             --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K --flat-optimizer
+        done ;;
+  tvar) for K in ${TVAR_KERNELS:-pallas}; do  # tcmp's rows with the extra flags in TARGS
+          step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
+            --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels $K ${TARGS:-}
         done ;;
   roofflat) step 120 python $B/roofline.py --widths 1 --replay-kernels pallas --flat-optimizer \
               --hlo-dir "$OUT/hlo_flat" ;;

@@ -64,7 +64,7 @@ from fper_jax import (  # noqa: E402
     replay,
 )
 from fper_jax.agents import base as agent_base  # noqa: E402
-from fper_jax.agents import dueling_dqn  # noqa: E402
+from fper_jax.agents import dueling_dqn, losses  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
@@ -129,7 +129,10 @@ def cartpole_config(chunk: int, replay_kernels: str = "jax") -> TrainConfig:
 
 
 def use_dqn_paths(
-    target_copy: str = "branch", online_forward: str = "when-double", flat_optimizer: bool = False
+    target_copy: str = "branch",
+    online_forward: str = "when-double",
+    flat_optimizer: bool = False,
+    td_gather: str = "index",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -141,8 +144,11 @@ def use_dqn_paths(
     program of a step on which the branch is not taken (no copy due, no Double DQN run), whose
     cost analysis is the cost of such a step; its results are wrong on the other steps.
     ``flat_optimizer``: the optimizer through ``optax.flatten`` (one update of all parameters
-    as one vector) instead of one per parameter array.
+    as one vector) instead of one per parameter array. ``td_gather``: ``index`` (the
+    library's ``q_tm1[a_tm1]`` in `losses.dqn_td_error`, whose gradient is a scatter) or
+    ``where``: the same value as a masked sum over the actions (an elementwise gradient).
     """
+    dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
         if flat_optimizer
@@ -169,6 +175,15 @@ def use_dqn_paths(
         dueling_dqn.computed_where_any = agent_base.computed_where_any
 
 
+def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, double):
+    """`losses.dqn_td_error` with Q(s_{t-1}, a_{t-1}) read as a masked sum over the actions
+    (exact: one term), so its gradient is elementwise instead of a scatter."""
+    selector = jnp.where(double, q_t_online, q_t_target)
+    target = jax.lax.stop_gradient(r_t + discount_t * q_t_target[jnp.argmax(selector)])
+    taken = jnp.arange(q_tm1.shape[-1]) == a_tm1
+    return target - jnp.sum(jnp.where(taken, q_tm1, 0.0))
+
+
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     """``--target-copy`` and ``--online-forward`` (see `use_dqn_paths`)."""
     parser.add_argument(
@@ -187,6 +202,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "--flat-optimizer",
         action="store_true",
         help="DQN optimizer on one flat vector of all parameters (optax.flatten), not per leaf",
+    )
+    parser.add_argument(
+        "--td-gather",
+        choices=("index", "where"),
+        default="index",
+        help="DQN TD error's Q(s, a): the library's index (a scatter in the gradient) or a "
+        "masked sum",
     )
 
 
@@ -517,7 +539,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool],
+    paths: tuple[str, str, bool, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:
@@ -526,7 +548,7 @@ def analyse_width(
     started = time.perf_counter()
     out: dict[str, Any] = {"runs": runs, "step": {}, "learn": {}}
     for label, setting in SETTINGS.items():
-        use_dqn_paths(*setting, paths[2])
+        use_dqn_paths(*setting, *paths[2:])
         run, states, hps = sweep_program(runs, chunk, replay_kernels)
         body, avals = step_body(run, states, hps, chunk)
         step = jax.jit(body, donate_argnums=tuple(range(len(avals)))).lower(*avals).compile()
@@ -643,14 +665,15 @@ def main(argv: list[str] | None = None) -> None:
                     + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
                 )
         return
-    use_dqn_paths(args.target_copy, args.online_forward, args.flat_optimizer)
+    use_dqn_paths(args.target_copy, args.online_forward, args.flat_optimizer, args.td_gather)
     print("# Roofline of the CartPole DQN train step\n")
     for line in benchtools.machine_lines():
         print(line)
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
-        f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; replay kernels: "
+        f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; TD gather: "
+        f"{args.td_gather}; replay kernels: "
         f"{args.replay_kernels}"
     )
     hand_by_setting = {
@@ -669,7 +692,7 @@ def main(argv: list[str] | None = None) -> None:
         result = analyse_width(
             runs,
             args.chunk,
-            (args.target_copy, args.online_forward, args.flat_optimizer),
+            (args.target_copy, args.online_forward, args.flat_optimizer, args.td_gather),
             args.hlo_dir,
             args.replay_kernels,
         )
