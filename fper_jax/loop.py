@@ -218,9 +218,10 @@ def make_train_parts(
         transition = Transition(
             ts.obs, action, timestep.reward, timestep.terminated, timestep.final_obs
         )
-        buffer = replay.add(ts.replay, transition, hp.replay)
         beta = importance_exponent(hp, ts.step, config.total_steps)
-        batch = replay.sample(buffer, k_sample, config.batch_size, hp.replay, beta)
+        buffer, batch = replay.add_and_sample(
+            ts.replay, transition, k_sample, config.batch_size, hp.replay, beta
+        )
         learning = clock + 1 >= config.learning_starts
         agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
         buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)

@@ -179,8 +179,7 @@ def fper_step(
     state: replay.ReplayState, key: jax.Array, t: jax.Array, batch: int, hp: replay.ReplayHParams
 ) -> tuple[replay.ReplayState, jax.Array]:
     """add 1, sample ``batch``, update ``batch``; returns the new state and sum(td)."""
-    state = replay.add(state, step_transition(t), hp)
-    sample = replay.sample(state, key, batch, hp, BETA)
+    state, sample = replay.add_and_sample(state, step_transition(t), key, batch, hp, BETA)
     td = td_error(sample.items) * sample.weights
     state = replay.update(state, sample.indices, td, hp)
     return state, jnp.sum(td)

@@ -443,8 +443,7 @@ def part_programs(
     def replay_step(buffer, key, t, hp):
         obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
         item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-        buffer = replay.add(buffer, item, hp)
-        sample = replay.sample(buffer, key, BATCH, hp, 0.4)
+        buffer, sample = replay.add_and_sample(buffer, item, key, BATCH, hp, 0.4)
         td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
         return replay.update(buffer, sample.indices, td, hp, apply=True)
 

@@ -301,8 +301,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             key, k_sample = jax.random.split(key)
             obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
             item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-            buffer = replay.add(buffer, item, hp.replay)
-            sample = replay.sample(buffer, k_sample, BATCH, hp.replay, 0.4)
+            buffer, sample = replay.add_and_sample(buffer, item, k_sample, BATCH, hp.replay, 0.4)
             td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
             buffer = replay.update(buffer, sample.indices, td, hp.replay, apply=True)
             return (buffer, key, t + 1), None

@@ -24,8 +24,9 @@ makes it copy the whole array at every step (O(N): ~130 steps/s at N = 1e6 on a 
 reads the tree only in ops its returned indices depend on, so ``update(state, batch.indices,
 ...)`` stays in place whatever the caller computes delta from. A caller's own reads of the
 state (``state.count[indices]`` for a diagnostic) are safe after the last write of the step.
-Call ``add`` before ``sample`` in a step (Algorithm 1's order): a batch sampled before an ``add``
-and used after it makes XLA copy the tree and the items, since the add cannot depend on it.
+Call ``add`` before ``sample`` in a step (Algorithm 1's order), or ``add_and_sample`` (one
+kernel with ``kernels="pallas"``): a batch sampled before an ``add`` and used after it makes XLA
+copy the tree and the items, since the add cannot depend on it.
 
 Bad inputs (issue 20). The guards are traced ``jnp.where`` masks, so they hold under ``jit`` and
 ``vmap`` for every variant; finite, in-range inputs give the same bits as without them:
@@ -277,12 +278,7 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     Returns:
       The new state.
     """
-    # as a scatter would take them: the buffer's structure, dtypes and slot shapes
-    item_rows = jax.tree.map(
-        lambda buf, x: jnp.broadcast_to(jnp.asarray(x, buf.dtype), buf.shape[1:]),
-        state.items,
-        item,
-    )
+    item_rows = _item_rows(state, item)
     if state.layout.kernels == "pallas":
         return _add_in_kernel(state, item_rows, hp)
     full = state.size == state.capacity
@@ -301,6 +297,15 @@ def add(state: ReplayState, item: Any, hp: ReplayHParams) -> ReplayState:
     )
     return _write_slots(
         state, slot[None], state.max_priority[None], state.max_td_abs[None], hp, rows=rows
+    )
+
+
+def _item_rows(state: ReplayState, item: Any) -> Any:
+    """``item`` as a scatter would take it: the buffer's structure, dtypes and slot shapes."""
+    return jax.tree.map(
+        lambda buf, x: jnp.broadcast_to(jnp.asarray(x, buf.dtype), buf.shape[1:]),
+        state.items,
+        item,
     )
 
 
@@ -342,23 +347,31 @@ def _add_in_kernel(state: ReplayState, item_rows: Any, hp: ReplayHParams) -> Rep
             state.layout, arrays, fused_leaves, fused_rows, settings, counters, interpret=interpret
         )
 
-    arrays = (state.tree, state.priority, state.td_abs, state.count, state.inserted)
-    settings = (
+    arrays, written, counters = sum_tree.run_kernel(
+        kernel,
+        (state.tree, state.priority, state.td_abs, state.count, state.inserted),
+        tuple(leaves[i] for i in fused),
+        tuple(rows[i] for i in fused),
+        _add_settings(state, hp),
+        (state.cursor, state.size, state.pointer, state.added),
+    )
+    return _added(state, leaves, tree_def, fused, rows, arrays, written, counters)
+
+
+def _add_settings(state: ReplayState, hp: ReplayHParams) -> tuple[jax.Array, ...]:
+    """The add kernel's scalar settings (`replay_kernels.add_item`)."""
+    return (
         hp.lifetime_pointer,
         state.max_priority,
         state.max_td_abs,
         hp.alpha,
         hp.pointer_rule == POINTER_PRIORITY,
     )
-    counters = (state.cursor, state.size, state.pointer, state.added)
-    arrays, written, counters = sum_tree.run_kernel(
-        kernel,
-        arrays,
-        tuple(leaves[i] for i in fused),
-        tuple(rows[i] for i in fused),
-        settings,
-        counters,
-    )
+
+
+def _added(state, leaves, tree_def, fused, rows, arrays, written, counters) -> ReplayState:
+    """The state after the add kernel's outputs (`replay_kernels.add_item`), the item leaves
+    that the kernel does not write scattered at the new slot."""
     tree, priority, td_abs, count, inserted = arrays
     cursor, size, newest, added, pointer = counters
     items = _merged(
@@ -467,6 +480,63 @@ def _sample_in_kernel(
     )
     items = _merged(tree_def, len(leaves), fused, rows, lambda i: leaves[i][indices])
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
+
+
+def add_and_sample(
+    state: ReplayState,
+    item: Any,
+    key: jax.Array,
+    batch_size: int,
+    hp: ReplayHParams,
+    beta: ArrayLike,
+) -> tuple[ReplayState, Sample]:
+    """``add(state, item, hp)`` and then ``sample`` of the new state (a train step's two buffer
+    operations before learning, Algorithm 1's order): the same state and batch as the two
+    calls. With ``kernels="pallas"`` and at most 32 draws (`replay_kernels.WALK_BLOCK`) both
+    run as one kernel (`replay_kernels.add_and_sample`); otherwise as the two calls.
+
+    Returns:
+      The new state and the ``Sample`` (see ``add`` and ``sample``).
+    """
+    from fper_jax import replay_kernels
+
+    one_program = batch_size <= replay_kernels.WALK_BLOCK
+    if state.layout.kernels != "pallas" or not one_program:
+        state = add(state, item, hp)
+        return state, sample(state, key, batch_size, hp, beta)
+    k_prio, k_unif = jax.random.split(key)
+    size = jnp.minimum(state.size + 1, state.capacity)  # the size after the add
+    offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
+    uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(size, 1))
+    leaves, tree_def, fused = _kernel_leaves(state.items)
+    rows = jax.tree.leaves(_item_rows(state, item))
+
+    def kernel(arrays, fused_leaves, fused_rows, settings, counters, drawn, interpret):
+        return replay_kernels.add_and_sample(
+            state.layout,
+            arrays,
+            fused_leaves,
+            fused_rows,
+            settings,
+            counters,
+            *drawn,
+            interpret=interpret,
+        )
+
+    arrays, written, counters, (indices, probs, weights, sampled) = sum_tree.run_kernel(
+        kernel,
+        (state.tree, state.priority, state.td_abs, state.count, state.inserted),
+        tuple(leaves[i] for i in fused),
+        tuple(rows[i] for i in fused),
+        _add_settings(state, hp),
+        (state.cursor, state.size, state.pointer, state.added),
+        (offsets, uniform, (hp.prioritized, hp.combined, jnp.asarray(beta))),
+    )
+    state = _added(state, leaves, tree_def, fused, rows, arrays, written, counters)
+    items = _merged(
+        tree_def, len(leaves), fused, sampled, lambda i: jax.tree.leaves(state.items)[i][indices]
+    )
+    return state, Sample(indices=indices, items=items, probs=probs, weights=weights)
 
 
 def _last_valid_occurrence(indices: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -17,6 +17,10 @@ the tree, and the new cursor, size, newest slot, add count and pointer.
 the walk, the uniform draw where not prioritized, CER's newest slot as the last draw, the leaf
 reads, probabilities and weights, the guard against unfilled slots, and the item gathers.
 
+`add_and_sample`: `add_item` and then `sample_batch` of the new state in one program (at most
+`tree_walk.WALK_BLOCK` draws), a barrier between the add's stores and the walk: a train step's
+two operations before learning as one kernel.
+
 `update_priorities` (at most `tree_walk.WRITE_BLOCK` entries, one program; the buffer takes its
 other path for more):
 
@@ -44,6 +48,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 
 from fper_jax.replay.sum_tree import MIN, MIN_MASS, SUM, TD_ARGMIN, TreeLayout, max_mass
 from fper_jax.replay_kernels.tree_walk import (
@@ -229,8 +234,31 @@ def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capac
     outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each."""
     arrays = 5 + len(widths)
     entries_ref = refs[arrays]
-    tree_ref, *array_refs = refs[arrays + 1 : 2 * arrays + 1]
-    cursor_ref, size_ref, newest_ref, added_ref, pointer_ref = refs[2 * arrays + 1 :]
+    counters = _add(
+        entries_ref,
+        refs[arrays + 1 : 2 * arrays + 1],
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        interpret=interpret,
+        largest_mass=largest_mass,
+        capacity=capacity,
+        widths=widths,
+    )
+    for ref, value in zip(refs[2 * arrays + 1 :], counters, strict=True):
+        ref[...] = jnp.broadcast_to(value, (1,))
+
+
+def _add(
+    entries_ref, slot_refs, *, offsets, depth, branching, interpret, largest_mass, capacity, widths
+):
+    """The add's body, inside a kernel: writes the transition of ``entries_ref`` (`_add_kernel`)
+    into the slot arrays' refs ``slot_refs`` (tree, priority, td_abs, count, inserted, leaves).
+
+    Returns:
+      The new cursor, size, newest slot, add count and pointer, [] int32 each.
+    """
+    tree_ref, *array_refs = slot_refs
 
     def scalar(column):
         return entries_ref[0, column]
@@ -268,11 +296,33 @@ def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capac
         levels="barrier",
         interpret=interpret,
     )
-    cursor_ref[...] = jnp.broadcast_to(jnp.where(at_pointer, cursor, (cursor + 1) % capacity), (1,))
-    size_ref[...] = jnp.broadcast_to(jnp.minimum(size + 1, capacity), (1,))
-    newest_ref[...] = jnp.broadcast_to(slot, (1,))
-    added_ref[...] = jnp.broadcast_to(added + 1, (1,))
-    pointer_ref[...] = jnp.broadcast_to(jnp.max(root[TD_ARGMIN]).astype(jnp.int32), (1,))
+    return (
+        jnp.where(at_pointer, cursor, (cursor + 1) % capacity),
+        jnp.minimum(size + 1, capacity),
+        slot,
+        added + 1,
+        jnp.max(root[TD_ARGMIN]).astype(jnp.int32),
+    )
+
+
+def _add_entries(leaves, rows, settings, counters) -> jax.Array:
+    """`_add_kernel`'s entries [2, ADD_COLUMNS + sum(widths)] int32 (`add_item`'s arguments)."""
+    lifetime_pointer, max_priority, max_td_abs, alpha, by_priority = settings
+    cursor, size, pointer, added = counters
+    columns = [
+        (True, jnp.bool_),
+        (cursor, jnp.int32),
+        (size, jnp.int32),
+        (pointer, jnp.int32),
+        (added, jnp.int32),
+        (lifetime_pointer, jnp.bool_),
+        (max_priority, jnp.float32),
+        (max_td_abs, jnp.float32),
+        (alpha, jnp.float32),
+        (by_priority, jnp.bool_),
+        *((row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)),
+    ]
+    return jnp.pad(entry_columns(1, columns), ((0, 1), (0, 0)))
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
@@ -301,23 +351,7 @@ def add_item(
     Returns:
       The new arrays and leaves, and (cursor, size, newest, added, pointer), [] int32 each.
     """
-    lifetime_pointer, max_priority, max_td_abs, alpha, by_priority = settings
-    cursor, size, pointer, added = counters
-
-    columns = [
-        (True, jnp.bool_),
-        (cursor, jnp.int32),
-        (size, jnp.int32),
-        (pointer, jnp.int32),
-        (added, jnp.int32),
-        (lifetime_pointer, jnp.bool_),
-        (max_priority, jnp.float32),
-        (max_td_abs, jnp.float32),
-        (alpha, jnp.float32),
-        (by_priority, jnp.bool_),
-        *((row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)),
-    ]
-    entries = jnp.pad(entry_columns(1, columns), ((0, 1), (0, 0)))
+    entries = _add_entries(leaves, rows, settings, counters)
     widths, flat_leaves = flat_slots(leaves)
     tree, *slot_arrays = arrays
     slot_arrays = [tree, *(x[:, None] for x in slot_arrays), *flat_leaves]
@@ -363,17 +397,51 @@ def _sample_kernel(*refs, offsets, depth, branching, leaf_offset, batch, widths)
     arrays, as the draws: a program reads and stores its block's rows)."""
     leaves = len(widths)
     tree_ref, leaf_refs, draws_ref = refs[0], refs[1 : 1 + leaves], refs[1 + leaves]
-    indices_ref, probs_ref, weights_ref = refs[2 + leaves : 5 + leaves]
-    row_refs = refs[5 + leaves :]
+    outputs = refs[2 + leaves :]
+    size, newest = draws_ref[0, DRAW_SIZE], draws_ref[0, DRAW_NEWEST]  # row 0: a real draw
+    block = outputs[0].shape[0]
+    position = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)  # [block]
+    _sample(
+        tree_ref,
+        leaf_refs,
+        draws_ref,
+        outputs,
+        position,
+        size,
+        newest,
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        leaf_offset=leaf_offset,
+        batch=batch,
+    )
+
+
+def _sample(
+    tree_ref,
+    leaf_refs,
+    draws_ref,
+    outputs,
+    position,
+    size,
+    newest,
+    *,
+    offsets,
+    depth,
+    branching,
+    leaf_offset,
+    batch,
+):
+    """The sample's body, inside a kernel: the draws ``position`` [block] of ``draws_ref``
+    (`_sample_kernel`) from the buffer of ``size`` filled slots and ``newest`` slot ([] int32),
+    stored in ``outputs`` (indices, probs, weights, then each leaf's rows)."""
+    indices_ref, probs_ref, weights_ref, *row_refs = outputs
 
     def scalar(column):
         return draws_ref[0, column]  # row 0 is a real draw (B >= 1)
 
-    block = indices_ref.shape[0]
-    position = pl.program_id(0) * block + jnp.arange(block, dtype=jnp.int32)  # [block]
     prioritized = scalar(DRAW_PRIORITIZED) != 0
     combined = scalar(DRAW_COMBINED) != 0
-    size = scalar(DRAW_SIZE)
     total = tree_ref[0, SUM]
     # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
     # (arithmetic, not a select: Triton compiles a scalar ``where`` of two constants to the
@@ -383,7 +451,7 @@ def _sample_kernel(*refs, offsets, depth, branching, leaf_offset, batch, widths)
     targets = (position.astype(jnp.float32) + _as_float(draws_ref[position, DRAW_OFFSET])) * segment
     by_priority = walk(tree_ref, targets, offsets=offsets, depth=depth, branching=branching)
     indices = jnp.where(prioritized, by_priority, draws_ref[position, DRAW_UNIFORM])
-    indices = jnp.where(combined & (position == batch - 1), scalar(DRAW_NEWEST), indices)
+    indices = jnp.where(combined & (position == batch - 1), newest, indices)
     min_scaled = tree_ref[0, MIN]
     scaled = tree_ref[leaf_offset + indices, SUM]
     indices = tree_ref[leaf_offset + indices, TD_ARGMIN].astype(jnp.int32)
@@ -396,9 +464,26 @@ def _sample_kernel(*refs, offsets, depth, branching, leaf_offset, batch, widths)
     indices_ref[...] = indices
     probs_ref[...] = jnp.where(filled, probs, 0.0)
     weights_ref[...] = jnp.where(filled, weights, 0.0)
-    for leaf_ref, row_ref, width in zip(leaf_refs, row_refs, widths, strict=True):
-        for column in range(width):
+    for leaf_ref, row_ref in zip(leaf_refs, row_refs, strict=True):
+        for column in range(leaf_ref.shape[1]):
             row_ref[position, column] = leaf_ref[indices, column]
+
+
+def _draws(offset, uniform, settings, padded: int) -> jax.Array:
+    """`_sample_kernel`'s draws [padded, DRAW_COLUMNS] int32 (`sample_batch`'s arguments; the
+    padding rows are dropped)."""
+    prioritized, combined, newest, size, beta = settings
+    columns = [
+        (offset, jnp.float32),
+        (uniform, jnp.int32),
+        (prioritized, jnp.bool_),
+        (combined, jnp.bool_),
+        (newest, jnp.int32),
+        (size, jnp.int32),
+        (beta, jnp.float32),
+    ]
+    batch = offset.shape[0]
+    return jnp.pad(entry_columns(batch, columns), ((0, padded - batch), (0, 0)))
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
@@ -429,18 +514,7 @@ def sample_batch(
     batch = offset.shape[0]
     padded = _padded(batch)
     block = min(padded, WALK_BLOCK)
-    prioritized, combined, newest, size, beta = settings
-
-    columns = [
-        (offset, jnp.float32),
-        (uniform, jnp.int32),
-        (prioritized, jnp.bool_),
-        (combined, jnp.bool_),
-        (newest, jnp.int32),
-        (size, jnp.int32),
-        (beta, jnp.float32),
-    ]
-    draws = jnp.pad(entry_columns(batch, columns), ((0, padded - batch), (0, 0)))  # padding dropped
+    draws = _draws(offset, uniform, settings, padded)
     widths, flat = flat_slots(leaves)
     kernel = functools.partial(
         _sample_kernel,
@@ -475,3 +549,123 @@ def sample_batch(
     indices, probs, weights, *rows = (x[:batch] for x in outputs)
     rows = tuple(x.reshape(batch, *leaf.shape[1:]) for x, leaf in zip(rows, leaves, strict=True))
     return indices, probs, weights, rows
+
+
+def _add_sample_kernel(
+    *refs, offsets, depth, branching, interpret, largest_mass, capacity, leaf_offset, batch, widths
+):
+    """refs: `_add_kernel`'s inputs, then the draws [B_padded, DRAW_COLUMNS] int32; then
+    `_add_kernel`'s outputs, then `_sample_kernel`'s (one program: B_padded <= WALK_BLOCK)."""
+    arrays = 5 + len(widths)
+    entries_ref, draws_ref = refs[arrays], refs[arrays + 1]
+    slot_refs = refs[arrays + 2 : 2 * arrays + 2]
+    counter_refs = refs[2 * arrays + 2 : 2 * arrays + 7]
+    counters = _add(
+        entries_ref,
+        slot_refs,
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        interpret=interpret,
+        largest_mass=largest_mass,
+        capacity=capacity,
+        widths=widths,
+    )
+    for ref, value in zip(counter_refs, counters, strict=True):
+        ref[...] = jnp.broadcast_to(value, (1,))
+    if not interpret:
+        pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
+    _, size, newest, _, _ = counters
+    sample_outputs = refs[2 * arrays + 7 :]
+    position = jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32)
+    _sample(
+        slot_refs[0],
+        slot_refs[5:],
+        draws_ref,
+        sample_outputs,
+        position,
+        size,
+        newest,
+        offsets=offsets,
+        depth=depth,
+        branching=branching,
+        leaf_offset=leaf_offset,
+        batch=batch,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
+def add_and_sample(
+    tree_layout: TreeLayout,
+    arrays: tuple[jax.Array, ...],
+    leaves: tuple[jax.Array, ...],
+    rows: tuple[jax.Array, ...],
+    settings: tuple[jax.Array, ...],
+    counters: tuple[jax.Array, ...],
+    offset: jax.Array,
+    uniform: jax.Array,
+    sample_settings: tuple[jax.Array, ...],
+    interpret: bool = True,
+):
+    """`add_item` and then `sample_batch` of the new state, in one kernel (one program: at most
+    `tree_walk.WALK_BLOCK` draws); the same values as the two kernels one after the other.
+
+    Args:
+      tree_layout, arrays, leaves, rows, settings, counters: as `add_item`.
+      offset, uniform: [B] the sample's draws, as `sample_batch` (``uniform`` in
+        [0, max(size after the add, 1))).
+      sample_settings: [] scalars prioritized, combined (bool) and beta (float32).
+      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+
+    Returns:
+      `add_item`'s three outputs, then `sample_batch`'s four.
+    """
+    batch = offset.shape[0]
+    padded = _padded(batch)
+    if padded > WALK_BLOCK:
+        raise ValueError(f"add_and_sample takes at most {WALK_BLOCK} draws, got {batch}")
+    prioritized, combined, beta = sample_settings
+    entries = _add_entries(leaves, rows, settings, counters)
+    # newest and size: the add's, inside the kernel
+    draws = _draws(offset, uniform, (prioritized, combined, 0, 0, beta), padded)
+    widths, flat_leaves = flat_slots(leaves)
+    tree, *slot_arrays = arrays
+    slot_arrays = [tree, *(x[:, None] for x in slot_arrays), *flat_leaves]
+    kernel = functools.partial(
+        _add_sample_kernel,
+        **layout_statics(tree_layout),
+        interpret=interpret,
+        largest_mass=max_mass(tree_layout),
+        capacity=tree_layout.capacity,
+        leaf_offset=tree_layout.leaf_offset,
+        batch=batch,
+        widths=widths,
+    )
+    outputs = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
+        + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5
+        + [
+            jax.ShapeDtypeStruct((padded,), jnp.int32),
+            jax.ShapeDtypeStruct((padded,), jnp.float32),
+            jax.ShapeDtypeStruct((padded,), jnp.float32),
+            *(jax.ShapeDtypeStruct((padded, x.shape[1]), x.dtype) for x in flat_leaves),
+        ],
+        input_output_aliases={i: i for i in range(len(slot_arrays))},
+        interpret=interpret,
+        compiler_params=_TRITON,
+    )(*slot_arrays, entries, draws)
+    n = len(slot_arrays)
+    tree, priority, td_abs, count, inserted, *written = outputs[:n]
+    written = tuple(x.reshape(leaf.shape) for x, leaf in zip(written, leaves, strict=True))
+    new_counters = tuple(x[0] for x in outputs[n : n + 5])
+    indices, probs, weights, *sampled = (x[:batch] for x in outputs[n + 5 :])
+    sampled = tuple(
+        x.reshape(batch, *leaf.shape[1:]) for x, leaf in zip(sampled, leaves, strict=True)
+    )
+    return (
+        (tree, priority[:, 0], td_abs[:, 0], count[:, 0], inserted[:, 0]),
+        written,
+        new_counters,
+        (indices, probs, weights, sampled),
+    )

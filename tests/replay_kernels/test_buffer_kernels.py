@@ -15,7 +15,7 @@ from fper_jax.replay import sum_tree
 CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 4
 
 
-def run(kernels, capacity, batch_size, steps):
+def run(kernels, capacity, batch_size, steps, fused=False):
     # runs: FPER + lifetime pointer evicting by |delta| (the paper) and by priority, CER, and
     # uniform sampling
     hp = replay.make_hparams(
@@ -53,8 +53,11 @@ def run(kernels, capacity, batch_size, steps):
                 level=(obs[1] * 10).astype(jnp.int8),
                 image=obs[2],
             )
-            state = replay.add(state, item, hp)
-            batch = replay.sample(state, k_sample, batch_size, hp, 0.4)
+            if fused:  # one kernel with kernels="pallas" and B <= 32
+                state, batch = replay.add_and_sample(state, item, k_sample, batch_size, hp, 0.4)
+            else:
+                state = replay.add(state, item, hp)
+                batch = replay.sample(state, k_sample, batch_size, hp, 0.4)
             td = jax.random.normal(k_td, (batch_size,))
             td = td.at[0].set(jnp.where(jax.random.uniform(k_td) < 0.05, jnp.nan, td[0]))
             state = replay.update(state, batch.indices, td, hp)
@@ -72,9 +75,22 @@ def run(kernels, capacity, batch_size, steps):
     [(CAPACITY, BATCH, STEPS), (48, replay_kernels.WRITE_BLOCK + 3, 60)],
 )
 def test_pallas_buffer_samples_what_the_jax_buffer_samples(capacity, batch_size, steps):
-    (state_jax, batch_jax), (state_pallas, batch_pallas) = (
-        run(kernels, capacity, batch_size, steps) for kernels in ("jax", "pallas")
+    assert_same(run("jax", capacity, batch_size, steps), run("pallas", capacity, batch_size, steps))
+
+
+@pytest.mark.parametrize("batch_size", [BATCH, replay_kernels.WALK_BLOCK + 1])
+def test_add_and_sample_is_an_add_then_a_sample(batch_size):
+    """`replay.add_and_sample` on the Pallas path (one kernel for B <= 32; the two kernels
+    above that) against the pure-JAX buffer's add and then sample."""
+    steps = 200 if batch_size == BATCH else 40
+    assert_same(
+        run("jax", CAPACITY, batch_size, steps),
+        run("pallas", CAPACITY, batch_size, steps, fused=True),
     )
+
+
+def assert_same(jax_run, pallas_run):
+    (state_jax, batch_jax), (state_pallas, batch_pallas) = jax_run, pallas_run
     # probs divide by the root's sum, within rounding; the rest bit for bit
     np.testing.assert_allclose(batch_pallas.probs, batch_jax.probs, rtol=1e-5)
     batch_pallas, batch_jax = batch_pallas._replace(probs=0), batch_jax._replace(probs=0)

@@ -100,6 +100,23 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
             layout, tree, (obs, done), offset, uniform, settings, False
         )
 
+    def add_and_sample(tree, priority, td_abs, count, obs, done, offset, uniform):
+        arrays = (tree, priority, td_abs, count, count)
+        rows = (jnp.zeros((17,)), jnp.zeros((), bool))
+        settings = (True, 1.0, 1.0, 0.6, False)
+        return buffer_kernels.add_and_sample(
+            layout,
+            arrays,
+            (obs, done),
+            rows,
+            settings,
+            (3, 100, 0, 100),
+            offset,
+            uniform,
+            (True, True, 0.4),
+            False,
+        )
+
     four = (tree, slots, draws, draws)
     obs = jax.ShapeDtypeStruct((capacity, 17), jnp.float32)  # a width that is not a power of 2
     count = jax.ShapeDtypeStruct((capacity,), jnp.int32)
@@ -113,6 +130,7 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
         (update_priorities, (tree, priority, priority, count, slots, draws)),
         (add_item, (tree, priority, priority, count, obs, done)),
         (sample_batch, (tree, obs, done, draws, slots)),
+        (add_and_sample, (tree, priority, priority, count, obs, done, draws, slots)),
     ):
         traced = jax.jit(fn).trace(*args)
         assert constant_selects(traced.jaxpr.jaxpr) == [], fn.__name__
