@@ -226,13 +226,16 @@ def update_priorities(
 ) = range(10)
 ADD_COLUMNS = 10
 
+BOOKKEEPING = 5
+"""The add's slot arrays before the item leaves: tree, priority, td_abs, count, inserted."""
+
 
 def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capacity, widths):
     """refs: the inputs tree [size, 4], priority, td_abs [N, 1] float32, count, inserted
     [N, 1] int32 and the leaves [N, width] (aliased to the first outputs), the entries
     [2, ADD_COLUMNS + sum(widths)] int32 (row 0 the transition, row 1 padding); then the
     outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each."""
-    arrays = 5 + len(widths)
+    arrays = BOOKKEEPING + len(widths)
     entries_ref = refs[arrays]
     counters = _add(
         entries_ref,
@@ -556,7 +559,7 @@ def _add_sample_kernel(
 ):
     """refs: `_add_kernel`'s inputs, then the draws [B_padded, DRAW_COLUMNS] int32; then
     `_add_kernel`'s outputs, then `_sample_kernel`'s (one program: B_padded <= WALK_BLOCK)."""
-    arrays = 5 + len(widths)
+    arrays = BOOKKEEPING + len(widths)
     entries_ref, draws_ref = refs[arrays], refs[arrays + 1]
     slot_refs = refs[arrays + 2 : 2 * arrays + 2]
     counter_refs = refs[2 * arrays + 2 : 2 * arrays + 7]
@@ -580,7 +583,7 @@ def _add_sample_kernel(
     position = jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32)
     _sample(
         slot_refs[0],
-        slot_refs[5:],
+        slot_refs[BOOKKEEPING:],
         draws_ref,
         sample_outputs,
         position,
@@ -618,7 +621,8 @@ def add_and_sample(
       interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
 
     Returns:
-      `add_item`'s three outputs, then `sample_batch`'s four.
+      `add_item`'s three outputs (arrays, leaves, counters), then `sample_batch`'s four
+      (indices, probs, weights, rows) as one tuple.
     """
     batch = offset.shape[0]
     padded = _padded(batch)

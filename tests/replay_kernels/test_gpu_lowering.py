@@ -39,16 +39,23 @@ def constant_selects(jaxpr, in_kernel=False, constants=frozenset(), call=None) -
         inside = in_kernel or eqn.primitive.name == "pallas_call"
         if inside and eqn.primitive.name == "select_n" and all(map(constant, eqn.invars[1:])):
             found.append(call or str(eqn))
-        nested_jit = eqn.primitive.name in ("jit", "pjit")  # its name by jax version
+        name = eqn.primitive.name
+        # the operands a nested call binds its parameters to (a cond's after its index)
+        operands = eqn.invars[1:] if name == "cond" else eqn.invars
+        forwards = name == "cond" or name in CALLS
         for sub in jex_core.jaxprs_in_params(eqn.params):
             inner = getattr(sub, "jaxpr", sub)
-            # a nested jit's parameters bound to constants here
             passed = frozenset(
-                v for v, x in zip(inner.invars, eqn.invars, strict=False) if constant(x)
+                v for v, x in zip(inner.invars, operands, strict=False) if forwards and constant(x)
             )
-            line = f"{eqn.params.get('name')}{eqn.invars}" if nested_jit else call
-            found += constant_selects(inner, inside, passed if nested_jit else frozenset(), line)
+            line = f"{eqn.params.get('name', name)}{eqn.invars}" if forwards else call
+            found += constant_selects(inner, inside, passed, line)
     return found
+
+
+CALLS = ("jit", "pjit", "closed_call", "core_call", "checkpoint", "remat", "custom_jvp_call")
+"""Primitives whose sub-jaxpr takes the equation's operands as its parameters, one to one (the
+nested jit is ``pjit`` or ``jit`` by jax version)."""
 
 
 @pytest.mark.parametrize("capacity, branching", [(10_000, 8), (1_000_000, 8), (10_000, 32)])
@@ -209,8 +216,8 @@ def test_a_training_block_lowered_for_cuda_calls_the_kernels(run_width):
     states = jax.eval_shape(parts.init, keys, hps)
     on_gpu = parts.train_block.trace(states, hps).lower(lowering_platforms=("cuda",))
     on_cpu = parts.train_block.trace(states, hps).lower(lowering_platforms=("cpu",))
-    # the add's write, the sample's walk and the priority update's write
-    assert custom_calls(on_gpu).count(TRITON) == 3
+    # the add with the sample (one kernel at B = 32) and the priority update
+    assert custom_calls(on_gpu).count(TRITON) == 2
     assert TRITON not in custom_calls(on_cpu)
 
 
