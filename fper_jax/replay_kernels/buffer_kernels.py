@@ -328,6 +328,24 @@ def _add_entries(leaves, rows, settings, counters) -> jax.Array:
     return jnp.pad(entry_columns(1, columns), ((0, 1), (0, 0)))
 
 
+def _add_slot_arrays(arrays, leaves) -> tuple[tuple[int, ...], list[jax.Array]]:
+    """The add kernel's slot arrays (tree [size, 4], the rest as [N, width]) and the leaves'
+    widths, from `add_item`'s ``arrays`` and ``leaves``."""
+    widths, flat_leaves = flat_slots(leaves)
+    tree, *bookkeeping = arrays
+    return widths, [tree, *(x[:, None] for x in bookkeeping), *flat_leaves]
+
+
+def _add_results(outputs, leaves):
+    """`add_item`'s results from the add kernel's first outputs (the slot arrays, then the
+    five counters)."""
+    n = BOOKKEEPING + len(leaves)
+    tree, priority, td_abs, count, inserted, *written = outputs[:n]
+    written = tuple(x.reshape(leaf.shape) for x, leaf in zip(written, leaves, strict=True))
+    counters = tuple(x[0] for x in outputs[n : n + 5])
+    return (tree, priority[:, 0], td_abs[:, 0], count[:, 0], inserted[:, 0]), written, counters
+
+
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret"))
 def add_item(
     tree_layout: TreeLayout,
@@ -355,9 +373,7 @@ def add_item(
       The new arrays and leaves, and (cursor, size, newest, added, pointer), [] int32 each.
     """
     entries = _add_entries(leaves, rows, settings, counters)
-    widths, flat_leaves = flat_slots(leaves)
-    tree, *slot_arrays = arrays
-    slot_arrays = [tree, *(x[:, None] for x in slot_arrays), *flat_leaves]
+    widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(
         _add_kernel,
         **layout_statics(tree_layout),
@@ -374,10 +390,7 @@ def add_item(
         interpret=interpret,
         compiler_params=_TRITON,
     )(*slot_arrays, entries)
-    tree, priority, td_abs, count, inserted, *written = outputs[: len(slot_arrays)]
-    written = tuple(x.reshape(leaf.shape) for x, leaf in zip(written, leaves, strict=True))
-    counters = tuple(x[0] for x in outputs[len(slot_arrays) :])
-    return (tree, priority[:, 0], td_abs[:, 0], count[:, 0], inserted[:, 0]), written, counters
+    return _add_results(outputs, leaves)
 
 
 # a sample's columns (floats as bits)
@@ -533,12 +546,7 @@ def sample_batch(
     per_draw = pl.BlockSpec((block,), lambda i: (i,))
     outputs = pl.pallas_call(
         kernel,
-        out_shape=[
-            jax.ShapeDtypeStruct((padded,), jnp.int32),
-            jax.ShapeDtypeStruct((padded,), jnp.float32),
-            jax.ShapeDtypeStruct((padded,), jnp.float32),
-            *(jax.ShapeDtypeStruct((padded, x.shape[1]), x.dtype) for x in flat),
-        ],
+        out_shape=_sample_shapes(flat, padded),
         grid=(padded // block,),
         in_specs=[
             whole(tree.shape),
@@ -549,6 +557,21 @@ def sample_batch(
         interpret=interpret,
         compiler_params=_TRITON,
     )(tree, *flat, draws)
+    return _sample_results(outputs, leaves, batch)
+
+
+def _sample_shapes(flat_leaves, padded: int) -> list[jax.ShapeDtypeStruct]:
+    """The sample kernel's outputs: [padded] indices, probs and weights, each leaf's rows."""
+    return [
+        jax.ShapeDtypeStruct((padded,), jnp.int32),
+        jax.ShapeDtypeStruct((padded,), jnp.float32),
+        jax.ShapeDtypeStruct((padded,), jnp.float32),
+        *(jax.ShapeDtypeStruct((padded, x.shape[1]), x.dtype) for x in flat_leaves),
+    ]
+
+
+def _sample_results(outputs, leaves, batch: int):
+    """`sample_batch`'s results from the sample kernel's outputs (`_sample_shapes`)."""
     indices, probs, weights, *rows = (x[:batch] for x in outputs)
     rows = tuple(x.reshape(batch, *leaf.shape[1:]) for x, leaf in zip(rows, leaves, strict=True))
     return indices, probs, weights, rows
@@ -632,9 +655,7 @@ def add_and_sample(
     entries = _add_entries(leaves, rows, settings, counters)
     # newest and size: the add's, inside the kernel
     draws = _draws(offset, uniform, (prioritized, combined, 0, 0, beta), padded)
-    widths, flat_leaves = flat_slots(leaves)
-    tree, *slot_arrays = arrays
-    slot_arrays = [tree, *(x[:, None] for x in slot_arrays), *flat_leaves]
+    widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(
         _add_sample_kernel,
         **layout_statics(tree_layout),
@@ -649,27 +670,10 @@ def add_and_sample(
         kernel,
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
         + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5
-        + [
-            jax.ShapeDtypeStruct((padded,), jnp.int32),
-            jax.ShapeDtypeStruct((padded,), jnp.float32),
-            jax.ShapeDtypeStruct((padded,), jnp.float32),
-            *(jax.ShapeDtypeStruct((padded, x.shape[1]), x.dtype) for x in flat_leaves),
-        ],
+        + _sample_shapes(slot_arrays[BOOKKEEPING:], padded),
         input_output_aliases={i: i for i in range(len(slot_arrays))},
         interpret=interpret,
         compiler_params=_TRITON,
     )(*slot_arrays, entries, draws)
-    n = len(slot_arrays)
-    tree, priority, td_abs, count, inserted, *written = outputs[:n]
-    written = tuple(x.reshape(leaf.shape) for x, leaf in zip(written, leaves, strict=True))
-    new_counters = tuple(x[0] for x in outputs[n : n + 5])
-    indices, probs, weights, *sampled = (x[:batch] for x in outputs[n + 5 :])
-    sampled = tuple(
-        x.reshape(batch, *leaf.shape[1:]) for x, leaf in zip(sampled, leaves, strict=True)
-    )
-    return (
-        (tree, priority[:, 0], td_abs[:, 0], count[:, 0], inserted[:, 0]),
-        written,
-        new_counters,
-        (indices, probs, weights, sampled),
-    )
+    n = len(slot_arrays) + 5
+    return (*_add_results(outputs[:n], leaves), _sample_results(outputs[n:], leaves, batch))
