@@ -348,24 +348,27 @@ def _add_in_kernel(state: ReplayState, item_rows: Any, hp: ReplayHParams) -> Rep
         )
 
     arrays, written, counters = sum_tree.run_kernel(
-        kernel,
-        (state.tree, state.priority, state.td_abs, state.count, state.inserted),
-        tuple(leaves[i] for i in fused),
-        tuple(rows[i] for i in fused),
-        _add_settings(state, hp),
-        (state.cursor, state.size, state.pointer, state.added),
+        kernel, *_add_operands(state, hp, leaves, rows, fused)
     )
     return _added(state, leaves, tree_def, fused, rows, arrays, written, counters)
 
 
-def _add_settings(state: ReplayState, hp: ReplayHParams) -> tuple[jax.Array, ...]:
-    """The add kernel's scalar settings (`replay_kernels.add_item`)."""
-    return (
+def _add_operands(state: ReplayState, hp: ReplayHParams, leaves, rows, fused) -> tuple:
+    """The add kernel's operands (`replay_kernels.add_item`: arrays, the kernel's leaves and
+    their new rows, settings, counters) for ``rows`` of the item leaves ``leaves``."""
+    settings = (
         hp.lifetime_pointer,
         state.max_priority,
         state.max_td_abs,
         hp.alpha,
         hp.pointer_rule == POINTER_PRIORITY,
+    )
+    return (
+        (state.tree, state.priority, state.td_abs, state.count, state.inserted),
+        tuple(leaves[i] for i in fused),
+        tuple(rows[i] for i in fused),
+        settings,
+        (state.cursor, state.size, state.pointer, state.added),
     )
 
 
@@ -422,19 +425,15 @@ def sample(
     Returns:
       ``Sample`` with [B] indices, probs, weights and the gathered items.
     """
-    k_prio, k_unif = jax.random.split(key)
+    offsets, uniform = _draws(key, batch_size, state.size)
     if state.layout.kernels == "pallas":
-        offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
-        uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
         return _sample_in_kernel(state, offsets, uniform, hp, beta)
     total = sum_tree.root(state.tree)[sum_tree.SUM]
     # CER's last draw is the newest slot, so the other B - 1 draws split the whole mass
     strata = jnp.where(hp.combined, max(batch_size - 1, 1), batch_size)
     segment = total / strata
-    offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
     targets = (jnp.arange(batch_size, dtype=jnp.float32) + offsets) * segment
     by_priority = sum_tree.find_prefix_sum(state.tree, state.layout, targets)
-    uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(state.size, 1))
     indices = jnp.where(hp.prioritized, by_priority, uniform).astype(jnp.int32)
     indices = indices.at[-1].set(jnp.where(hp.combined, state.newest, indices[-1]))
     # One gather of the root and the sampled leaves, and the indices read back from it (a
@@ -458,6 +457,14 @@ def sample(
     weights = jnp.where(filled, weights, 0.0)
     items = jax.tree.map(lambda buf: buf[indices], state.items)
     return Sample(indices=indices, items=items, probs=probs, weights=weights)
+
+
+def _draws(key: jax.Array, batch_size: int, size: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`sample`'s random draws from ``key``: [B] float32 offsets in [0, 1), each draw's place in
+    its stratum, and [B] int32 uniform slots in [0, max(size, 1))."""
+    k_prio, k_unif = jax.random.split(key)
+    offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
+    return offsets, jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(size, 1))
 
 
 def _sample_in_kernel(
@@ -504,10 +511,8 @@ def add_and_sample(
     if state.layout.kernels != "pallas" or not one_program:
         state = add(state, item, hp)
         return state, sample(state, key, batch_size, hp, beta)
-    k_prio, k_unif = jax.random.split(key)
-    size = jnp.minimum(state.size + 1, state.capacity)  # the size after the add
-    offsets = jax.random.uniform(k_prio, (batch_size,), jnp.float32)
-    uniform = jax.random.randint(k_unif, (batch_size,), 0, jnp.maximum(size, 1))
+    # `sample`'s draws on the state after the add (one more filled slot, up to the capacity)
+    offsets, uniform = _draws(key, batch_size, jnp.minimum(state.size + 1, state.capacity))
     leaves, tree_def, fused = _kernel_leaves(state.items)
     rows = jax.tree.leaves(_item_rows(state, item))
 
@@ -525,17 +530,12 @@ def add_and_sample(
 
     arrays, written, counters, (indices, probs, weights, sampled) = sum_tree.run_kernel(
         kernel,
-        (state.tree, state.priority, state.td_abs, state.count, state.inserted),
-        tuple(leaves[i] for i in fused),
-        tuple(rows[i] for i in fused),
-        _add_settings(state, hp),
-        (state.cursor, state.size, state.pointer, state.added),
+        *_add_operands(state, hp, leaves, rows, fused),
         (offsets, uniform, (hp.prioritized, hp.combined, jnp.asarray(beta))),
     )
     state = _added(state, leaves, tree_def, fused, rows, arrays, written, counters)
-    items = _merged(
-        tree_def, len(leaves), fused, sampled, lambda i: jax.tree.leaves(state.items)[i][indices]
-    )
+    added_leaves = jax.tree.leaves(state.items)
+    items = _merged(tree_def, len(leaves), fused, sampled, lambda i: added_leaves[i][indices])
     return state, Sample(indices=indices, items=items, probs=probs, weights=weights)
 
 

@@ -86,7 +86,6 @@ def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, larg
     [1] int32."""
     entries_ref = refs[4]
     tree_ref, priority_ref, td_abs_ref, count_ref = refs[5:9]
-    max_priority_ref, max_td_abs_ref, nonfinite_ref, pointer_ref = refs[9:]
 
     def scalar(column):
         return entries_ref[0, column]  # row 0 is a real entry (B >= 1)
@@ -128,11 +127,9 @@ def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, larg
     bad = jnp.sum((apply & ~finite).astype(jnp.int32))
     old_bad = scalar(NONFINITE)
     nonfinite = old_bad + jnp.minimum(bad, _INT32_MAX - old_bad)  # saturating, no select
-    max_priority_ref[...] = jnp.broadcast_to(max_priority, (1,))
-    max_td_abs_ref[...] = jnp.broadcast_to(max_td_abs, (1,))
-    nonfinite_ref[...] = jnp.broadcast_to(nonfinite, (1,))
     # every lane holds the root (all B entries descend to it)
-    pointer_ref[...] = jnp.broadcast_to(jnp.max(root[TD_ARGMIN]).astype(jnp.int32), (1,))
+    pointer = jnp.max(root[TD_ARGMIN]).astype(jnp.int32)
+    _store_scalars(refs[9:], (max_priority, max_td_abs, nonfinite, pointer))
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))
@@ -230,26 +227,32 @@ BOOKKEEPING = 5
 """The add's slot arrays before the item leaves: tree, priority, td_abs, count, inserted."""
 
 
-def _add_kernel(*refs, offsets, depth, branching, interpret, largest_mass, capacity, widths):
+def _add_kernel(*refs, **statics):
     """refs: the inputs tree [size, 4], priority, td_abs [N, 1] float32, count, inserted
     [N, 1] int32 and the leaves [N, width] (aliased to the first outputs), the entries
     [2, ADD_COLUMNS + sum(widths)] int32 (row 0 the transition, row 1 padding); then the
-    outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each."""
-    arrays = BOOKKEEPING + len(widths)
-    entries_ref = refs[arrays]
-    counters = _add(
-        entries_ref,
-        refs[arrays + 1 : 2 * arrays + 1],
-        offsets=offsets,
-        depth=depth,
-        branching=branching,
+    outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each.
+    ``statics``: `_add_statics`."""
+    arrays = BOOKKEEPING + len(statics["widths"])
+    counters = _add(refs[arrays], refs[arrays + 1 : 2 * arrays + 1], **statics)
+    _store_scalars(refs[2 * arrays + 1 :], counters)
+
+
+def _store_scalars(refs, values) -> None:
+    """Each [] value into its [1] output ref."""
+    for ref, value in zip(refs, values, strict=True):
+        ref[...] = jnp.broadcast_to(value, (1,))
+
+
+def _add_statics(tree_layout: TreeLayout, widths: tuple[int, ...], interpret: bool) -> dict:
+    """The add's static arguments (`_add`)."""
+    return dict(
+        **layout_statics(tree_layout),
         interpret=interpret,
-        largest_mass=largest_mass,
-        capacity=capacity,
+        largest_mass=max_mass(tree_layout),
+        capacity=tree_layout.capacity,
         widths=widths,
     )
-    for ref, value in zip(refs[2 * arrays + 1 :], counters, strict=True):
-        ref[...] = jnp.broadcast_to(value, (1,))
 
 
 def _add(
@@ -374,14 +377,7 @@ def add_item(
     """
     entries = _add_entries(leaves, rows, settings, counters)
     widths, slot_arrays = _add_slot_arrays(arrays, leaves)
-    kernel = functools.partial(
-        _add_kernel,
-        **layout_statics(tree_layout),
-        interpret=interpret,
-        largest_mass=max_mass(tree_layout),
-        capacity=tree_layout.capacity,
-        widths=widths,
-    )
+    kernel = functools.partial(_add_kernel, **_add_statics(tree_layout, widths, interpret))
     outputs = pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
@@ -577,44 +573,30 @@ def _sample_results(outputs, leaves, batch: int):
     return indices, probs, weights, rows
 
 
-def _add_sample_kernel(
-    *refs, offsets, depth, branching, interpret, largest_mass, capacity, leaf_offset, batch, widths
-):
+def _add_sample_kernel(*refs, leaf_offset, batch, **statics):
     """refs: `_add_kernel`'s inputs, then the draws [B_padded, DRAW_COLUMNS] int32; then
-    `_add_kernel`'s outputs, then `_sample_kernel`'s (one program: B_padded <= WALK_BLOCK)."""
-    arrays = BOOKKEEPING + len(widths)
+    `_add_kernel`'s outputs, then `_sample_kernel`'s (one program: B_padded <= WALK_BLOCK).
+    ``statics``: `_add_statics`."""
+    arrays = BOOKKEEPING + len(statics["widths"])
     entries_ref, draws_ref = refs[arrays], refs[arrays + 1]
     slot_refs = refs[arrays + 2 : 2 * arrays + 2]
-    counter_refs = refs[2 * arrays + 2 : 2 * arrays + 7]
-    counters = _add(
-        entries_ref,
-        slot_refs,
-        offsets=offsets,
-        depth=depth,
-        branching=branching,
-        interpret=interpret,
-        largest_mass=largest_mass,
-        capacity=capacity,
-        widths=widths,
-    )
-    for ref, value in zip(counter_refs, counters, strict=True):
-        ref[...] = jnp.broadcast_to(value, (1,))
-    if not interpret:
+    counters = _add(entries_ref, slot_refs, **statics)
+    _store_scalars(refs[2 * arrays + 2 : 2 * arrays + 7], counters)
+    if not statics["interpret"]:
         pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
     _, size, newest, _, _ = counters
     sample_outputs = refs[2 * arrays + 7 :]
-    position = jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32)
     _sample(
         slot_refs[0],
         slot_refs[BOOKKEEPING:],
         draws_ref,
         sample_outputs,
-        position,
+        jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32),
         size,
         newest,
-        offsets=offsets,
-        depth=depth,
-        branching=branching,
+        offsets=statics["offsets"],
+        depth=statics["depth"],
+        branching=statics["branching"],
         leaf_offset=leaf_offset,
         batch=batch,
     )
@@ -658,13 +640,9 @@ def add_and_sample(
     widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(
         _add_sample_kernel,
-        **layout_statics(tree_layout),
-        interpret=interpret,
-        largest_mass=max_mass(tree_layout),
-        capacity=tree_layout.capacity,
+        **_add_statics(tree_layout, widths, interpret),
         leaf_offset=tree_layout.leaf_offset,
         batch=batch,
-        widths=widths,
     )
     outputs = pl.pallas_call(
         kernel,
