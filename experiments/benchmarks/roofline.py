@@ -185,7 +185,8 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
-    """``--target-copy`` and ``--online-forward`` (see `use_dqn_paths`)."""
+    """``--target-copy``, ``--online-forward``, ``--flat-optimizer`` and ``--td-gather`` (see
+    `use_dqn_paths`)."""
     parser.add_argument(
         "--target-copy",
         choices=("branch", "select"),
@@ -672,8 +673,7 @@ def main(argv: list[str] | None = None) -> None:
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
         f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; TD gather: "
-        f"{args.td_gather}; replay kernels: "
-        f"{args.replay_kernels}"
+        f"{args.td_gather}; replay kernels: {args.replay_kernels}"
     )
     hand_by_setting = {
         "old": by_hand("select", "always"),

@@ -469,7 +469,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--quick", action="store_true", help="short timings, small R: a smoke run on a small CPU"
     )
-    roofline.add_dqn_path_args(p)  # --target-copy, --online-forward: before/after
+    roofline.add_dqn_path_args(p)  # the DQN paths to compare (roofline.use_dqn_paths)
     p.add_argument(
         "--replay-kernels",
         default="jax",
