@@ -133,6 +133,7 @@ def use_dqn_paths(
     online_forward: str = "when-double",
     flat_optimizer: bool = False,
     td_gather: str = "index",
+    joint_forward: str = "auto",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -147,7 +148,16 @@ def use_dqn_paths(
     as one vector) instead of one per parameter array. ``td_gather``: ``index`` (the
     library's ``q_tm1[a_tm1]`` in `losses.dqn_td_error`, whose gradient is a scatter) or
     ``where``: the same value as a masked sum over the actions (an elementwise gradient).
+    ``joint_forward``: ``auto`` (the library's default: on a GPU, one online forward of s_{t-1}
+    and s_t up to `dueling_dqn.JOINT_FORWARD_MAX_RUNS` runs), ``off`` or ``on`` (at any width);
+    an ``online_forward`` other than ``when-double`` (a setting of the two forwards) turns it
+    off.
     """
+    dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
+        "auto": JOINT_FORWARD_DEFAULT,
+        "off": 0,
+        "on": 1 << 30,
+    }[joint_forward if online_forward == "when-double" else "off"]
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -175,6 +185,9 @@ def use_dqn_paths(
         dueling_dqn.computed_where_any = agent_base.computed_where_any
 
 
+JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
+
+
 def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, double):
     """`losses.dqn_td_error` with Q(s_{t-1}, a_{t-1}) read as a masked sum over the actions
     (exact: one term), so its gradient is elementwise instead of a scatter."""
@@ -185,8 +198,8 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
-    """``--target-copy``, ``--online-forward``, ``--flat-optimizer`` and ``--td-gather`` (see
-    `use_dqn_paths`)."""
+    """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather`` and
+    ``--joint-forward`` (see `use_dqn_paths`)."""
     parser.add_argument(
         "--target-copy",
         choices=("branch", "select"),
@@ -203,6 +216,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "--flat-optimizer",
         action="store_true",
         help="DQN optimizer on one flat vector of all parameters (optax.flatten), not per leaf",
+    )
+    parser.add_argument(
+        "--joint-forward",
+        choices=("auto", "off", "on"),
+        default="auto",
+        help="DQN online forwards on s_{t-1} and s_t as one: the library's width rule, never, "
+        "or at any width",
     )
     parser.add_argument(
         "--td-gather",
@@ -539,7 +559,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool, str],
+    paths: tuple[str, str, bool, str, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:
@@ -665,7 +685,13 @@ def main(argv: list[str] | None = None) -> None:
                     + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
                 )
         return
-    use_dqn_paths(args.target_copy, args.online_forward, args.flat_optimizer, args.td_gather)
+    use_dqn_paths(
+        args.target_copy,
+        args.online_forward,
+        args.flat_optimizer,
+        args.td_gather,
+        args.joint_forward,
+    )
     print("# Roofline of the CartPole DQN train step\n")
     for line in benchtools.machine_lines():
         print(line)
@@ -673,7 +699,8 @@ def main(argv: list[str] | None = None) -> None:
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
         f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
         f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; TD gather: "
-        f"{args.td_gather}; replay kernels: {args.replay_kernels}"
+        f"{args.td_gather}; joint forward: {args.joint_forward}; replay kernels: "
+        f"{args.replay_kernels}"
     )
     hand_by_setting = {
         "old": by_hand("select", "always"),
@@ -691,7 +718,13 @@ def main(argv: list[str] | None = None) -> None:
         result = analyse_width(
             runs,
             args.chunk,
-            (args.target_copy, args.online_forward, args.flat_optimizer, args.td_gather),
+            (
+                args.target_copy,
+                args.online_forward,
+                args.flat_optimizer,
+                args.td_gather,
+                args.joint_forward,
+            ),
             args.hlo_dir,
             args.replay_kernels,
         )

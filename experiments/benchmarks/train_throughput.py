@@ -478,7 +478,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     args = p.parse_args(argv)
     roofline.use_dqn_paths(
-        args.target_copy, args.online_forward, args.flat_optimizer, args.td_gather
+        args.target_copy,
+        args.online_forward,
+        args.flat_optimizer,
+        args.td_gather,
+        args.joint_forward,
     )
     on_cpu = jax.default_backend() == "cpu"
     if args.quick:
@@ -517,7 +521,7 @@ def main(argv: list[str] | None = None) -> None:
         f"repeats {args.repeats} (MJX {args.mjx_repeats}), CartPole {args.chunk} / HalfCheetah "
         f"{args.cheetah_steps} steps per call; DQN target copy {args.target_copy}, online "
         f"forward on s_t {args.online_forward}, flat optimizer {args.flat_optimizer}, TD "
-        f"gather {args.td_gather}\n",
+        f"gather {args.td_gather}, joint forward {args.joint_forward}\n",
         flush=True,
     )
 

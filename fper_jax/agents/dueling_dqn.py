@@ -62,6 +62,11 @@ def linear_epsilon(
     return eps_start + fraction * (eps_end - eps_start)
 
 
+JOINT_FORWARD_MAX_RUNS = 8
+"""The widest vmap of runs (per device) that `make_agent`'s ``joint_forward`` defaults to on a
+GPU (measured in experiments/benchmarks/RESULTS.md: a gain at few runs, a loss from 64)."""
+
+
 def make_agent(
     obs_shape: Sequence[int],
     num_actions: int,
@@ -71,6 +76,7 @@ def make_agent(
     optimizer: str = TrainConfig.optimizer,
     huber_delta: float | None = None,
     axis_name: str | None = None,
+    joint_forward: bool | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -85,8 +91,18 @@ def make_agent(
       axis_name: the name of the ``vmap`` over runs that ``learn`` is called under, if any: the
         target copy then runs only on updates where some run of the batch is due
         (`base.copy_when_due`), not as a select of both networks at every update, and the
-        online net's forward pass on s_t only where some run uses Double DQN
-        (`base.computed_where_any`).
+        online net's forward pass on s_t (without ``joint_forward``) only where some run uses
+        Double DQN (`base.computed_where_any`).
+      joint_forward: the online net's forward passes on s_{t-1} (the loss's) and on s_t
+        (Double DQN's argmax) as one forward of the 2B states, with no conditional around the
+        s_t half: fewer kernels (and, where some run is Double DQN, one read of the weights
+        fewer), but B more rows in the loss's forward and backward (the s_t half's gradient
+        is zero), also where no run needs them. That pays where kernels, not bytes, bound
+        the step: few runs. None (default): on
+        where the backend is not the CPU and ``learn`` runs under the named vmap
+        ``axis_name`` of at most `JOINT_FORWARD_MAX_RUNS` runs; off on the CPU, where two
+        forwards keep earlier results bit-equal (XLA:CPU rounds a row of a 2B-row matmul
+        apart from the same row of a B-row one). The results differ only by that rounding.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -106,6 +122,14 @@ def make_agent(
     make_optimizer(optimizer, 1e-3)  # validates the name before anything is traced
 
     network = DuelingQNetwork(torso=torso, num_actions=num_actions, obs_ndim=len(obs_shape))
+
+    def use_joint_forward() -> bool:
+        """``joint_forward``, or its default (inside ``learn``: the vmap's width is known)."""
+        if joint_forward is not None:
+            return joint_forward
+        if jax.default_backend() == "cpu" or axis_name is None:
+            return False
+        return jax.lax.axis_size(axis_name) <= JOINT_FORWARD_MAX_RUNS
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
         batch_shape_of(obs_example, obs_shape)
@@ -137,7 +161,12 @@ def make_agent(
         return jnp.where(take_random, random_action, greedy)
 
     def loss_fn(params, batch: Transition, weights, q_t_target, q_t_online, hp: AgentHParams):
-        q_tm1 = network.apply(params, batch.obs)
+        if q_t_online is None:  # joint_forward: Q(s_t, ·) from the same forward, no gradient
+            both = network.apply(params, jnp.concatenate([batch.obs, batch.next_obs]))
+            q_tm1, q_t_online = jnp.split(both, 2)
+            q_t_online = jax.lax.stop_gradient(q_t_online)
+        else:
+            q_tm1 = network.apply(params, batch.obs)
         td_error = jax.vmap(dqn_td_error, in_axes=(0, 0, 0, 0, 0, 0, None))(
             q_tm1,
             batch.action,
@@ -156,10 +185,15 @@ def make_agent(
         chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
         tx = make_optimizer(optimizer, hp.lr)
         # The bootstrap side of Eq. (8) carries no gradient: computed outside the loss, and the
-        # online net's Q(s_t, ·) only where some run of the batch uses Double DQN's argmax.
+        # online net's Q(s_t, ·) in the loss's forward (joint_forward, cut off there) or only
+        # where some run of the batch uses Double DQN's argmax.
         q_t_target = network.apply(state.target_params, batch.next_obs)
-        q_t_online = computed_where_any(
-            hp.double, lambda: network.apply(state.params, batch.next_obs), axis_name
+        q_t_online = (
+            None
+            if use_joint_forward()
+            else computed_where_any(
+                hp.double, lambda: network.apply(state.params, batch.next_obs), axis_name
+            )
         )
         params, opt_state, loss, (td_error, q_taken) = loss_step(
             tx,

@@ -82,9 +82,14 @@ def test_copy_when_due_unbatched_takes_the_branch_it_says():
     np.testing.assert_array_equal(copy(jnp.bool_(False), source, current)["w"], [7, 7, 7])
 
 
-def hlo_of_vmapped_learn(axis_name):
+def hlo_of_vmapped_learn(axis_name, joint_forward=False):
     agent = dueling_dqn.make_agent(
-        OBS_SHAPE, 2, torso=(16, 8), target_period=PERIOD, axis_name=axis_name
+        OBS_SHAPE,
+        2,
+        torso=(16, 8),
+        target_period=PERIOD,
+        axis_name=axis_name,
+        joint_forward=joint_forward,
     )
     states, hps, batches = stacked_states(agent, 4, [0, 0, 0, 0])
     learn = jax.jit(jax.vmap(agent.learn, axis_name=axis_name))
@@ -137,12 +142,19 @@ def test_sweep_target_equals_online_at_due_updates_and_holds_otherwise(run_width
     assert copies == 3  # updates 3, 6 and 9 of the 10 done by step 12
 
 
+@pytest.mark.parametrize("joint_forward", [False, True])
 @pytest.mark.parametrize("doubles", [(True, False, True), (False, False, False)])
-def test_double_dqn_branch_gives_equation_8_per_run_under_a_named_vmap(doubles):
+def test_double_dqn_branch_gives_equation_8_per_run_under_a_named_vmap(doubles, joint_forward):
     """The online forward pass on s_t runs only where some run of the batch is Double DQN
-    (`base.computed_where_any`); each run's δ is still its own Eq. (8), plain or Double."""
+    (`base.computed_where_any`), or with s_{t-1}'s as one forward (``joint_forward``); each
+    run's δ is still its own Eq. (8), plain or Double."""
     agent = dueling_dqn.make_agent(
-        OBS_SHAPE, 2, torso=(16, 8), target_period=PERIOD, axis_name=AXIS
+        OBS_SHAPE,
+        2,
+        torso=(16, 8),
+        target_period=PERIOD,
+        axis_name=AXIS,
+        joint_forward=joint_forward,
     )
     n_runs = len(doubles)
     states, hps, batches = stacked_states(agent, n_runs, [0] * n_runs)
@@ -174,3 +186,60 @@ def test_double_dqn_branch_gives_equation_8_per_run_under_a_named_vmap(doubles):
 def test_no_double_run_skips_the_online_forward_on_s_t():
     # Two conditionals under the named vmap: the target copy and the Double DQN forward.
     assert hlo_of_vmapped_learn(AXIS).count(" conditional(") == 2
+    # With the joint forward, Q(s_t, ·) comes from the loss's forward: the copy's only.
+    assert hlo_of_vmapped_learn(AXIS, joint_forward=True).count(" conditional(") == 1
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_joint_forward_learns_as_two_forwards_within_rounding(double):
+    """The joint forward of s_{t-1} and s_t gives the same update as the two forwards (the
+    s_t half carries no gradient): δ, loss and new parameters equal within float32 rounding,
+    since the two programs round the same sums in another order."""
+    results = []
+    for joint in (False, True):
+        agent = dueling_dqn.make_agent(
+            OBS_SHAPE, 2, torso=(32, 16), target_period=PERIOD, joint_forward=joint
+        )
+        states, hps, batches = stacked_states(agent, 2, [0, 0])
+        hps = hps.replace(double=jnp.full(2, double))
+        results.append(jax.jit(jax.vmap(agent.learn))(states, batches, jnp.ones((2, BATCH)), hps))
+    (state_a, td_a, info_a), (state_b, td_b, info_b) = results
+    np.testing.assert_allclose(td_a, td_b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(info_a["loss/critic"], info_b["loss/critic"], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(state_a.params), jax.tree.leaves(state_b.params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # the update moved the parameters (so equal results are not two no-ops)
+    before = jax.tree.leaves(states.params)
+    after = jax.tree.leaves(state_b.params)
+    assert any(not np.allclose(a, b) for a, b in zip(after, before, strict=True))
+
+
+def test_joint_forward_defaults_off_on_the_cpu():
+    """Unless asked, the CPU keeps the two forwards (bit-equal to earlier results)."""
+    assert jax.default_backend() == "cpu"
+    hlo = hlo_of_vmapped_learn(AXIS, joint_forward=None)
+    assert hlo.count(" conditional(") == 2
+
+
+@pytest.mark.parametrize(
+    "runs, axis_name, joint",
+    [
+        (dueling_dqn.JOINT_FORWARD_MAX_RUNS, AXIS, True),
+        (dueling_dqn.JOINT_FORWARD_MAX_RUNS + 1, AXIS, False),
+        (1, AXIS, True),
+        (2, None, False),  # an unnamed vmap: its width is unknown, so two forwards
+    ],
+)
+def test_joint_forward_default_on_a_gpu_follows_the_vmap_width(monkeypatch, runs, axis_name, joint):
+    """On a GPU backend the default is the joint forward up to `JOINT_FORWARD_MAX_RUNS` runs
+    of the named vmap (one conditional fewer: no Double DQN branch), two forwards above."""
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    # widths unlike 2B = 16, so that only the joint batch has the shape [runs, 16, 4]
+    agent = dueling_dqn.make_agent(
+        OBS_SHAPE, 2, torso=(24, 12), target_period=PERIOD, axis_name=axis_name
+    )
+    states, hps, batches = stacked_states(agent, runs, [0] * runs)
+    learn = jax.jit(jax.vmap(agent.learn, axis_name=axis_name))
+    jaxpr = str(jax.make_jaxpr(learn)(states, batches, jnp.ones((runs, BATCH)), hps))
+    # the joint forward's batch: a [2B, 4] concatenation of s_{t-1} and s_t, per run
+    assert (f"f32[{runs},{2 * BATCH},4]" in jaxpr) == joint
