@@ -1,0 +1,104 @@
+"""The fused dense-layer RMSprop step (`agents.dense_rmsprop`) against optax's RMSprop of the
+same gradient (the agents' optimizer, `base.make_optimizer`), one run and vmapped runs, over
+several steps; its checks; and that it lowers for a GPU to one Triton kernel."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax.agents import dense_rmsprop
+from fper_jax.agents.base import make_optimizer, optimizer_step
+
+
+def layer(key, batch=32, fan_in=128, fan_out=64):
+    k_x, k_dz, k_w = jax.random.split(key, 3)
+    x = jax.nn.relu(jax.random.normal(k_x, (batch, fan_in)))
+    dz = jax.random.normal(k_dz, (batch, fan_out)) * 1e-2
+    weight = jax.random.normal(k_w, (fan_in, fan_out)) * 0.1
+    return x, dz, weight
+
+
+def optax_steps(x_steps, dz_steps, weight, lr):
+    """optax's RMSprop (PyTorch's defaults) of W by g = xᵀ dz, one step per (x, dz)."""
+    tx = make_optimizer("rmsprop", lr)
+    params = {"w": weight}
+    state = tx.init(params)
+    for x, dz in zip(x_steps, dz_steps, strict=True):
+        params, state = optimizer_step(tx, {"w": x.T @ dz}, state, params, lr)
+    return params["w"], state.inner_state[0].nu["w"]
+
+
+def test_three_steps_equal_optax_rmsprop_of_the_same_gradient():
+    lr = jnp.float32(1e-3)
+    keys = jax.random.split(jax.random.key(0), 3)
+    steps = [layer(k) for k in keys]
+    weight = steps[0][2]
+    expected_w, expected_nu = optax_steps([s[0] for s in steps], [s[1] for s in steps], weight, lr)
+    w, nu = weight, jnp.zeros_like(weight)
+    for x, dz, _ in steps:
+        w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr)
+    np.testing.assert_allclose(nu, expected_nu, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(w, expected_w, rtol=1e-5, atol=1e-7)
+    assert float(jnp.max(jnp.abs(w - weight))) > 1e-4  # the steps moved W
+
+
+def test_vmapped_runs_each_follow_their_own_learning_rate():
+    runs = 3
+    lrs = jnp.asarray([1e-3, 3e-4, 1e-2], jnp.float32)
+    xs, dzs, weights = jax.vmap(layer)(jax.random.split(jax.random.key(1), runs))
+    step = jax.jit(jax.vmap(dense_rmsprop.dense_rmsprop_step))
+    w, nu = step(xs, dzs, weights, jnp.zeros_like(weights), lrs)
+    for r in range(runs):
+        expected_w, expected_nu = optax_steps([xs[r]], [dzs[r]], weights[r], lrs[r])
+        np.testing.assert_allclose(nu[r], expected_nu, rtol=1e-5, atol=1e-12)
+        np.testing.assert_allclose(w[r], expected_w, rtol=1e-5, atol=1e-7)
+
+
+def test_a_side_below_the_tile_is_one_tile():
+    # the paper's value and advantage heads: W [128, 1] and [128, 2] are too narrow for Triton's
+    # dot tiles of 16, but the torso's [4, 512] input layer has a side of 4: one tile of 4 rows
+    assert dense_rmsprop.tile(4) == 4
+    assert dense_rmsprop.tile(512) == dense_rmsprop.BLOCK
+    assert dense_rmsprop.tile(100) is None
+    x, dz, weight = layer(jax.random.key(2), fan_in=16, fan_out=128)
+    w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, weight, jnp.zeros_like(weight), 1e-3)
+    expected_w, expected_nu = optax_steps([x], [dz], weight, jnp.float32(1e-3))
+    np.testing.assert_allclose(w, expected_w, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "batch, fan_in, fan_out", [(24, 128, 64), (8, 128, 64), (32, 100, 64), (32, 128, 96)]
+)
+def test_sizes_the_kernel_does_not_take_are_refused(batch, fan_in, fan_out):
+    assert not dense_rmsprop.supports(batch, fan_in, fan_out)
+    x, dz, weight = layer(jax.random.key(3), batch, fan_in, fan_out)
+    message = (
+        f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of "
+        f"64 (or powers of two below it); got B {batch}, W [{fan_in}, {fan_out}]"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3)
+
+
+def test_lowers_for_a_gpu_to_one_triton_kernel_vmapped():
+    """The paper's W2 [512, 128] over 4 runs: one Triton call (a grid of runs x tiles)."""
+    runs = 4
+
+    def spec(*shape):
+        return jax.ShapeDtypeStruct((runs, *shape), jnp.float32)
+
+    def step(x, dz, weight, nu, lr):
+        return jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, interpret=False))(
+            x, dz, weight, nu, lr
+        )
+
+    lowered = (
+        jax.jit(step)
+        .trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
+        .lower(lowering_platforms=("cuda",))
+    )
+    calls = re.findall(r"custom_call @(\S+?)\(", lowered.as_text())
+    assert calls == ["__gpu$xla.gpu.triton"]
