@@ -47,8 +47,8 @@ def xla_step(x, dz, weight, nu, lr):
 
 
 def fused_step(x, dz, weight, nu, lr):
-    interpret = jax.default_backend() == "cpu"
-    return dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, lr, interpret=interpret)
+    """One run's step as one kernel (Pallas' interpreter where lowered for a CPU)."""
+    return dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, lr)
 
 
 def program(step, steps: int):

@@ -226,16 +226,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    roofline.use_dqn_paths(
-        args.target_copy,
-        args.online_forward,
-        args.flat_optimizer,
-        args.td_gather,
-        args.joint_forward,
-    )
+    roofline.use_dqn_paths(*roofline.dqn_paths_of(args))
     print("# Device time of each kernel of the CartPole train step\n")
     for line in benchtools.machine_lines():
         print(line)
+    print(f"- {roofline.describe_dqn_paths(args)}")
     results = {}
     for runs in [int(x) for x in args.runs.split(",") if x.strip()]:
         print(f"\n## R = {runs}, replay kernels {args.replay_kernels}")

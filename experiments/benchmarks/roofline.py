@@ -134,6 +134,7 @@ def use_dqn_paths(
     flat_optimizer: bool = False,
     td_gather: str = "index",
     joint_forward: str = "auto",
+    fused_rmsprop: str = "auto",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -151,13 +152,21 @@ def use_dqn_paths(
     ``joint_forward``: ``auto`` (the library's default: on a GPU, one online forward of s_{t-1}
     and s_t up to `dueling_dqn.JOINT_FORWARD_MAX_RUNS` runs), ``off`` or ``on`` (at any width);
     an ``online_forward`` other than ``when-double`` (a setting of the two forwards) turns it
-    off.
+    off. ``fused_rmsprop``: ``auto`` (the library's `dueling_dqn.FUSED_RMSPROP_ON_GPU`),
+    ``off`` or ``on`` on a GPU (`agents.dense_rmsprop`'s step of the layers it takes; never on
+    a CPU, where it is Pallas' interpreter); ``flat_optimizer`` turns it off (its state is not
+    per leaf).
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
         "off": 0,
         "on": 1 << 30,
     }[joint_forward if online_forward == "when-double" else "off"]
+    dueling_dqn.FUSED_RMSPROP_ON_GPU = {
+        "auto": FUSED_RMSPROP_DEFAULT,
+        "off": False,
+        "on": True,
+    }["off" if flat_optimizer else fused_rmsprop]
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -186,6 +195,28 @@ def use_dqn_paths(
 
 
 JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
+FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
+
+
+def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str]:
+    """`use_dqn_paths`' arguments from `add_dqn_path_args`' parsed flags."""
+    return (
+        args.target_copy,
+        args.online_forward,
+        args.flat_optimizer,
+        args.td_gather,
+        args.joint_forward,
+        args.fused_rmsprop,
+    )
+
+
+def describe_dqn_paths(args: argparse.Namespace) -> str:
+    """The DQN paths of `add_dqn_path_args`' parsed flags, for a benchmark's header."""
+    return (
+        f"DQN target copy {args.target_copy}, online forward on s_t {args.online_forward}, "
+        f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
+        f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop}"
+    )
 
 
 def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, double):
@@ -198,8 +229,9 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
-    """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather`` and
-    ``--joint-forward`` (see `use_dqn_paths`)."""
+    """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather``,
+    ``--joint-forward`` and ``--fused-rmsprop`` (see `use_dqn_paths`; `dqn_paths_of` reads
+    them)."""
     parser.add_argument(
         "--target-copy",
         choices=("branch", "select"),
@@ -230,6 +262,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="index",
         help="DQN TD error's Q(s, a): the library's index (a scatter in the gradient) or a "
         "masked sum",
+    )
+    parser.add_argument(
+        "--fused-rmsprop",
+        choices=("auto", "off", "on"),
+        default="auto",
+        help="DQN RMSprop step of the torso layers it takes as one Pallas kernel with the weight "
+        "gradient (agents.dense_rmsprop), on a GPU: the library's default, never, or always",
     )
 
 
@@ -559,7 +598,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool, str, str],
+    paths: tuple[str, str, bool, str, str, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:
@@ -685,21 +724,13 @@ def main(argv: list[str] | None = None) -> None:
                     + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
                 )
         return
-    use_dqn_paths(
-        args.target_copy,
-        args.online_forward,
-        args.flat_optimizer,
-        args.td_gather,
-        args.joint_forward,
-    )
+    use_dqn_paths(*dqn_paths_of(args))
     print("# Roofline of the CartPole DQN train step\n")
     for line in benchtools.machine_lines():
         print(line)
     print(
         f"- cost analysis and HLO of backend {jax.default_backend()!r} (on a CPU these are "
-        f"XLA:CPU's, not a GPU's); target copy: {args.target_copy}, online forward on s_t: "
-        f"{args.online_forward}; flat optimizer: {args.flat_optimizer}; TD gather: "
-        f"{args.td_gather}; joint forward: {args.joint_forward}; replay kernels: "
+        f"XLA:CPU's, not a GPU's); {describe_dqn_paths(args)}; replay kernels "
         f"{args.replay_kernels}"
     )
     hand_by_setting = {
@@ -718,13 +749,7 @@ def main(argv: list[str] | None = None) -> None:
         result = analyse_width(
             runs,
             args.chunk,
-            (
-                args.target_copy,
-                args.online_forward,
-                args.flat_optimizer,
-                args.td_gather,
-                args.joint_forward,
-            ),
+            dqn_paths_of(args),
             args.hlo_dir,
             args.replay_kernels,
         )
@@ -736,6 +761,7 @@ def main(argv: list[str] | None = None) -> None:
                 "devices": [str(d) for d in jax.devices()],
                 "target_copy": args.target_copy,
                 "online_forward": args.online_forward,
+                "fused_rmsprop": args.fused_rmsprop,
                 "replay_kernels": args.replay_kernels,
                 "by_hand_per_run_update": hand_by_setting,
                 "widths": results,

@@ -477,13 +477,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="the CartPole rows' replay tree kernels (TrainConfig.replay_kernels)",
     )
     args = p.parse_args(argv)
-    roofline.use_dqn_paths(
-        args.target_copy,
-        args.online_forward,
-        args.flat_optimizer,
-        args.td_gather,
-        args.joint_forward,
-    )
+    roofline.use_dqn_paths(*roofline.dqn_paths_of(args))
     on_cpu = jax.default_backend() == "cpu"
     if args.quick:
         args.seconds, args.repeats, args.mjx_repeats = 0.5, 1, 1
@@ -519,9 +513,7 @@ def main(argv: list[str] | None = None) -> None:
         f"RMSprop + {CARTPOLE_VARIANT} (mu {CARTPOLE_MU}); HalfCheetah DDPG 256x256 Adam + "
         f"{CHEETAH_VARIANT} (mu {CHEETAH_MU}); learning from step 1; seconds {args.seconds}, "
         f"repeats {args.repeats} (MJX {args.mjx_repeats}), CartPole {args.chunk} / HalfCheetah "
-        f"{args.cheetah_steps} steps per call; DQN target copy {args.target_copy}, online "
-        f"forward on s_t {args.online_forward}, flat optimizer {args.flat_optimizer}, TD "
-        f"gather {args.td_gather}, joint forward {args.joint_forward}\n",
+        f"{args.cheetah_steps} steps per call; {roofline.describe_dqn_paths(args)}\n",
         flush=True,
     )
 

@@ -16,12 +16,20 @@ float32 operations and order::
 
 Compiled for a GPU (Triton) the tile's product may round apart from XLA's product (both may use
 TF32); in Pallas' interpreter (the CPU) it is XLA's dot of the same tile.
+
+An agent uses it through `apply_probed` (the inputs x and output gradients dz of chosen Dense
+layers, from the loss's own forward and backward) and `replace_dense_steps` (the kernel's step
+in place of optax's for those layers' weights; XLA then drops optax's update of them and the
+gradient kernels that fed it, as dead code).
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
+from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
@@ -40,27 +48,36 @@ def _kernel(x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *, de
     x = x_ref[...]
     dz = dz_ref[...]
     grad = jax.lax.dot_general(x, dz, (((0,), (0,)), ((), ())))  # [bi, bo] = xᵀ dz
+    decay, eps = jnp.float32(decay), jnp.float32(eps)  # optax's hyperparameters are float32
     nu = (1 - decay) * grad**2 + decay * nu_ref[...]
     update = (1 / (jnp.sqrt(nu) + eps)) * grad
     weight_out[...] = weight_ref[...] + (-lr_ref[0]) * update
     nu_out[...] = nu
 
 
+MIN_SIDE = 16
+"""The smallest side Triton's dot takes (a tile's rows, columns, and the batch it sums over)."""
+
+
+def _power_of_two(size: int) -> bool:
+    return size >= MIN_SIDE and size & (size - 1) == 0
+
+
 def tile(size: int, block: int = BLOCK) -> int | None:
     """The tile along a dimension of ``size``: ``block`` if it divides ``size``, ``size`` if it
-    is a power of two below ``block``, else None (the kernel does not take it)."""
+    is a power of two from `MIN_SIDE` below ``block``, else None (the kernel does not take
+    it)."""
     if size % block == 0:
         return block
-    if size < block and size & (size - 1) == 0:
+    if size < block and _power_of_two(size):
         return size
     return None
 
 
 def supports(batch: int, fan_in: int, fan_out: int) -> bool:
     """Whether `dense_rmsprop_step` takes a layer of these sizes: a power-of-two batch of at
-    least 16 (Triton's dot) and tiles along both dimensions of W (`tile`)."""
-    power_of_two = batch >= 16 and batch & (batch - 1) == 0
-    return power_of_two and tile(fan_in) is not None and tile(fan_out) is not None
+    least `MIN_SIDE` and tiles along both dimensions of W (`tile`)."""
+    return _power_of_two(batch) and tile(fan_in) is not None and tile(fan_out) is not None
 
 
 @functools.partial(jax.jit, static_argnames=("decay", "eps", "interpret"))
@@ -69,10 +86,10 @@ def dense_rmsprop_step(
     dz: jax.Array,
     weight: jax.Array,
     nu: jax.Array,
-    lr: jax.Array,
+    lr: jax.Array | float,
     decay: float = DECAY,
     eps: float = EPS,
-    interpret: bool = True,
+    interpret: bool | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g.
 
@@ -83,7 +100,9 @@ def dense_rmsprop_step(
       nu: [I, O] float32, RMSprop's second moment.
       lr: [] float32 learning rate.
       decay, eps: RMSprop's (static; PyTorch's defaults).
-      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+      interpret: the Pallas interpreter (True) or the compiled kernel (False: a GPU, Triton);
+        None (default): the interpreter where the program is lowered for a CPU, else the kernel
+        (chosen when lowering, so a program lowered for a GPU gets the kernel).
 
     Returns:
       The new (W, ν), each [I, O]: ``weight`` and ``nu`` are aliased to them, so in place
@@ -93,9 +112,25 @@ def dense_rmsprop_step(
     fan_out = dz.shape[1]
     if not supports(batch, fan_in, fan_out):
         raise ValueError(
-            f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of "
-            f"{BLOCK} (or powers of two below it); got B {batch}, W [{fan_in}, {fan_out}]"
+            f"dense_rmsprop_step takes a power-of-two batch >= {MIN_SIDE} and W's sides multiples"
+            f" of {BLOCK} (or powers of two from {MIN_SIDE} below it); got B {batch}, W "
+            f"[{fan_in}, {fan_out}]"
         )
+    operands = (x, dz, jnp.reshape(jnp.asarray(lr, jnp.float32), (1,)), weight, nu)
+    step = functools.partial(_step, decay=decay, eps=eps)
+    if interpret is not None:
+        return step(*operands, interpret=interpret)
+    return jax.lax.platform_dependent(
+        *operands,
+        cpu=functools.partial(step, interpret=True),
+        default=functools.partial(step, interpret=False),
+    )
+
+
+def _step(x, dz, lr, weight, nu, *, decay, eps, interpret):
+    """The ``pallas_call`` of `dense_rmsprop_step` (lr [1])."""
+    batch, fan_in = x.shape
+    fan_out = dz.shape[1]
     bi, bo = tile(fan_in), tile(fan_out)
     matrix = pl.BlockSpec((bi, bo), lambda i, j: (i, j))
     weight, nu = pl.pallas_call(
@@ -113,5 +148,88 @@ def dense_rmsprop_step(
         input_output_aliases={3: 0, 4: 1},
         interpret=interpret,
         compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1),
-    )(x, dz, jnp.reshape(lr.astype(jnp.float32), (1,)), weight, nu)
+    )(x, dz, lr, weight, nu)
     return weight, nu
+
+
+Path = tuple[str, ...]
+"""A flax submodule's path in its network, e.g. ("MLP_0", "Dense_1")."""
+
+
+def apply_probed(
+    module: nn.Module, variables: Any, probes: dict[Path, jax.Array], *args: Any
+) -> tuple[Any, dict[Path, jax.Array]]:
+    """``module.apply(variables, *args)`` with ``probes[path]`` added to the output of the
+    Dense layer at each ``path``.
+
+    With zero probes the output is the same; the gradient of a loss of it by ``probes[path]``
+    is the loss's gradient dz at that layer's output z = x W + b.
+
+    Args:
+      module: a flax module; ``probes``' paths name `nn.Dense` submodules called once each.
+      variables: its variables.
+      probes: {path: [*rows, O] float32}, each the shape of that layer's output.
+      *args: the module's inputs.
+
+    Returns:
+      (the module's output, {path: the layer's input x [*rows, I]}).
+    """
+    inputs = {}
+
+    def interceptor(next_fun, call_args, kwargs, context):
+        out = next_fun(*call_args, **kwargs)
+        path = context.module.path
+        if context.method_name != "__call__" or path not in probes:
+            return out
+        inputs[path] = call_args[0]
+        return out + probes[path]
+
+    with nn.intercept_methods(interceptor):
+        out = module.apply(variables, *args)
+    missing = sorted(set(probes) - set(inputs))
+    if missing:
+        raise ValueError(f"apply_probed: no Dense layer was called at {missing}")
+    return out, inputs
+
+
+def _get(tree: Any, path: Sequence[str]) -> Any:
+    for key in path:
+        tree = tree[key]
+    return tree
+
+
+def _replace(tree: Any, path: Sequence[str], value: Any) -> Any:
+    if not path:
+        return value
+    return {**tree, path[0]: _replace(tree[path[0]], path[1:], value)}
+
+
+def replace_dense_steps(
+    params: Any,
+    opt_state: Any,
+    old_params: Any,
+    old_opt_state: Any,
+    inputs: dict[Path, jax.Array],
+    dz: dict[Path, jax.Array],
+    lr: jax.Array,
+) -> tuple[Any, Any]:
+    """The optimizer's step with each layer of ``inputs`` taking `dense_rmsprop_step`'s W and ν.
+
+    Args:
+      params, opt_state: after optax's step (``base.make_optimizer("rmsprop")``'s state).
+      old_params, old_opt_state: before it.
+      inputs, dz: {path: [B, I]}, {path: [B, O]}: each layer's x and dz (`apply_probed`).
+      lr: [] learning rate.
+
+    Returns:
+      (params, opt_state) with ``params["params"][*path]["kernel"]`` and its ν replaced.
+    """
+    rms = old_opt_state.inner_state[0]  # optax's ScaleByRmsState of make_optimizer's rmsprop
+    nu_tree = opt_state.inner_state[0].nu
+    for path, x in inputs.items():
+        key = ("params", *path, "kernel")
+        weight, nu = dense_rmsprop_step(x, dz[path], _get(old_params, key), _get(rms.nu, key), lr)
+        params = _replace(params, key, weight)
+        nu_tree = _replace(nu_tree, key, nu)
+    inner = opt_state.inner_state
+    return params, opt_state._replace(inner_state=(inner[0]._replace(nu=nu_tree), *inner[1:]))

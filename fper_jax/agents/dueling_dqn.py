@@ -7,6 +7,7 @@ online params every ``target_period`` learner updates (the paper says "from time
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from fper_jax.agents import dense_rmsprop
 from fper_jax.agents.base import (
     Agent,
     AgentHParams,
@@ -28,6 +30,7 @@ from fper_jax.agents.base import (
     copy_when_due,
     loss_step,
     make_optimizer,
+    optimizer_step,
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
 from fper_jax.agents.networks import DuelingQNetwork
@@ -66,6 +69,10 @@ JOINT_FORWARD_MAX_RUNS = 8
 """The widest vmap of runs (per device) that `make_agent`'s ``joint_forward`` defaults to on a
 GPU (measured in experiments/benchmarks/RESULTS.md: a gain at few runs, a loss from 64)."""
 
+FUSED_RMSPROP_ON_GPU = False
+"""`make_agent`'s ``fused_rmsprop`` default on a GPU (with RMSprop): off until it is measured
+there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_throughput.py)."""
+
 
 def make_agent(
     obs_shape: Sequence[int],
@@ -77,6 +84,7 @@ def make_agent(
     huber_delta: float | None = None,
     axis_name: str | None = None,
     joint_forward: bool | None = None,
+    fused_rmsprop: bool | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -103,6 +111,13 @@ def make_agent(
         ``axis_name`` of at most `JOINT_FORWARD_MAX_RUNS` runs; off on the CPU, where two
         forwards keep earlier results bit-equal (XLA:CPU rounds a row of a 2B-row matmul
         apart from the same row of a B-row one). The results differ only by that rounding.
+      fused_rmsprop: the RMSprop step of each torso layer's weights that
+        `dense_rmsprop.supports` (the paper's [512, 128] layer at batch 32) as one kernel
+        that computes the weight gradient xᵀ dz per tile (`dense_rmsprop.dense_rmsprop_step`;
+        the Pallas interpreter on a CPU), instead of XLA's gradient kernel and optax's update:
+        a write and a read of the gradient fewer. Needs ``optimizer="rmsprop"``. None
+        (default): `FUSED_RMSPROP_ON_GPU` on a GPU with RMSprop, else off. The results differ
+        from optax's by float rounding only.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -120,6 +135,13 @@ def make_agent(
     eps_decay_steps = check_positive_int("eps_decay_steps", eps_decay_steps)
     huber_delta = check_huber_delta(huber_delta)
     make_optimizer(optimizer, 1e-3)  # validates the name before anything is traced
+    if fused_rmsprop and optimizer != "rmsprop":
+        raise ValueError(f"fused_rmsprop needs optimizer 'rmsprop', got {optimizer!r}")
+    # The torso's Dense layers: path in the network -> (fan_in, fan_out).
+    torso_layers = {
+        ("MLP_0", f"Dense_{i}"): sides
+        for i, sides in enumerate(zip((math.prod(obs_shape), *torso[:-1]), torso, strict=True))
+    }
 
     network = DuelingQNetwork(torso=torso, num_actions=num_actions, obs_ndim=len(obs_shape))
 
@@ -130,6 +152,19 @@ def make_agent(
         if jax.default_backend() == "cpu" or axis_name is None:
             return False
         return jax.lax.axis_size(axis_name) <= JOINT_FORWARD_MAX_RUNS
+
+    def fused_layers(batch_size: int) -> dict[dense_rmsprop.Path, int]:
+        """The layers whose RMSprop step is `dense_rmsprop`'s: path -> width."""
+        on = fused_rmsprop
+        if on is None:
+            on = FUSED_RMSPROP_ON_GPU and optimizer == "rmsprop" and jax.default_backend() == "gpu"
+        if not on:
+            return {}
+        return {
+            path: fan_out
+            for path, (fan_in, fan_out) in torso_layers.items()
+            if dense_rmsprop.supports(batch_size, fan_in, fan_out)
+        }
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
         batch_shape_of(obs_example, obs_shape)
@@ -160,13 +195,20 @@ def make_agent(
         take_random = jax.random.uniform(k_coin, batch_shape) < epsilon
         return jnp.where(take_random, random_action, greedy)
 
-    def loss_fn(params, batch: Transition, weights, q_t_target, q_t_online, hp: AgentHParams):
+    def loss_fn(
+        params, batch: Transition, weights, q_t_target, q_t_online, hp: AgentHParams, probes
+    ):
+        def forward(obs):  # (Q(obs, ·), the fused layers' inputs)
+            if not probes:
+                return network.apply(params, obs), {}
+            return dense_rmsprop.apply_probed(network, params, probes, obs)
+
         if q_t_online is None:  # joint_forward: Q(s_t, ·) from the same forward, no gradient
-            both = network.apply(params, jnp.concatenate([batch.obs, batch.next_obs]))
+            both, inputs = forward(jnp.concatenate([batch.obs, batch.next_obs]))
             q_tm1, q_t_online = jnp.split(both, 2)
             q_t_online = jax.lax.stop_gradient(q_t_online)
         else:
-            q_tm1 = network.apply(params, batch.obs)
+            q_tm1, inputs = forward(batch.obs)
         td_error = jax.vmap(dqn_td_error, in_axes=(0, 0, 0, 0, 0, 0, None))(
             q_tm1,
             batch.action,
@@ -177,7 +219,7 @@ def make_agent(
             hp.double,
         )
         q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=-1)[:, 0]
-        return weighted_td_loss(td_error, weights, huber_delta), (td_error, q_taken)
+        return weighted_td_loss(td_error, weights, huber_delta), (td_error, q_taken, inputs)
 
     def learn(
         state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams
@@ -188,25 +230,39 @@ def make_agent(
         # online net's Q(s_t, ·) in the loss's forward (joint_forward, cut off there) or only
         # where some run of the batch uses Double DQN's argmax.
         q_t_target = network.apply(state.target_params, batch.next_obs)
+        joint = use_joint_forward()
         q_t_online = (
             None
-            if use_joint_forward()
+            if joint
             else computed_where_any(
                 hp.double, lambda: network.apply(state.params, batch.next_obs), axis_name
             )
         )
-        params, opt_state, loss, (td_error, q_taken) = loss_step(
-            tx,
-            loss_fn,
-            state.params,
-            state.opt_state,
-            hp.lr,
-            batch,
-            weights,
-            q_t_target,
-            q_t_online,
-            hp,
-        )
+        batch_size = batch.action.shape[0]
+        rows = 2 * batch_size if joint else batch_size
+        fused = fused_layers(batch_size)
+        probes = {path: jnp.zeros((rows, width)) for path, width in fused.items()}
+        loss_args = (batch, weights, q_t_target, q_t_online, hp, probes)
+        if not probes:
+            params, opt_state, loss, (td_error, q_taken, _) = loss_step(
+                tx, loss_fn, state.params, state.opt_state, hp.lr, *loss_args
+            )
+        else:
+            # optax steps all parameters; the fused layers' weights and ν are then replaced
+            # (so XLA drops optax's update of them and their gradient kernels as dead code).
+            (loss, (td_error, q_taken, inputs)), (grads, dz) = jax.value_and_grad(
+                loss_fn, argnums=(0, 6), has_aux=True
+            )(state.params, *loss_args)
+            params, opt_state = optimizer_step(tx, grads, state.opt_state, state.params, hp.lr)
+            params, opt_state = dense_rmsprop.replace_dense_steps(
+                params,
+                opt_state,
+                state.params,
+                state.opt_state,
+                {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
+                {path: d[:batch_size] for path, d in dz.items()},
+                hp.lr,
+            )
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0
         new_state = DQNState(

@@ -58,11 +58,13 @@ def test_vmapped_runs_each_follow_their_own_learning_rate():
 
 
 def test_a_side_below_the_tile_is_one_tile():
-    # the paper's value and advantage heads: W [128, 1] and [128, 2] are too narrow for Triton's
-    # dot tiles of 16, but the torso's [4, 512] input layer has a side of 4: one tile of 4 rows
-    assert dense_rmsprop.tile(4) == 4
+    # a side of 16 or 32 is one tile; the paper's value and advantage heads (W [128, 1] and
+    # [128, 2]) and the CartPole torso's input layer ([4, 512]) are too narrow for Triton's dot
+    assert dense_rmsprop.tile(16) == 16
+    assert dense_rmsprop.tile(32) == 32
     assert dense_rmsprop.tile(512) == dense_rmsprop.BLOCK
-    assert dense_rmsprop.tile(100) is None
+    assert [dense_rmsprop.tile(n) for n in (1, 2, 4, 8, 100)] == [None] * 5
+    assert not dense_rmsprop.supports(32, 4, 512)
     x, dz, weight = layer(jax.random.key(2), fan_in=16, fan_out=128)
     w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, weight, jnp.zeros_like(weight), 1e-3)
     expected_w, expected_nu = optax_steps([x], [dz], weight, jnp.float32(1e-3))
@@ -70,30 +72,30 @@ def test_a_side_below_the_tile_is_one_tile():
 
 
 @pytest.mark.parametrize(
-    "batch, fan_in, fan_out", [(24, 128, 64), (8, 128, 64), (32, 100, 64), (32, 128, 96)]
+    "batch, fan_in, fan_out",
+    [(24, 128, 64), (8, 128, 64), (32, 100, 64), (32, 128, 96), (32, 4, 512), (32, 128, 2)],
 )
 def test_sizes_the_kernel_does_not_take_are_refused(batch, fan_in, fan_out):
     assert not dense_rmsprop.supports(batch, fan_in, fan_out)
     x, dz, weight = layer(jax.random.key(3), batch, fan_in, fan_out)
     message = (
-        f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of "
-        f"64 (or powers of two below it); got B {batch}, W [{fan_in}, {fan_out}]"
+        f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of 64 "
+        f"(or powers of two from 16 below it); got B {batch}, W [{fan_in}, {fan_out}]"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
         dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3)
 
 
 def test_lowers_for_a_gpu_to_one_triton_kernel_vmapped():
-    """The paper's W2 [512, 128] over 4 runs: one Triton call (a grid of runs x tiles)."""
+    """The paper's W2 [512, 128] over 4 runs: one Triton call (a grid of runs x tiles), chosen
+    by the default ``interpret=None`` when the program is lowered for a GPU."""
     runs = 4
 
     def spec(*shape):
         return jax.ShapeDtypeStruct((runs, *shape), jnp.float32)
 
     def step(x, dz, weight, nu, lr):
-        return jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, interpret=False))(
-            x, dz, weight, nu, lr
-        )
+        return jax.vmap(dense_rmsprop.dense_rmsprop_step)(x, dz, weight, nu, lr)
 
     lowered = (
         jax.jit(step)

@@ -1,0 +1,176 @@
+"""DQN with ``fused_rmsprop``: the torso layers that `dense_rmsprop.supports` take their RMSprop
+step from the fused kernel (Pallas' interpreter here), the same update as optax's within float
+rounding, per run under a named vmap; XLA drops the gradient kernel it replaces; the switch's
+checks and defaults; `dense_rmsprop.apply_probed`'s inputs and output gradients."""
+
+import re
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax.agents import dense_rmsprop, dueling_dqn
+from fper_jax.agents.base import AgentHParams, Transition
+
+OBS_SHAPE = (4,)
+BATCH = 16
+TORSO = (64, 32)  # Dense_1 [64, 32] is fused; Dense_0 [4, 64] is too narrow for the kernel
+AXIS = "runs"
+
+
+def random_batch(key):
+    k_obs, k_act, k_rew, k_next = jax.random.split(key, 4)
+    return Transition(
+        obs=jax.random.normal(k_obs, (BATCH, *OBS_SHAPE)),
+        action=jax.random.randint(k_act, (BATCH,), 0, 2, jnp.int32),
+        reward=jax.random.normal(k_rew, (BATCH,)),
+        terminated=jax.random.bernoulli(k_rew, 0.2, (BATCH,)),
+        next_obs=jax.random.normal(k_next, (BATCH, *OBS_SHAPE)),
+    )
+
+
+def agents(**kwargs):
+    return [
+        dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, fused_rmsprop=fused, **kwargs)
+        for fused in (False, True)
+    ]
+
+
+def assert_trees_close(a, b, rtol=1e-5, atol=1e-7):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("joint_forward", [False, True])
+def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(joint_forward):
+    """Two runs (own learning rates, one Double DQN) under a named vmap: δ, the parameters and
+    RMSprop's ν after each of three updates match optax's step within float32 rounding."""
+    optax_agent, fused_agent = agents(axis_name=AXIS, joint_forward=joint_forward)
+    hps = AgentHParams.create()
+    hps = jax.tree.map(lambda x: jnp.stack([x, x]), hps)
+    hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
+    keys = jax.random.split(jax.random.key(0), 2)
+    start = jax.vmap(lambda k, hp: optax_agent.init(k, jnp.zeros(OBS_SHAPE), hp))(keys, hps)
+    weights = jnp.linspace(0.5, 1.0, BATCH)[None].repeat(2, 0)
+    learn = [jax.jit(jax.vmap(a.learn, axis_name=AXIS)) for a in (optax_agent, fused_agent)]
+    states = [start, start]
+    for step in range(3):
+        batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(step + 1), 2))
+        (states[0], td_a, info_a), (states[1], td_b, info_b) = (
+            f(s, batches, weights, hps) for f, s in zip(learn, states, strict=True)
+        )
+        np.testing.assert_allclose(td_a, td_b, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(info_a["loss/critic"], info_b["loss/critic"], rtol=1e-5)
+        assert_trees_close(states[0].params, states[1].params)
+        assert_trees_close(states[0].opt_state, states[1].opt_state, atol=1e-12)
+    fused_kernel = states[1].params["params"]["MLP_0"]["Dense_1"]["kernel"]
+    start_kernel = start.params["params"]["MLP_0"]["Dense_1"]["kernel"]
+    assert float(jnp.min(jnp.max(jnp.abs(fused_kernel - start_kernel), axis=(1, 2)))) > 1e-4
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="reads XLA:CPU's dot instructions")
+def test_the_paper_layer_s_gradient_kernel_is_dropped():
+    """The paper's torso (512 -> 128) at batch 32: optax's program has the [512, 128] weight
+    gradient dot; the fused one has none (its tiles are the kernel's own [64, 64] dots)."""
+
+    def gradient_dots(fused):
+        agent = dueling_dqn.make_agent(OBS_SHAPE, 2, fused_rmsprop=fused)
+        hp = AgentHParams.create()
+        state = agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+        batch = jax.tree.map(lambda x: jnp.concatenate([x, x]), random_batch(jax.random.key(1)))
+        hlo = jax.jit(agent.learn).lower(state, batch, jnp.ones(32), hp).compile().as_text()
+        return len(re.findall(r"f32\[512,128\]\{[^}]*\} dot\(", hlo))
+
+    assert gradient_dots(False) == 1
+    assert gradient_dots(True) == 0
+
+
+def test_lowered_for_a_gpu_the_vmapped_learn_has_one_triton_kernel():
+    _, fused_agent = agents(axis_name=AXIS)
+    hp = AgentHParams.create()
+    state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
+    args = stack(state), stack(random_batch(jax.random.key(1))), jnp.ones((3, BATCH)), stack(hp)
+    learn = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))
+    text = learn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
+
+
+def test_fused_rmsprop_needs_rmsprop():
+    with pytest.raises(
+        ValueError, match=re.escape("fused_rmsprop needs optimizer 'rmsprop', got 'adam'")
+    ):
+        dueling_dqn.make_agent(OBS_SHAPE, 2, optimizer="adam", fused_rmsprop=True)
+
+
+def uses_the_kernel(agent) -> bool:
+    hp = AgentHParams.create()
+    state = agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+    jaxpr = jax.make_jaxpr(agent.learn)(state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp)
+    return "pallas_call" in str(jaxpr)
+
+
+@pytest.mark.parametrize(
+    "backend, on_gpu, optimizer, expected",
+    [
+        ("cpu", True, "rmsprop", False),
+        ("gpu", True, "rmsprop", True),
+        ("gpu", True, "adam", False),
+        ("gpu", False, "rmsprop", False),
+    ],
+)
+def test_default_follows_the_gpu_switch(monkeypatch, backend, on_gpu, optimizer, expected):
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_ON_GPU", on_gpu)
+    agent = dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, optimizer=optimizer)
+    assert uses_the_kernel(agent) == expected
+
+
+def test_layers_the_kernel_does_not_take_keep_optax():
+    # batch 16 with a torso of widths 24 and 12: no layer has sides the kernel takes
+    agent = dueling_dqn.make_agent(OBS_SHAPE, 2, torso=(24, 12), fused_rmsprop=True)
+    assert not uses_the_kernel(agent)
+    assert uses_the_kernel(agents()[1])
+
+
+class TwoLayers(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+        hidden = jnp.tanh(nn.Dense(5)(x))  # Dense_0
+        return jnp.sum(nn.Dense(3)(hidden) ** 2)  # Dense_1
+
+
+def test_apply_probed_gives_each_layer_s_input_and_output_gradient():
+    model = TwoLayers()
+    x = jax.random.normal(jax.random.key(0), (7, 4))
+    variables = model.init(jax.random.key(1), x)
+    probes = {("Dense_1",): jnp.zeros((7, 3))}
+
+    def loss(variables, probes):
+        out, inputs = dense_rmsprop.apply_probed(model, variables, probes, x)
+        return out, inputs
+
+    (out, inputs), (grads, dz) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
+        variables, probes
+    )
+    assert out == model.apply(variables, x)
+    p = variables["params"]
+    h = jnp.tanh(x @ p["Dense_0"]["kernel"] + p["Dense_0"]["bias"])
+    z = h @ p["Dense_1"]["kernel"] + p["Dense_1"]["bias"]
+    np.testing.assert_allclose(inputs[("Dense_1",)], h, rtol=1e-6)
+    np.testing.assert_allclose(dz[("Dense_1",)], 2 * z, rtol=1e-5)  # d/dz of sum(z²)
+    # xᵀ dz is the weight gradient
+    np.testing.assert_allclose(
+        inputs[("Dense_1",)].T @ dz[("Dense_1",)], grads["params"]["Dense_1"]["kernel"], rtol=1e-5
+    )
+
+
+def test_apply_probed_names_a_path_with_no_layer():
+    model = TwoLayers()
+    x = jnp.ones((2, 4))
+    variables = model.init(jax.random.key(1), x)
+    message = "apply_probed: no Dense layer was called at [('Dense_7',)]"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        dense_rmsprop.apply_probed(model, variables, {("Dense_7",): jnp.zeros((2, 3))}, x)
