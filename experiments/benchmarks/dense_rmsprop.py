@@ -8,12 +8,17 @@ dz [R, 32, 128]:
 
 * ``xla``: g = xᵀ dz (einsum), then the agents' optax RMSprop (`base.make_optimizer`,
   `base.optimizer_step`) of W by g: what `agents.dueling_dqn` compiles today;
-* ``fused``: `dense_rmsprop.dense_rmsprop_step` (compiled for the GPU; in Pallas' interpreter
-  on a CPU, which times nothing useful and only checks the script).
+* ``fused RxC/wW``: `dense_rmsprop.dense_rmsprop_step` with tiles of R x C (``--tiles``) and
+  W warps per program (``--warps``), compiled for the GPU; in Pallas' interpreter on a CPU,
+  which times nothing useful and only checks the script;
+* ``xla + dx`` and ``fused + dx``: the same, also computing dx = dz Wᵀ [R, 32, 512] (the
+  backward's gradient for the layer below; XLA: one more gemm reading W; fused:
+  ``input_grad=True``, for tiles spanning W's 128 columns).
 
 Each call runs ``--steps`` steps in a ``fori_loop`` with W and ν carried (donated, so updated in
 place); best of ``--repeats``. The minimal traffic per step: ``fused`` reads x, dz, W, ν and
-writes W, ν; ``xla`` also writes g and reads it back. GB/s = those bytes / time.
+writes W, ν; ``xla`` also writes g and reads it back; ``+ dx`` writes dx, and for XLA reads W
+once more. GB/s = those bytes / time.
 
 Usage::
 
@@ -35,39 +40,54 @@ BATCH, FAN_IN, FAN_OUT = 32, 512, 128
 F32 = 4
 
 
-def xla_step(x, dz, weight, nu, lr):
-    """One run's step as the agent compiles it: g in memory, then optax's RMSprop."""
-    tx = make_optimizer("rmsprop", lr)
-    state = tx.init({"w": weight})
-    inner = state.inner_state[0]._replace(nu={"w": nu})
-    state = state._replace(inner_state=(inner, *state.inner_state[1:]))
-    grad = jnp.einsum("bi,bo->io", x, dz)
-    params, state = optimizer_step(tx, {"w": grad}, state, {"w": weight}, lr)
-    return params["w"], state.inner_state[0].nu["w"]
+def xla_step(input_grad: bool):
+    """One run's step as the agent compiles it: g in memory, then optax's RMSprop; with
+    ``input_grad`` also dx = dz Wᵀ (the backward's gradient for the layer below)."""
+
+    def step(x, dz, weight, nu, lr):
+        tx = make_optimizer("rmsprop", lr)
+        state = tx.init({"w": weight})
+        inner = state.inner_state[0]._replace(nu={"w": nu})
+        state = state._replace(inner_state=(inner, *state.inner_state[1:]))
+        grad = jnp.einsum("bi,bo->io", x, dz)
+        params, state = optimizer_step(tx, {"w": grad}, state, {"w": weight}, lr)
+        out = (params["w"], state.inner_state[0].nu["w"])
+        return (*out, jnp.einsum("bo,io->bi", dz, weight)) if input_grad else out
+
+    return step
 
 
-def fused_step(x, dz, weight, nu, lr):
+def fused_step(block: tuple[int, int], num_warps: int, input_grad: bool):
     """One run's step as one kernel (Pallas' interpreter where lowered for a CPU)."""
-    return dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, lr)
+
+    def step(x, dz, weight, nu, lr):
+        return dense_rmsprop.dense_rmsprop_step(
+            x, dz, weight, nu, lr, block=block, num_warps=num_warps, input_grad=input_grad
+        )
+
+    return step
 
 
 def program(step, steps: int):
-    """``steps`` vmapped steps as one jitted call of the carry (W, ν), donated."""
+    """``steps`` vmapped steps as one jitted call of the carry (W, ν[, dx]), donated (dx, when
+    carried, is each step's new one: kept, so XLA cannot drop it)."""
 
     def run(carry, x, dz, lr):
         def body(_, c):
-            return jax.vmap(step)(x, dz, *c, lr)
+            return jax.vmap(step)(x, dz, c[0], c[1], lr)
 
         return jax.lax.fori_loop(0, steps, body, carry)
 
     return jax.jit(run, donate_argnums=0)
 
 
-def traffic(runs: int, fused: bool) -> float:
-    """Bytes per step: x, dz in; W, ν in and out; and for XLA g out and in."""
+def traffic(runs: int, fused: bool, input_grad: bool) -> float:
+    """Bytes per step: x, dz in; W, ν in and out; for XLA g out and in; with dx, dx out and for
+    XLA one more read of W."""
     matrix = runs * FAN_IN * FAN_OUT * F32
     inputs = runs * BATCH * (FAN_IN + FAN_OUT) * F32
-    return inputs + 4 * matrix + (0 if fused else 2 * matrix)
+    dx = runs * BATCH * FAN_IN * F32 if input_grad else 0
+    return inputs + dx + (4 if fused else 6 + input_grad) * matrix
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -76,11 +96,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=100, help="steps per timed call")
     p.add_argument("--seconds", type=float, default=1.0)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--tiles", default="64x64,64x128,128x128,32x128", help="fused tiles, RxC")
+    p.add_argument("--warps", default="4,8", help="comma list of Triton warps per program")
     args = p.parse_args(argv)
-    print("# RMSprop step of W2 [512, 128]: XLA's two kernels vs one fused kernel\n")
+    paths = {}  # name: (step, with dx, the XLA row it is compared with)
+    for input_grad in (False, True):
+        reference = "xla + dx" if input_grad else "xla"
+        paths[reference] = (xla_step(input_grad), input_grad, reference)
+        for tile in args.tiles.split(","):
+            block = tuple(int(n) for n in tile.split("x"))
+            if input_grad and block[1] < FAN_OUT:
+                continue  # dx needs a tile spanning W's columns
+            for warps in [int(w) for w in args.warps.split(",")]:
+                name = f"fused{' + dx' if input_grad else ''} {tile}/w{warps}"
+                paths[name] = (fused_step(block, warps, input_grad), input_grad, reference)
+    print("# RMSprop step of W2 [512, 128]: XLA's kernels vs one fused kernel\n")
     for line in benchtools.machine_lines():
         print(line)
-    print("\n| R | path | µs per step | GB/s (minimal traffic) | max abs diff of W vs xla |")
+    print(
+        "\n| R | path | µs per step | GB/s (minimal traffic) | max abs diff of W vs its xla row |"
+    )
     print("|---:|---|---:|---:|---:|")
     for runs in [int(r) for r in args.runs.split(",") if r.strip()]:
         keys = jax.random.split(jax.random.key(0), 3)
@@ -88,24 +123,35 @@ def main(argv: list[str] | None = None) -> None:
         dz = 1e-2 * jax.random.normal(keys[1], (runs, BATCH, FAN_OUT))
         weight = 0.05 * jax.random.normal(keys[2], (runs, FAN_IN, FAN_OUT))
         lr = jnp.full((runs,), 1e-4, jnp.float32)
-        results = {}
-        for name, step in (("xla", xla_step), ("fused", fused_step)):
-            run = program(step, args.steps)
+
+        def start(input_grad, weight=weight, x=x):
             carry = (jnp.copy(weight), jnp.zeros_like(weight))
-            one = program(step, 1)((jnp.copy(weight), jnp.zeros_like(weight)), x, dz, lr)
-            timing = benchtools.time_calls(
-                lambda c, run=run, a=(x, dz, lr): run(c, *a),
-                carry,
-                args.steps,
-                args.seconds,
-                args.repeats,
-            )
-            results[name] = (timing, one[0])
-        for name, (timing, first_w) in results.items():
+            return (*carry, jnp.zeros_like(x)) if input_grad else carry
+
+        first_w = {}
+        for name, (step, input_grad, reference) in paths.items():
+            try:
+                first_w[name] = program(step, 1)(start(input_grad), x, dz, lr)[0]
+                run = program(step, args.steps)
+                timing = benchtools.time_calls(
+                    lambda c, run=run, a=(x, dz, lr): run(c, *a),
+                    start(input_grad),
+                    args.steps,
+                    args.seconds,
+                    args.repeats,
+                )
+            except Exception as error:  # a tile Triton does not compile: say so, go on
+                lines = str(error).strip().splitlines() or [""]
+                print(f"| {runs} | {name} | failed: {type(error).__name__} {lines[0][:120]} | | |")
+                continue
             us = 1e6 / timing.rate
-            gbs = traffic(runs, name == "fused") / (us * 1e-6) / 1e9
-            diff = float(jnp.max(jnp.abs(first_w - results["xla"][1])))
-            print(f"| {runs} | {name} | {us:,.1f} | {gbs:,.0f} | {diff:.1e} |", flush=True)
+            gbs = traffic(runs, not name.startswith("xla"), input_grad) / (us * 1e-6) / 1e9
+            diff = (
+                f"{float(jnp.max(jnp.abs(first_w[name] - first_w[reference]))):.1e}"
+                if reference in first_w
+                else "–"
+            )
+            print(f"| {runs} | {name} | {us:,.1f} | {gbs:,.0f} | {diff} |", flush=True)
 
 
 if __name__ == "__main__":

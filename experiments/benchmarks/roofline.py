@@ -135,6 +135,7 @@ def use_dqn_paths(
     td_gather: str = "index",
     joint_forward: str = "auto",
     fused_rmsprop: str = "auto",
+    fused_tile: str = "64x64/w4",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -155,7 +156,7 @@ def use_dqn_paths(
     off. ``fused_rmsprop``: ``auto`` (the library's `dueling_dqn.FUSED_RMSPROP_ON_GPU`),
     ``off`` or ``on`` on a GPU (`agents.dense_rmsprop`'s step of the layers it takes; never on
     a CPU, where it is Pallas' interpreter); ``flat_optimizer`` turns it off (its state is not
-    per leaf).
+    per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``.
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
@@ -167,6 +168,9 @@ def use_dqn_paths(
         "off": False,
         "on": True,
     }["off" if flat_optimizer else fused_rmsprop]
+    tile, warps = fused_tile.split("/w")
+    dueling_dqn.FUSED_RMSPROP_TILE = tuple(int(n) for n in tile.split("x"))
+    dueling_dqn.FUSED_RMSPROP_WARPS = int(warps)
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -198,7 +202,7 @@ JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
 FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
 
 
-def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str]:
+def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str]:
     """`use_dqn_paths`' arguments from `add_dqn_path_args`' parsed flags."""
     return (
         args.target_copy,
@@ -207,6 +211,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, st
         args.td_gather,
         args.joint_forward,
         args.fused_rmsprop,
+        args.fused_tile,
     )
 
 
@@ -215,7 +220,7 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
     return (
         f"DQN target copy {args.target_copy}, online forward on s_t {args.online_forward}, "
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
-        f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop}"
+        f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile})"
     )
 
 
@@ -269,6 +274,11 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="DQN RMSprop step of the torso layers it takes as one Pallas kernel with the weight "
         "gradient (agents.dense_rmsprop), on a GPU: the library's default, never, or always",
+    )
+    parser.add_argument(
+        "--fused-tile",
+        default="64x64/w4",
+        help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW",
     )
 
 
@@ -598,7 +608,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool, str, str, str],
+    paths: tuple[str, str, bool, str, str, str, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:

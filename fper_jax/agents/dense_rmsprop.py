@@ -38,20 +38,23 @@ from jax.experimental.pallas import triton as pltriton
 DECAY = 0.99
 EPS = 1e-8
 BLOCK = 64
-"""A tile's rows and columns (both dimensions of W must be multiples of it, or smaller powers
-of two than it: then one tile spans that dimension)."""
+"""A tile's rows and columns by default (each dimension of W must be a multiple of its tile
+side, or a smaller power of two than it: then one tile spans that dimension)."""
 
 
-def _kernel(x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *, decay, eps):
+def _kernel(x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *dx_out, decay, eps):
     """x_ref [B, bi], dz_ref [B, bo], lr_ref [1], weight_ref and nu_ref [bi, bo] (aliased to
-    weight_out and nu_out)."""
+    weight_out and nu_out); with ``dx_out`` ([B, bi], bo = O) also dx = dz Wᵀ of the old W."""
     x = x_ref[...]
     dz = dz_ref[...]
+    weight = weight_ref[...]  # read before the aliased write
+    if dx_out:
+        dx_out[0][...] = jax.lax.dot_general(dz, weight, (((1,), (1,)), ((), ())))  # dz Wᵀ
     grad = jax.lax.dot_general(x, dz, (((0,), (0,)), ((), ())))  # [bi, bo] = xᵀ dz
     decay, eps = jnp.float32(decay), jnp.float32(eps)  # optax's hyperparameters are float32
     nu = (1 - decay) * grad**2 + decay * nu_ref[...]
     update = (1 / (jnp.sqrt(nu) + eps)) * grad
-    weight_out[...] = weight_ref[...] + (-lr_ref[0]) * update
+    weight_out[...] = weight + (-lr_ref[0]) * update
     nu_out[...] = nu
 
 
@@ -74,13 +77,22 @@ def tile(size: int, block: int = BLOCK) -> int | None:
     return None
 
 
-def supports(batch: int, fan_in: int, fan_out: int) -> bool:
+def supports(
+    batch: int, fan_in: int, fan_out: int, block: tuple[int, int] = (BLOCK, BLOCK)
+) -> bool:
     """Whether `dense_rmsprop_step` takes a layer of these sizes: a power-of-two batch of at
-    least `MIN_SIDE` and tiles along both dimensions of W (`tile`)."""
-    return _power_of_two(batch) and tile(fan_in) is not None and tile(fan_out) is not None
+    least `MIN_SIDE` and tiles of ``block`` (rows, columns) along both dimensions of W
+    (`tile`)."""
+    return (
+        _power_of_two(batch)
+        and tile(fan_in, block[0]) is not None
+        and tile(fan_out, block[1]) is not None
+    )
 
 
-@functools.partial(jax.jit, static_argnames=("decay", "eps", "interpret"))
+@functools.partial(
+    jax.jit, static_argnames=("decay", "eps", "interpret", "block", "num_warps", "input_grad")
+)
 def dense_rmsprop_step(
     x: jax.Array,
     dz: jax.Array,
@@ -90,7 +102,10 @@ def dense_rmsprop_step(
     decay: float = DECAY,
     eps: float = EPS,
     interpret: bool | None = None,
-) -> tuple[jax.Array, jax.Array]:
+    block: tuple[int, int] = (BLOCK, BLOCK),
+    num_warps: int = 4,
+    input_grad: bool = False,
+) -> tuple[jax.Array, ...]:
     """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g.
 
     Args:
@@ -103,21 +118,33 @@ def dense_rmsprop_step(
       interpret: the Pallas interpreter (True) or the compiled kernel (False: a GPU, Triton);
         None (default): the interpreter where the program is lowered for a CPU, else the kernel
         (chosen when lowering, so a program lowered for a GPU gets the kernel).
+      block: (rows, columns) of a program's tile of W (static; powers of two >= 16).
+      num_warps: Triton's warps per program (static).
+      input_grad: also return dx = dz Wᵀ [B, I] of the old W, the gradient the backward
+        passes to the layer below (static; a tile must span W's columns: ``block[1] >= O``).
 
     Returns:
-      The new (W, ν), each [I, O]: ``weight`` and ``nu`` are aliased to them, so in place
-      inside a jitted program that does not read them after.
+      The new (W, ν), each [I, O], and with ``input_grad`` dx: ``weight`` and ``nu`` are
+      aliased to the new W and ν, so in place inside a jitted program that does not read them
+      after.
     """
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
-    if not supports(batch, fan_in, fan_out):
+    if not supports(batch, fan_in, fan_out, block):
         raise ValueError(
             f"dense_rmsprop_step takes a power-of-two batch >= {MIN_SIDE} and W's sides multiples"
-            f" of {BLOCK} (or powers of two from {MIN_SIDE} below it); got B {batch}, W "
-            f"[{fan_in}, {fan_out}]"
+            f" of the tile {block[0]}x{block[1]} (or powers of two from {MIN_SIDE} below it); "
+            f"got B {batch}, W [{fan_in}, {fan_out}]"
+        )
+    if input_grad and tile(fan_out, block[1]) != fan_out:
+        raise ValueError(
+            f"dense_rmsprop_step with input_grad needs a tile spanning W's {fan_out} columns; "
+            f"got the tile {block[0]}x{block[1]}"
         )
     operands = (x, dz, jnp.reshape(jnp.asarray(lr, jnp.float32), (1,)), weight, nu)
-    step = functools.partial(_step, decay=decay, eps=eps)
+    step = functools.partial(
+        _step, decay=decay, eps=eps, block=block, num_warps=num_warps, input_grad=input_grad
+    )
     if interpret is not None:
         return step(*operands, interpret=interpret)
     return jax.lax.platform_dependent(
@@ -127,15 +154,20 @@ def dense_rmsprop_step(
     )
 
 
-def _step(x, dz, lr, weight, nu, *, decay, eps, interpret):
+def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, interpret):
     """The ``pallas_call`` of `dense_rmsprop_step` (lr [1])."""
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
-    bi, bo = tile(fan_in), tile(fan_out)
+    bi, bo = tile(fan_in, block[0]), tile(fan_out, block[1])
     matrix = pl.BlockSpec((bi, bo), lambda i, j: (i, j))
-    weight, nu = pl.pallas_call(
+    out_shape = [jax.ShapeDtypeStruct(weight.shape, weight.dtype)] * 2
+    out_specs = [matrix, matrix]
+    if input_grad:  # one column tile (j = 0): program i writes dx's columns of its rows of W
+        out_shape.append(jax.ShapeDtypeStruct(x.shape, x.dtype))
+        out_specs.append(pl.BlockSpec((batch, bi), lambda i, j: (0, i)))
+    outputs = pl.pallas_call(
         functools.partial(_kernel, decay=decay, eps=eps),
-        out_shape=[jax.ShapeDtypeStruct(weight.shape, weight.dtype)] * 2,
+        out_shape=out_shape,
         grid=(fan_in // bi, fan_out // bo),
         in_specs=[
             pl.BlockSpec((batch, bi), lambda i, j: (0, i)),
@@ -144,12 +176,12 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, interpret):
             matrix,
             matrix,
         ],
-        out_specs=[matrix, matrix],
+        out_specs=out_specs,
         input_output_aliases={3: 0, 4: 1},
         interpret=interpret,
-        compiler_params=pltriton.CompilerParams(num_warps=4, num_stages=1),
+        compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
     )(x, dz, lr, weight, nu)
-    return weight, nu
+    return tuple(outputs)
 
 
 Path = tuple[str, ...]
@@ -212,6 +244,8 @@ def replace_dense_steps(
     inputs: dict[Path, jax.Array],
     dz: dict[Path, jax.Array],
     lr: jax.Array,
+    block: tuple[int, int] = (BLOCK, BLOCK),
+    num_warps: int = 4,
 ) -> tuple[Any, Any]:
     """The optimizer's step with each layer of ``inputs`` taking `dense_rmsprop_step`'s W and ν.
 
@@ -220,6 +254,7 @@ def replace_dense_steps(
       old_params, old_opt_state: before it.
       inputs, dz: {path: [B, I]}, {path: [B, O]}: each layer's x and dz (`apply_probed`).
       lr: [] learning rate.
+      block, num_warps: `dense_rmsprop_step`'s.
 
     Returns:
       (params, opt_state) with ``params["params"][*path]["kernel"]`` and its ν replaced.
@@ -228,7 +263,15 @@ def replace_dense_steps(
     nu_tree = opt_state.inner_state[0].nu
     for path, x in inputs.items():
         key = ("params", *path, "kernel")
-        weight, nu = dense_rmsprop_step(x, dz[path], _get(old_params, key), _get(rms.nu, key), lr)
+        weight, nu = dense_rmsprop_step(
+            x,
+            dz[path],
+            _get(old_params, key),
+            _get(rms.nu, key),
+            lr,
+            block=block,
+            num_warps=num_warps,
+        )
         params = _replace(params, key, weight)
         nu_tree = _replace(nu_tree, key, nu)
     inner = opt_state.inner_state

@@ -73,6 +73,11 @@ FUSED_RMSPROP_ON_GPU = False
 """`make_agent`'s ``fused_rmsprop`` default on a GPU (with RMSprop): off until it is measured
 there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_throughput.py)."""
 
+FUSED_RMSPROP_TILE = (dense_rmsprop.BLOCK, dense_rmsprop.BLOCK)
+"""The fused step's tile of W (rows, columns): `dense_rmsprop.dense_rmsprop_step`'s ``block``."""
+FUSED_RMSPROP_WARPS = 4
+"""The fused step's Triton warps per program."""
+
 
 def make_agent(
     obs_shape: Sequence[int],
@@ -163,7 +168,7 @@ def make_agent(
         return {
             path: fan_out
             for path, (fan_in, fan_out) in torso_layers.items()
-            if dense_rmsprop.supports(batch_size, fan_in, fan_out)
+            if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_TILE)
         }
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
@@ -262,6 +267,8 @@ def make_agent(
                 {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
                 {path: d[:batch_size] for path, d in dz.items()},
                 hp.lr,
+                FUSED_RMSPROP_TILE,
+                FUSED_RMSPROP_WARPS,
             )
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0

@@ -31,7 +31,8 @@ def optax_steps(x_steps, dz_steps, weight, lr):
     return params["w"], state.inner_state[0].nu["w"]
 
 
-def test_three_steps_equal_optax_rmsprop_of_the_same_gradient():
+@pytest.mark.parametrize("block", [(64, 64), (32, 64), (128, 16)])
+def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(block):
     lr = jnp.float32(1e-3)
     keys = jax.random.split(jax.random.key(0), 3)
     steps = [layer(k) for k in keys]
@@ -39,7 +40,7 @@ def test_three_steps_equal_optax_rmsprop_of_the_same_gradient():
     expected_w, expected_nu = optax_steps([s[0] for s in steps], [s[1] for s in steps], weight, lr)
     w, nu = weight, jnp.zeros_like(weight)
     for x, dz, _ in steps:
-        w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr)
+        w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr, block=block)
     np.testing.assert_allclose(nu, expected_nu, rtol=1e-5, atol=1e-12)
     np.testing.assert_allclose(w, expected_w, rtol=1e-5, atol=1e-7)
     assert float(jnp.max(jnp.abs(w - weight))) > 1e-4  # the steps moved W
@@ -79,8 +80,8 @@ def test_sizes_the_kernel_does_not_take_are_refused(batch, fan_in, fan_out):
     assert not dense_rmsprop.supports(batch, fan_in, fan_out)
     x, dz, weight = layer(jax.random.key(3), batch, fan_in, fan_out)
     message = (
-        f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of 64 "
-        f"(or powers of two from 16 below it); got B {batch}, W [{fan_in}, {fan_out}]"
+        f"dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of the "
+        f"tile 64x64 (or powers of two from 16 below it); got B {batch}, W [{fan_in}, {fan_out}]"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
         dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3)
@@ -104,3 +105,46 @@ def test_lowers_for_a_gpu_to_one_triton_kernel_vmapped():
     )
     calls = re.findall(r"custom_call @(\S+?)\(", lowered.as_text())
     assert calls == ["__gpu$xla.gpu.triton"]
+
+
+def test_input_grad_is_dz_times_the_old_weights_transposed():
+    """``input_grad``: dx = dz Wᵀ of W before the step, per vmapped run, and the same W and ν
+    as without it."""
+    xs, dzs, weights = jax.vmap(lambda k: layer(k, fan_in=128, fan_out=32))(
+        jax.random.split(jax.random.key(4), 2)
+    )
+    nus = jnp.zeros_like(weights)
+    lrs = jnp.asarray([1e-3, 1e-2], jnp.float32)
+    block = (64, 32)
+    with_dx = jax.vmap(
+        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=block, input_grad=True)
+    )(xs, dzs, weights, nus, lrs)
+    without = jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=block))(
+        xs, dzs, weights, nus, lrs
+    )
+    assert len(with_dx) == 3 and len(without) == 2
+    np.testing.assert_array_equal(with_dx[0], without[0])
+    np.testing.assert_array_equal(with_dx[1], without[1])
+    expected_dx = np.einsum("rbo,rio->rbi", dzs, weights)
+    np.testing.assert_allclose(with_dx[2], expected_dx, rtol=1e-5, atol=1e-7)
+
+
+def test_input_grad_needs_a_tile_spanning_the_columns():
+    x, dz, weight = layer(jax.random.key(5), fan_in=128, fan_out=128)
+    message = (
+        "dense_rmsprop_step with input_grad needs a tile spanning W's 128 columns; got the "
+        "tile 64x64"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3, input_grad=True)
+
+
+def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
+    spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+    step = jax.jit(
+        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=(64, 128), input_grad=True)
+    )
+    lowered = step.trace(
+        spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec()
+    ).lower(lowering_platforms=("cuda",))
+    assert re.findall(r"custom_call @(\S+?)\(", lowered.as_text()) == ["__gpu$xla.gpu.triton"]
