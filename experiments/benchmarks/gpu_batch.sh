@@ -7,8 +7,8 @@
 # (tcmp and roofp with --flat-optimizer) tvar (tcmp's rows with the flags in TARGS, on the
 # paths in TVAR_KERNELS) tflag (tcmp's rows on TVAR_KERNELS with XLA_FLAGS=TFLAGS) ktime
 # (kernel_times.py at each of KT_RUNS runs on KT_KERNELS) dense (dense_rmsprop.py at 1, 64,
-# 1024 runs and the fused kernel's tests, compiled) tfused (CartPole at FUSED_RUNS runs with
-# --fused-rmsprop off, then on with each tile of FUSED_TILES, on TVAR_KERNELS) pcli (the CLI on both replay paths,
+# 1024 runs and the fused kernel's tests, compiled) tfused (CartPole at FUSED_RUNS runs for each
+# MODE:TILE of FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) pcli (the CLI on both replay paths,
 # and the write of 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
@@ -87,11 +87,10 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   dense) step 120 python $B/dense_rmsprop.py --runs 1,64,1024
          step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_dense_rmsprop.py tests/agents/test_fused_rmsprop.py ;;
-  tfused) for F in off ${FUSED_TILES:-64x64/w4}; do  # RMSprop by optax, then dense_rmsprop
+  tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on-dx:64x128/w4}; do  # optax, fused
             step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
               --cartpole-runs ${FUSED_RUNS:-1,64,1024} --no-env-only \
-              --replay-kernels ${TVAR_KERNELS:-pallas} \
-              $([ $F = off ] && echo --fused-rmsprop off || echo --fused-rmsprop on --fused-tile $F)
+              --replay-kernels ${TVAR_KERNELS:-pallas} --fused-rmsprop ${F%%:*} --fused-tile ${F#*:}
           done ;;
   tputp) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
            --no-env-only --replay-kernels pallas ;;

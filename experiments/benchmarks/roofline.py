@@ -155,19 +155,25 @@ def use_dqn_paths(
     an ``online_forward`` other than ``when-double`` (a setting of the two forwards) turns it
     off. ``fused_rmsprop``: ``auto`` (the library's `dueling_dqn.FUSED_RMSPROP_ON_GPU`),
     ``off`` or ``on`` on a GPU (`agents.dense_rmsprop`'s step of the layers it takes; never on
-    a CPU, where it is Pallas' interpreter); ``flat_optimizer`` turns it off (its state is not
-    per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``.
+    a CPU, where it is Pallas' interpreter), or ``on-dx``: ``on`` with the backward split at
+    the fused layer (`dueling_dqn.FUSED_RMSPROP_INPUT_GRAD`); ``flat_optimizer`` turns it off
+    (its state is not per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``.
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
         "off": 0,
         "on": 1 << 30,
     }[joint_forward if online_forward == "when-double" else "off"]
+    fused_rmsprop = "off" if flat_optimizer else fused_rmsprop
     dueling_dqn.FUSED_RMSPROP_ON_GPU = {
         "auto": FUSED_RMSPROP_DEFAULT,
         "off": False,
         "on": True,
-    }["off" if flat_optimizer else fused_rmsprop]
+        "on-dx": True,
+    }[fused_rmsprop]
+    dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
+        INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
+    )
     tile, warps = fused_tile.split("/w")
     dueling_dqn.FUSED_RMSPROP_TILE = tuple(int(n) for n in tile.split("x"))
     dueling_dqn.FUSED_RMSPROP_WARPS = int(warps)
@@ -200,6 +206,7 @@ def use_dqn_paths(
 
 JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
 FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
+INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str]:
@@ -270,10 +277,11 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--fused-rmsprop",
-        choices=("auto", "off", "on"),
+        choices=("auto", "off", "on", "on-dx"),
         default="auto",
         help="DQN RMSprop step of the torso layers it takes as one Pallas kernel with the weight "
-        "gradient (agents.dense_rmsprop), on a GPU: the library's default, never, or always",
+        "gradient (agents.dense_rmsprop), on a GPU: the library's default, never, always, or "
+        "always with the backward split at the layer (the kernel also gives dz W^T)",
     )
     parser.add_argument(
         "--fused-tile",

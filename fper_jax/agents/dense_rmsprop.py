@@ -17,19 +17,13 @@ float32 operations and order::
 Compiled for a GPU (Triton) the tile's product may round apart from XLA's product (both may use
 TF32); in Pallas' interpreter (the CPU) it is XLA's dot of the same tile.
 
-An agent uses it through `apply_probed` (the inputs x and output gradients dz of chosen Dense
-layers, from the loss's own forward and backward) and `replace_dense_steps` (the kernel's step
-in place of optax's for those layers' weights; XLA then drops optax's update of them and the
-gradient kernels that fed it, as dead code).
+`fper_jax.agents.fused_layers` puts it in an agent's update.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
-from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
@@ -182,97 +176,3 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in
         compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
     )(x, dz, lr, weight, nu)
     return tuple(outputs)
-
-
-Path = tuple[str, ...]
-"""A flax submodule's path in its network, e.g. ("MLP_0", "Dense_1")."""
-
-
-def apply_probed(
-    module: nn.Module, variables: Any, probes: dict[Path, jax.Array], *args: Any
-) -> tuple[Any, dict[Path, jax.Array]]:
-    """``module.apply(variables, *args)`` with ``probes[path]`` added to the output of the
-    Dense layer at each ``path``.
-
-    With zero probes the output is the same; the gradient of a loss of it by ``probes[path]``
-    is the loss's gradient dz at that layer's output z = x W + b.
-
-    Args:
-      module: a flax module; ``probes``' paths name `nn.Dense` submodules called once each.
-      variables: its variables.
-      probes: {path: [*rows, O] float32}, each the shape of that layer's output.
-      *args: the module's inputs.
-
-    Returns:
-      (the module's output, {path: the layer's input x [*rows, I]}).
-    """
-    inputs = {}
-
-    def interceptor(next_fun, call_args, kwargs, context):
-        out = next_fun(*call_args, **kwargs)
-        path = context.module.path
-        if context.method_name != "__call__" or path not in probes:
-            return out
-        inputs[path] = call_args[0]
-        return out + probes[path]
-
-    with nn.intercept_methods(interceptor):
-        out = module.apply(variables, *args)
-    missing = sorted(set(probes) - set(inputs))
-    if missing:
-        raise ValueError(f"apply_probed: no Dense layer was called at {missing}")
-    return out, inputs
-
-
-def _get(tree: Any, path: Sequence[str]) -> Any:
-    for key in path:
-        tree = tree[key]
-    return tree
-
-
-def _replace(tree: Any, path: Sequence[str], value: Any) -> Any:
-    if not path:
-        return value
-    return {**tree, path[0]: _replace(tree[path[0]], path[1:], value)}
-
-
-def replace_dense_steps(
-    params: Any,
-    opt_state: Any,
-    old_params: Any,
-    old_opt_state: Any,
-    inputs: dict[Path, jax.Array],
-    dz: dict[Path, jax.Array],
-    lr: jax.Array,
-    block: tuple[int, int] = (BLOCK, BLOCK),
-    num_warps: int = 4,
-) -> tuple[Any, Any]:
-    """The optimizer's step with each layer of ``inputs`` taking `dense_rmsprop_step`'s W and ν.
-
-    Args:
-      params, opt_state: after optax's step (``base.make_optimizer("rmsprop")``'s state).
-      old_params, old_opt_state: before it.
-      inputs, dz: {path: [B, I]}, {path: [B, O]}: each layer's x and dz (`apply_probed`).
-      lr: [] learning rate.
-      block, num_warps: `dense_rmsprop_step`'s.
-
-    Returns:
-      (params, opt_state) with ``params["params"][*path]["kernel"]`` and its ν replaced.
-    """
-    rms = old_opt_state.inner_state[0]  # optax's ScaleByRmsState of make_optimizer's rmsprop
-    nu_tree = opt_state.inner_state[0].nu
-    for path, x in inputs.items():
-        key = ("params", *path, "kernel")
-        weight, nu = dense_rmsprop_step(
-            x,
-            dz[path],
-            _get(old_params, key),
-            _get(rms.nu, key),
-            lr,
-            block=block,
-            num_warps=num_warps,
-        )
-        params = _replace(params, key, weight)
-        nu_tree = _replace(nu_tree, key, nu)
-    inner = opt_state.inner_state
-    return params, opt_state._replace(inner_state=(inner[0]._replace(nu=nu_tree), *inner[1:]))

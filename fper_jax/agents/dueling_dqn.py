@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from fper_jax.agents import dense_rmsprop
+from fper_jax.agents import dense_rmsprop, fused_layers
 from fper_jax.agents.base import (
     Agent,
     AgentHParams,
@@ -77,6 +77,10 @@ FUSED_RMSPROP_TILE = (dense_rmsprop.BLOCK, dense_rmsprop.BLOCK)
 """The fused step's tile of W (rows, columns): `dense_rmsprop.dense_rmsprop_step`'s ``block``."""
 FUSED_RMSPROP_WARPS = 4
 """The fused step's Triton warps per program."""
+FUSED_RMSPROP_INPUT_GRAD = False
+"""`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
+SPLIT_MAX_WIDTH = 128
+"""The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
 
 
 def make_agent(
@@ -90,6 +94,7 @@ def make_agent(
     axis_name: str | None = None,
     joint_forward: bool | None = None,
     fused_rmsprop: bool | None = None,
+    fused_input_grad: bool | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -123,6 +128,11 @@ def make_agent(
         a write and a read of the gradient fewer. Needs ``optimizer="rmsprop"``. None
         (default): `FUSED_RMSPROP_ON_GPU` on a GPU with RMSprop, else off. The results differ
         from optax's by float rounding only.
+      fused_input_grad: with ``fused_rmsprop``, where one layer is fused and it is at most
+        `SPLIT_MAX_WIDTH` wide, split the backward at it: the kernel also computes the
+        gradient for the layer below, dx = dz Wᵀ, from the W it reads anyway
+        (`fused_layers.split_value_and_grad`), one more read of W fewer. None (default):
+        `FUSED_RMSPROP_INPUT_GRAD`.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -158,7 +168,7 @@ def make_agent(
             return False
         return jax.lax.axis_size(axis_name) <= JOINT_FORWARD_MAX_RUNS
 
-    def fused_layers(batch_size: int) -> dict[dense_rmsprop.Path, int]:
+    def layers_to_fuse(batch_size: int) -> dict[fused_layers.Path, int]:
         """The layers whose RMSprop step is `dense_rmsprop`'s: path -> width."""
         on = fused_rmsprop
         if on is None:
@@ -200,20 +210,33 @@ def make_agent(
         take_random = jax.random.uniform(k_coin, batch_shape) < epsilon
         return jnp.where(take_random, random_action, greedy)
 
-    def loss_fn(
-        params, batch: Transition, weights, q_t_target, q_t_online, hp: AgentHParams, probes
-    ):
-        def forward(obs):  # (Q(obs, ·), the fused layers' inputs)
-            if not probes:
-                return network.apply(params, obs), {}
-            return dense_rmsprop.apply_probed(network, params, probes, obs)
+    def loss_obs(batch: Transition, q_t_online) -> jax.Array:
+        """The loss's forward's states: s_{t-1}, and with joint_forward s_t after them."""
+        if q_t_online is None:
+            return jnp.concatenate([batch.obs, batch.next_obs])
+        return batch.obs
 
+    def loss_fn(
+        params,
+        batch: Transition,
+        weights,
+        q_t_target,
+        q_t_online,
+        hp: AgentHParams,
+        probes,
+        replace=False,
+    ):
+        """(loss, (δ, Q(s, a), the probed layers' inputs)); ``probes``: `fused_layers`'."""
+        obs = loss_obs(batch, q_t_online)
+        if probes:
+            q, inputs = fused_layers.apply_probed(network, params, probes, obs, replace=replace)
+        else:
+            q, inputs = network.apply(params, obs), {}
         if q_t_online is None:  # joint_forward: Q(s_t, ·) from the same forward, no gradient
-            both, inputs = forward(jnp.concatenate([batch.obs, batch.next_obs]))
-            q_tm1, q_t_online = jnp.split(both, 2)
+            q_tm1, q_t_online = jnp.split(q, 2)
             q_t_online = jax.lax.stop_gradient(q_t_online)
         else:
-            q_tm1, inputs = forward(batch.obs)
+            q_tm1 = q
         td_error = jax.vmap(dqn_td_error, in_axes=(0, 0, 0, 0, 0, 0, None))(
             q_tm1,
             batch.action,
@@ -225,6 +248,51 @@ def make_agent(
         )
         q_taken = jnp.take_along_axis(q_tm1, batch.action[:, None], axis=-1)[:, 0]
         return weighted_td_loss(td_error, weights, huber_delta), (td_error, q_taken, inputs)
+
+    def fused_grads(state: DQNState, loss_args: tuple, fused: dict, hp: AgentHParams):
+        """((loss, (δ, Q(s, a))), grads, {path: (W, ν)}): the loss's gradient and the fused
+        layers' RMSprop steps (``fused``: `layers_to_fuse`'s), for `fused_layers.replace_steps`
+        after optax's step."""
+        batch, q_t_online = loss_args[0], loss_args[3]
+        obs = loss_obs(batch, q_t_online)  # B rows, or 2B with joint_forward
+        probes = {path: jnp.zeros((obs.shape[0], width)) for path, width in fused.items()}
+        split = FUSED_RMSPROP_INPUT_GRAD if fused_input_grad is None else fused_input_grad
+        if split and len(fused) == 1 and max(fused.values()) <= SPLIT_MAX_WIDTH:
+            (path,) = fused
+
+            def input_fn(params):  # the layer's input (what its output feeds is dead code)
+                _, inputs = fused_layers.apply_probed(network, params, probes, obs, replace=True)
+                return inputs[path]
+
+            def loss_of(params, z):
+                loss, (td_error, q_taken, _) = loss_fn(params, *loss_args, {path: z}, replace=True)
+                return loss, (td_error, q_taken)
+
+            loss_aux, grads, step = fused_layers.split_value_and_grad(
+                loss_of,
+                input_fn,
+                state.params,
+                path,
+                fused_layers.kernel_nu(state.opt_state, path),
+                hp.lr,
+                FUSED_RMSPROP_TILE,
+                FUSED_RMSPROP_WARPS,
+            )
+            return loss_aux, grads, {path: step}
+        batch_size = batch.action.shape[0]
+        (loss, (td_error, q_taken, inputs)), (grads, dz) = jax.value_and_grad(
+            loss_fn, argnums=(0, 6), has_aux=True
+        )(state.params, *loss_args, probes)
+        steps = fused_layers.dense_steps(
+            state.params,
+            state.opt_state,
+            {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
+            {path: d[:batch_size] for path, d in dz.items()},
+            hp.lr,
+            FUSED_RMSPROP_TILE,
+            FUSED_RMSPROP_WARPS,
+        )
+        return (loss, (td_error, q_taken)), grads, steps
 
     def learn(
         state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams
@@ -244,32 +312,18 @@ def make_agent(
             )
         )
         batch_size = batch.action.shape[0]
-        rows = 2 * batch_size if joint else batch_size
-        fused = fused_layers(batch_size)
-        probes = {path: jnp.zeros((rows, width)) for path, width in fused.items()}
-        loss_args = (batch, weights, q_t_target, q_t_online, hp, probes)
-        if not probes:
+        fused = layers_to_fuse(batch_size)
+        loss_args = (batch, weights, q_t_target, q_t_online, hp)
+        if not fused:
             params, opt_state, loss, (td_error, q_taken, _) = loss_step(
-                tx, loss_fn, state.params, state.opt_state, hp.lr, *loss_args
+                tx, loss_fn, state.params, state.opt_state, hp.lr, *loss_args, {}
             )
         else:
             # optax steps all parameters; the fused layers' weights and ν are then replaced
             # (so XLA drops optax's update of them and their gradient kernels as dead code).
-            (loss, (td_error, q_taken, inputs)), (grads, dz) = jax.value_and_grad(
-                loss_fn, argnums=(0, 6), has_aux=True
-            )(state.params, *loss_args)
+            (loss, (td_error, q_taken)), grads, steps = fused_grads(state, loss_args, fused, hp)
             params, opt_state = optimizer_step(tx, grads, state.opt_state, state.params, hp.lr)
-            params, opt_state = dense_rmsprop.replace_dense_steps(
-                params,
-                opt_state,
-                state.params,
-                state.opt_state,
-                {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
-                {path: d[:batch_size] for path, d in dz.items()},
-                hp.lr,
-                FUSED_RMSPROP_TILE,
-                FUSED_RMSPROP_WARPS,
-            )
+            params, opt_state = fused_layers.replace_steps(params, opt_state, steps)
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0
         new_state = DQNState(

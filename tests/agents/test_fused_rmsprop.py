@@ -1,7 +1,7 @@
 """DQN with ``fused_rmsprop``: the torso layers that `dense_rmsprop.supports` take their RMSprop
 step from the fused kernel (Pallas' interpreter here), the same update as optax's within float
 rounding, per run under a named vmap; XLA drops the gradient kernel it replaces; the switch's
-checks and defaults; `dense_rmsprop.apply_probed`'s inputs and output gradients."""
+checks and defaults; `fused_layers.apply_probed`'s inputs and output gradients."""
 
 import functools
 import re
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fper_jax import loop
-from fper_jax.agents import dense_rmsprop, dueling_dqn
+from fper_jax.agents import dueling_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams, Transition
 from fper_jax.config import TracedConfig, TrainConfig
 from fper_jax.envs.cartpole import make_cartpole
@@ -35,10 +35,13 @@ def random_batch(key):
     )
 
 
-def agents(**kwargs):
+def agents(input_grad=False, **kwargs):
+    """(the optax agent, the fused one; with ``input_grad`` its backward split at the layer)."""
     return [
-        dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, fused_rmsprop=fused, **kwargs)
-        for fused in (False, True)
+        dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, fused_rmsprop=False, **kwargs),
+        dueling_dqn.make_agent(
+            OBS_SHAPE, 2, torso=TORSO, fused_rmsprop=True, fused_input_grad=input_grad, **kwargs
+        ),
     ]
 
 
@@ -47,11 +50,13 @@ def assert_trees_close(a, b, rtol=1e-5, atol=1e-7):
         np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
 
 
+@pytest.mark.parametrize("input_grad", [False, True])
 @pytest.mark.parametrize("joint_forward", [False, True])
-def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(joint_forward):
+def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(joint_forward, input_grad):
     """Two runs (own learning rates, one Double DQN) under a named vmap: δ, the parameters and
-    RMSprop's ν after each of three updates match optax's step within float32 rounding."""
-    optax_agent, fused_agent = agents(axis_name=AXIS, joint_forward=joint_forward)
+    RMSprop's ν after each of three updates match optax's step within float32 rounding, with
+    the probe's dz and with the backward split at the layer (``input_grad``)."""
+    optax_agent, fused_agent = agents(input_grad, axis_name=AXIS, joint_forward=joint_forward)
     hps = AgentHParams.create()
     hps = jax.tree.map(lambda x: jnp.stack([x, x]), hps)
     hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
@@ -74,8 +79,8 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(joint_forw
     assert float(jnp.min(jnp.max(jnp.abs(fused_kernel - start_kernel), axis=(1, 2)))) > 1e-4
 
 
-@pytest.mark.parametrize("run_width", [0, 1])
-def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_width):
+@pytest.mark.parametrize("run_width, input_grad", [(0, False), (1, False), (0, True)])
+def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_width, input_grad):
     """The compiled loop (scan, vmap over 3 runs of PER and FPER) with the fused step: after
     21 learner updates the agents' parameters and ν equal optax's within float32 rounding."""
     config = TrainConfig(
@@ -97,19 +102,20 @@ def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_
     ]
     keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
     make_agent = dueling_dqn.make_agent
-    replace_dense_steps = dense_rmsprop.replace_dense_steps
+    replace_steps = fused_layers.replace_steps
     traced = []  # the layers whose step the fused kernel took, per trace of learn
 
-    def counted(*args, **kwargs):
-        traced.append(sorted(args[4]))
-        return replace_dense_steps(*args, **kwargs)
+    def counted(params, opt_state, steps):
+        traced.append(sorted(steps))
+        return replace_steps(params, opt_state, steps)
 
-    monkeypatch.setattr(dense_rmsprop, "replace_dense_steps", counted)
+    monkeypatch.setattr(fused_layers, "replace_steps", counted)
     agents = []
     for fused in (False, True):
-        monkeypatch.setattr(
-            loop.dueling_dqn, "make_agent", functools.partial(make_agent, fused_rmsprop=fused)
+        fused_agent = functools.partial(
+            make_agent, fused_rmsprop=fused, fused_input_grad=input_grad
         )
+        monkeypatch.setattr(loop.dueling_dqn, "make_agent", fused_agent)
         init, run = loop.make_sweep(config, env=env, eval_env=env)
         states, _ = run(init(keys, hps), hps, 25)
         agents.append(jax.device_get(states.agent))
@@ -125,20 +131,30 @@ def test_the_paper_layer_s_gradient_kernel_is_dropped():
     """The paper's torso (512 -> 128) at batch 32: optax's program has the [512, 128] weight
     gradient dot; the fused one has none (its tiles are the kernel's own [64, 64] dots)."""
 
-    def gradient_dots(fused):
-        agent = dueling_dqn.make_agent(OBS_SHAPE, 2, fused_rmsprop=fused)
+    def dots(fused, input_grad=False):
+        """The program's dots by output shape: {"[512,128]": n, "[32,512]": n}."""
+        agent = dueling_dqn.make_agent(
+            OBS_SHAPE, 2, fused_rmsprop=fused, fused_input_grad=input_grad
+        )
         hp = AgentHParams.create()
         state = agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
         batch = jax.tree.map(lambda x: jnp.concatenate([x, x]), random_batch(jax.random.key(1)))
         hlo = jax.jit(agent.learn).lower(state, batch, jnp.ones(32), hp).compile().as_text()
-        return len(re.findall(r"f32\[512,128\]\{[^}]*\} dot\(", hlo))
+        return {
+            shape: len(re.findall(rf"f32\[{shape}\]\{{[^}}]*\}} dot\(", hlo))
+            for shape in ("512,128", "32,512")
+        }
 
-    assert gradient_dots(False) == 1
-    assert gradient_dots(True) == 0
+    optax_dots, fused_dots, split_dots = dots(False), dots(True), dots(True, input_grad=True)
+    assert optax_dots["512,128"] == 1  # XLA's dW2 = h1ᵀ dz2
+    assert fused_dots["512,128"] == split_dots["512,128"] == 0
+    # the split backward's dh1 = dz2 W2ᵀ [32, 512] is the kernel's, not a dot
+    assert optax_dots["32,512"] == fused_dots["32,512"] == split_dots["32,512"] + 1
 
 
-def test_lowered_for_a_gpu_the_vmapped_learn_has_one_triton_kernel():
-    _, fused_agent = agents(axis_name=AXIS)
+@pytest.mark.parametrize("input_grad", [False, True])
+def test_lowered_for_a_gpu_the_vmapped_learn_has_one_triton_kernel(input_grad):
+    _, fused_agent = agents(input_grad, axis_name=AXIS)
     hp = AgentHParams.create()
     state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
@@ -199,7 +215,7 @@ def test_apply_probed_gives_each_layer_s_input_and_output_gradient():
     probes = {("Dense_1",): jnp.zeros((7, 3))}
 
     def loss(variables, probes):
-        out, inputs = dense_rmsprop.apply_probed(model, variables, probes, x)
+        out, inputs = fused_layers.apply_probed(model, variables, probes, x)
         return out, inputs
 
     (out, inputs), (grads, dz) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
@@ -223,4 +239,30 @@ def test_apply_probed_names_a_path_with_no_layer():
     variables = model.init(jax.random.key(1), x)
     message = "apply_probed: no Dense layer was called at [('Dense_7',)]"
     with pytest.raises(ValueError, match=re.escape(message)):
-        dense_rmsprop.apply_probed(model, variables, {("Dense_7",): jnp.zeros((2, 3))}, x)
+        fused_layers.apply_probed(model, variables, {("Dense_7",): jnp.zeros((2, 3))}, x)
+
+
+@pytest.mark.parametrize(
+    "torso, split",
+    [
+        (TORSO, True),  # one fused layer, [64, 32]
+        ((64, 32, 32), False),  # two fused layers: each by its probe
+        ((64, dueling_dqn.SPLIT_MAX_WIDTH * 2), False),  # too wide for one column tile
+    ],
+)
+def test_the_backward_is_split_at_one_fused_layer_of_at_most_the_max_width(
+    monkeypatch, torso, split
+):
+    calls = []
+    split_value_and_grad = fused_layers.split_value_and_grad
+
+    def counted(*args, **kwargs):
+        calls.append(args[3])
+        return split_value_and_grad(*args, **kwargs)
+
+    monkeypatch.setattr(fused_layers, "split_value_and_grad", counted)
+    agent = dueling_dqn.make_agent(
+        OBS_SHAPE, 2, torso=torso, fused_rmsprop=True, fused_input_grad=True
+    )
+    assert uses_the_kernel(agent)
+    assert calls == ([("MLP_0", "Dense_1")] if split else [])
