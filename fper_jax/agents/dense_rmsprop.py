@@ -14,6 +14,9 @@ float32 operations and order::
     ν ← (1 - decay) g² + decay ν
     W ← W + (-lr) (g / (√ν + ε))
 
+With ``input_grad`` the kernel also writes dx = dz Wᵀ [B, I] (the backward's gradient for the
+layer below) from the tiles of the old W it reads anyway, where a tile spans W's columns.
+
 Compiled for a GPU (Triton) the tile's product may round apart from XLA's product (both may use
 TF32); in Pallas' interpreter (the CPU) it is XLA's dot of the same tile.
 
