@@ -33,7 +33,7 @@ import benchtools  # this folder's timing helpers (the script's folder is on sys
 import jax
 import jax.numpy as jnp
 
-from fper_jax.agents import dense_rmsprop
+from fper_jax.agents import dense_rmsprop, fused_layers
 from fper_jax.agents.base import make_optimizer, optimizer_step
 
 BATCH, FAN_IN, FAN_OUT = 32, 512, 128
@@ -46,12 +46,10 @@ def xla_step(input_grad: bool):
 
     def step(x, dz, weight, nu, lr):
         tx = make_optimizer("rmsprop", lr)
-        state = tx.init({"w": weight})
-        inner = state.inner_state[0]._replace(nu={"w": nu})
-        state = state._replace(inner_state=(inner, *state.inner_state[1:]))
+        state = fused_layers.with_rmsprop_nu(tx.init({"w": weight}), {"w": nu})
         grad = jnp.einsum("bi,bo->io", x, dz)
         params, state = optimizer_step(tx, {"w": grad}, state, {"w": weight}, lr)
-        out = (params["w"], state.inner_state[0].nu["w"])
+        out = (params["w"], fused_layers.rmsprop_nu(state)["w"])
         return (*out, jnp.einsum("bo,io->bi", dz, weight)) if input_grad else out
 
     return step

@@ -8,8 +8,8 @@
 # paths in TVAR_KERNELS) tflag (tcmp's rows on TVAR_KERNELS with XLA_FLAGS=TFLAGS) ktime
 # (kernel_times.py at each of KT_RUNS runs on KT_KERNELS) dense (dense_rmsprop.py at 1, 64,
 # 1024 runs and the fused kernel's tests, compiled) tfused (CartPole at FUSED_RUNS runs for each
-# MODE:TILE of FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) pcli (the CLI on both replay paths,
-# and the write of 1,000 entries on the Pallas path) cmdbuf;
+# MODE:TILE of FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) pcli (the
+# CLI on both replay paths, and the write of 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the

@@ -303,10 +303,9 @@ def make_agent(
         # online net's Q(s_t, ·) in the loss's forward (joint_forward, cut off there) or only
         # where some run of the batch uses Double DQN's argmax.
         q_t_target = network.apply(state.target_params, batch.next_obs)
-        joint = use_joint_forward()
         q_t_online = (
             None
-            if joint
+            if use_joint_forward()
             else computed_where_any(
                 hp.double, lambda: network.apply(state.params, batch.next_obs), axis_name
             )

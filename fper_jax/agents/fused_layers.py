@@ -90,6 +90,12 @@ def rmsprop_nu(opt_state: Any) -> Any:
     return opt_state.inner_state[0].nu
 
 
+def with_rmsprop_nu(opt_state: Any, nu: Any) -> Any:
+    """``opt_state`` (``base.make_optimizer("rmsprop")``'s) with RMSprop's ν tree ``nu``."""
+    inner = opt_state.inner_state
+    return opt_state._replace(inner_state=(inner[0]._replace(nu=nu), *inner[1:]))
+
+
 def kernel_nu(opt_state: Any, path: Path) -> jax.Array:
     """RMSprop's ν of the kernel of the Dense layer at ``path``."""
     return _get(rmsprop_nu(opt_state), ("params", *path, "kernel"))
@@ -154,8 +160,7 @@ def replace_steps(params: Any, opt_state: Any, steps: dict[Path, tuple[jax.Array
         key = ("params", *path, "kernel")
         params = _replace(params, key, weight)
         nu_tree = _replace(nu_tree, key, nu)
-    inner = opt_state.inner_state
-    return params, opt_state._replace(inner_state=(inner[0]._replace(nu=nu_tree), *inner[1:]))
+    return params, with_rmsprop_nu(opt_state, nu_tree)
 
 
 def dense_steps(
