@@ -6,10 +6,11 @@
 # tputp tcmp told (tcmp with the code in OLD; both at CMP_RUNS runs, CMP_LIM s) tflat roofflat
 # (tcmp and roofp with --flat-optimizer) tvar (tcmp's rows with the flags in TARGS, on the
 # paths in TVAR_KERNELS) tflag (tcmp's rows on TVAR_KERNELS with XLA_FLAGS=TFLAGS) ktime
-# (kernel_times.py at each of KT_RUNS runs on KT_KERNELS) dense (dense_rmsprop.py at 1, 64,
-# 1024 runs and the fused kernel's tests, compiled) tfused (CartPole at FUSED_RUNS runs for each
-# MODE:TILE of FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) pcli (the
-# CLI on both replay paths, and the write of 1,000 entries on the Pallas path) cmdbuf;
+# (kernel_times.py at each of KT_RUNS runs on KT_KERNELS, extra flags KT_ARGS) dense
+# (dense_rmsprop.py at 1, 64, 1024 runs) dtest (the fused kernel's tests, compiled) tfused
+# (CartPole at FUSED_RUNS runs for each MODE:TILE of FUSED_SET, --fused-rmsprop MODE
+# --fused-tile TILE, on TVAR_KERNELS) pcli (the CLI on both replay paths, and the write of 1,000
+# entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -79,13 +80,13 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
           --tb=short tests/replay/test_sum_tree.py -k "1000-8" ;;
   ktime) for R in ${KT_RUNS:-1 1024}; do  # each kernel's device time (a profiler trace)
            step 120 python $B/kernel_times.py --runs $R --replay-kernels ${KT_KERNELS:-pallas} \
-             --top 60 --json "$OUT/kt_R$R.json" --hlo-dir "$OUT/hlo_kt"
+             --top 60 --json "$OUT/kt_R$R.json" --hlo-dir "$OUT/hlo_kt" ${KT_ARGS:-}
          done ;;
   tflag) XLA_FLAGS="${TFLAGS:---xla_gpu_enable_triton_gemm=false}" step ${CMP_LIM:-100} \
            python $B/train_throughput.py --only cartpole --cartpole-runs ${CMP_RUNS:-1,64} \
            --no-env-only --replay-kernels ${TVAR_KERNELS:-pallas} ;;
-  dense) step 120 python $B/dense_rmsprop.py --runs 1,64,1024
-         step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
+  dense) step 120 python $B/dense_rmsprop.py --runs 1,64,1024 ;;
+  dtest) step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_dense_rmsprop.py tests/agents/test_fused_rmsprop.py ;;
   tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on-dx:64x128/w4}; do  # optax, fused
             step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
