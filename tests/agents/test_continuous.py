@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fper_jax.agents import ddpg, td3
-from fper_jax.agents.base import Agent, AgentHParams, Transition
+from fper_jax.agents.base import Agent, AgentHParams
+from tests.agents.transitions import random_transitions
 
 OBS_DIM, ACTION_DIM, BATCH = 17, 6, 32
 LOW = np.array([-1.0, -1.0, -0.5, 0.0, -2.0, -1.0], np.float32)
@@ -26,13 +27,8 @@ def tree_equal(a, b) -> bool:
 
 @jax.jit
 def random_batch(key):
-    k_obs, k_act, k_rew, k_term, k_next = jax.random.split(key, 5)
-    return Transition(
-        obs=jax.random.normal(k_obs, (BATCH, OBS_DIM)),
-        action=jax.random.uniform(k_act, (BATCH, ACTION_DIM), minval=LOW, maxval=HIGH),
-        reward=jax.random.normal(k_rew, (BATCH,)),
-        terminated=jax.random.bernoulli(k_term, 0.1, (BATCH,)),
-        next_obs=jax.random.normal(k_next, (BATCH, OBS_DIM)),
+    return random_transitions(
+        key, BATCH, (OBS_DIM,), action_low=LOW, action_high=HIGH, terminated_p=0.1
     )
 
 

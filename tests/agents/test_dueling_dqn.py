@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fper_jax.agents import dueling_dqn
-from fper_jax.agents.base import Agent, AgentHParams, Transition
+from fper_jax.agents.base import Agent, AgentHParams
+from tests.agents.transitions import random_transitions
 
 OBS_SHAPE = (4,)
 NUM_ACTIONS = 3
@@ -25,14 +26,7 @@ def tree_equal(a, b) -> bool:
 
 @jax.jit
 def random_batch(key):
-    k_obs, k_act, k_rew, k_term, k_next = jax.random.split(key, 5)
-    return Transition(
-        obs=jax.random.normal(k_obs, (BATCH, *OBS_SHAPE)),
-        action=jax.random.randint(k_act, (BATCH,), 0, NUM_ACTIONS, jnp.int32),
-        reward=jax.random.normal(k_rew, (BATCH,)),
-        terminated=jax.random.bernoulli(k_term, 0.2, (BATCH,)),
-        next_obs=jax.random.normal(k_next, (BATCH, *OBS_SHAPE)),
-    )
+    return random_transitions(key, BATCH, OBS_SHAPE, num_actions=NUM_ACTIONS, terminated_p=0.2)
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,10 @@ import pytest
 
 from fper_jax import loop
 from fper_jax.agents import dueling_dqn, fused_layers
-from fper_jax.agents.base import AgentHParams, Transition
+from fper_jax.agents.base import AgentHParams
 from fper_jax.config import TracedConfig, TrainConfig
 from fper_jax.envs.cartpole import make_cartpole
+from tests.agents.transitions import random_transitions
 
 OBS_SHAPE = (4,)
 BATCH = 16
@@ -25,14 +26,7 @@ AXIS = "runs"
 
 
 def random_batch(key):
-    k_obs, k_act, k_rew, k_next = jax.random.split(key, 4)
-    return Transition(
-        obs=jax.random.normal(k_obs, (BATCH, *OBS_SHAPE)),
-        action=jax.random.randint(k_act, (BATCH,), 0, 2, jnp.int32),
-        reward=jax.random.normal(k_rew, (BATCH,)),
-        terminated=jax.random.bernoulli(k_rew, 0.2, (BATCH,)),
-        next_obs=jax.random.normal(k_next, (BATCH, *OBS_SHAPE)),
-    )
+    return random_transitions(key, BATCH, OBS_SHAPE, num_actions=2, terminated_p=0.2)
 
 
 def agents(input_grad=False, **kwargs):
