@@ -112,9 +112,10 @@ def main(argv: list[str] | None = None) -> None:
     for line in benchtools.machine_lines():
         print(line)
     print(
-        "\n| R | path | µs per step | GB/s (minimal traffic) | max abs diff of W vs its xla row |"
+        "\n| R | path | µs per step | GB/s (minimal traffic) | max abs diff of W vs its xla row "
+        "| max abs diff of ν / max ν |"
     )
-    print("|---:|---|---:|---:|---:|")
+    print("|---:|---|---:|---:|---:|---:|")
     for runs in [int(r) for r in args.runs.split(",") if r.strip()]:
         keys = jax.random.split(jax.random.key(0), 3)
         x = jax.nn.relu(jax.random.normal(keys[0], (runs, BATCH, FAN_IN)))
@@ -126,10 +127,10 @@ def main(argv: list[str] | None = None) -> None:
             carry = (jnp.copy(weight), jnp.zeros_like(weight))
             return (*carry, jnp.zeros_like(x)) if input_grad else carry
 
-        first_w = {}
+        first = {}  # name: (W, ν) after one step
         for name, (step, input_grad, reference) in paths.items():
             try:
-                first_w[name] = program(step, 1)(start(input_grad), x, dz, lr)[0]
+                first[name] = program(step, 1)(start(input_grad), x, dz, lr)[:2]
                 run = program(step, args.steps)
                 timing = benchtools.time_calls(
                     lambda c, run=run, a=(x, dz, lr): run(c, *a),
@@ -140,16 +141,18 @@ def main(argv: list[str] | None = None) -> None:
                 )
             except Exception as error:  # a tile Triton does not compile: say so, go on
                 lines = str(error).strip().splitlines() or [""]
-                print(f"| {runs} | {name} | failed: {type(error).__name__} {lines[0][:120]} | | |")
+                failure = f"failed: {type(error).__name__} {lines[0][:120]}"
+                print(f"| {runs} | {name} | {failure} | | | |")
                 continue
             us = 1e6 / timing.rate
             gbs = traffic(runs, not name.startswith("xla"), input_grad) / (us * 1e-6) / 1e9
-            diff = (
-                f"{float(jnp.max(jnp.abs(first_w[name] - first_w[reference]))):.1e}"
-                if reference in first_w
-                else "–"
-            )
-            print(f"| {runs} | {name} | {us:,.1f} | {gbs:,.0f} | {diff} |", flush=True)
+            diff = nu_diff = "–"
+            if reference in first:  # a flipped sign of a near-zero g moves W by 2 x 10 lr; ν
+                # (0.01 g² after one step) shows the gradient's own rounding
+                (w, nu), (w_ref, nu_ref) = first[name], first[reference]
+                diff = f"{float(jnp.max(jnp.abs(w - w_ref))):.1e}"
+                nu_diff = f"{float(jnp.max(jnp.abs(nu - nu_ref)) / jnp.max(nu_ref)):.1e}"
+            print(f"| {runs} | {name} | {us:,.1f} | {gbs:,.0f} | {diff} | {nu_diff} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@
 # (kernel_times.py at each of KT_RUNS runs on KT_KERNELS, extra flags KT_ARGS) dense
 # (dense_rmsprop.py at 1, 64, 1024 runs) dtest (the fused kernel's tests, compiled) tfused
 # (CartPole at FUSED_RUNS runs for each MODE:TILE of FUSED_SET, --fused-rmsprop MODE
-# --fused-tile TILE, on TVAR_KERNELS) pcli (the CLI on both replay paths, and the write of 1,000
-# entries on the Pallas path) cmdbuf;
+# --fused-tile TILE, on TVAR_KERNELS) hfused (each HFUSED_SET MODE:TILE's HLO at 1,024 runs and
+# its kernels of >= 100 MB, copies included) pcli (the CLI on both replay paths, and the write
+# of 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -88,10 +89,17 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   dense) step 120 python $B/dense_rmsprop.py --runs 1,64,1024 ;;
   dtest) step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_dense_rmsprop.py tests/agents/test_fused_rmsprop.py ;;
-  tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on-dx:64x128/w4}; do  # optax, fused
+  tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on:64x64/w4/fresh on-dx:64x128/w4 \
+                    on-dx:64x128/w4/fresh}; do  # optax, fused (W and nu in place or fresh)
             step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
               --cartpole-runs ${FUSED_RUNS:-1,64,1024} --no-env-only \
               --replay-kernels ${TVAR_KERNELS:-pallas} --fused-rmsprop ${F%%:*} --fused-tile ${F#*:}
+          done ;;
+  hfused) for F in ${HFUSED_SET:-on:64x64/w4 on:64x64/w4/fresh}; do  # the step's big kernels
+            d="$OUT/hlo_fused_${F//[:\/]/_}"
+            step 150 python $B/roofline.py --widths 1024 --replay-kernels pallas \
+              --fused-rmsprop ${F%%:*} --fused-tile ${F#*:} --hlo-dir "$d"
+            step 30 python $B/roofline.py --attribute-hlo "$d/sweep_R1024.hlo.txt" --large-mb 100
           done ;;
   tputp) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
            --no-env-only --replay-kernels pallas ;;

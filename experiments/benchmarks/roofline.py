@@ -157,7 +157,8 @@ def use_dqn_paths(
     ``off`` or ``on`` on a GPU (`agents.dense_rmsprop`'s step of the layers it takes; never on
     a CPU, where it is Pallas' interpreter), or ``on-dx``: ``on`` with the backward split at
     the fused layer (`dueling_dqn.FUSED_RMSPROP_INPUT_GRAD`); ``flat_optimizer`` turns it off
-    (its state is not per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``.
+    (its state is not per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``, and
+    ``RxC/wW/fresh`` for fresh outputs instead of W and ν updated in place.
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
@@ -174,9 +175,10 @@ def use_dqn_paths(
     dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
         INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
     )
-    tile, warps = fused_tile.split("/w")
+    tile, warps, *where = fused_tile.split("/")
     dueling_dqn.FUSED_RMSPROP_TILE = tuple(int(n) for n in tile.split("x"))
-    dueling_dqn.FUSED_RMSPROP_WARPS = int(warps)
+    dueling_dqn.FUSED_RMSPROP_WARPS = int(warps.removeprefix("w"))
+    dueling_dqn.FUSED_RMSPROP_IN_PLACE = where != ["fresh"]
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -286,7 +288,8 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fused-tile",
         default="64x64/w4",
-        help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW",
+        help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW; RxC/wW/fresh: "
+        "fresh outputs, not W and nu in place",
     )
 
 
@@ -668,6 +671,48 @@ def kernel_counts(hlo: str, chunk: int, source: str) -> dict[str, Any]:
     }
 
 
+_ARRAY = re.compile(r"\b(pred|[suf]\d+|bf16)\[([\d,]*)\]")
+
+
+def result_bytes(shape: str) -> int:
+    """Bytes of an HLO result shape (a tuple's arrays summed): ``f32[8,4]{1,0}`` -> 128."""
+    total = 0
+    for dtype, dims in _ARRAY.findall(shape):
+        size = 1 if dtype == "pred" else max(int(dtype.lstrip("bsuf") or 16) // 8, 1)
+        for dim in filter(None, dims.split(",")):
+            size *= int(dim)
+        total += size
+    return total
+
+
+def large_kernels(hlo: str, chunk: int, min_bytes: int) -> list[tuple[str, str, str, int]]:
+    """The train step's kernels (`launches` of the inner scan's body) whose results hold at
+    least ``min_bytes``: (instruction name, what it does, result shape, bytes), largest first.
+    What it does: the opcode, a fusion's root opcode (``fusion:copy``, ``fusion:transpose``:
+    layout changes XLA inserted), a custom call's target."""
+    computations = split_computations(hlo)
+    rows = []
+    for opcode, rest, line in launches(computations, train_step_while_body(computations, chunk)):
+        if opcode in CONTROL_FLOW:
+            continue
+        match = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.+?)\s+[\w\-]+\(", line)
+        name, shape = match.group(1), match.group(2)
+        size = result_bytes(shape.split("{")[0] if not shape.startswith("(") else shape)
+        if size < min_bytes:
+            continue
+        kind = opcode
+        if opcode == "fusion":
+            fused = called(rest, "calls")
+            roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
+            root = parse_instruction(roots[0]) if roots else None
+            kind = f"fusion:{root[0]}" if root else opcode
+        elif opcode == "custom-call":
+            target = re.search(r'custom_call_target="([^"]+)"', rest)
+            kind = f"custom-call:{target.group(1)}" if target else opcode
+        rows.append((name, kind, shape.split("{")[0], size))
+    return sorted(rows, key=lambda row: -row[3])
+
+
 def kernel_lines(result: dict[str, Any]) -> list[str]:
     kernels = ", ".join(f"{k} {v}" for k, v in result["kernels"].items())
     parts = ", ".join(f"{k} {v}" for k, v in result["kernels_by_part"].items())
@@ -726,6 +771,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="comma list of HLO files written by --hlo-dir: only count their kernels by part "
         "(with the --chunk they were written with)",
     )
+    p.add_argument(
+        "--large-mb",
+        type=float,
+        default=None,
+        help="with --attribute-hlo: also list the step's kernels whose results hold at least "
+        "this many MB (copies and transposes XLA inserted show as fusion:copy / transpose)",
+    )
     args = p.parse_args(argv)
     if args.chunk == 2:
         raise SystemExit("--chunk must not be 2 (the outer scan of the traced run has 2 blocks)")
@@ -737,10 +789,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.attribute_hlo:
         for path in args.attribute_hlo.split(","):
             with open(path) as f:
-                print(
-                    f"{path}:\n  "
-                    + "\n  ".join(kernel_lines(kernel_counts(f.read(), args.chunk, path)))
-                )
+                hlo = f.read()
+            print(f"{path}:\n  " + "\n  ".join(kernel_lines(kernel_counts(hlo, args.chunk, path))))
+            if args.large_mb is not None:
+                print("\n| kernel | what | result | MB |\n|---|---|---|---:|")
+                for name, kind, shape, size in large_kernels(hlo, args.chunk, args.large_mb * 1e6):
+                    print(f"| `{name}` | {kind} | {shape} | {size / 1e6:,.1f} |")
         return
     use_dqn_paths(*dqn_paths_of(args))
     print("# Roofline of the CartPole DQN train step\n")

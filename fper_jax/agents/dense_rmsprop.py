@@ -88,7 +88,8 @@ def supports(
 
 
 @functools.partial(
-    jax.jit, static_argnames=("decay", "eps", "interpret", "block", "num_warps", "input_grad")
+    jax.jit,
+    static_argnames=("decay", "eps", "interpret", "block", "num_warps", "input_grad", "in_place"),
 )
 def dense_rmsprop_step(
     x: jax.Array,
@@ -102,6 +103,7 @@ def dense_rmsprop_step(
     block: tuple[int, int] = (BLOCK, BLOCK),
     num_warps: int = 4,
     input_grad: bool = False,
+    in_place: bool = True,
 ) -> tuple[jax.Array, ...]:
     """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g.
 
@@ -119,11 +121,12 @@ def dense_rmsprop_step(
       num_warps: Triton's warps per program (static).
       input_grad: also return dx = dz Wᵀ [B, I] of the old W, the gradient the backward
         passes to the layer below (static; a tile must span W's columns: ``block[1] >= O``).
+      in_place: ``weight`` and ``nu`` aliased to the new W and ν (static): in place where the
+        program reads them nowhere after, else XLA copies them first (e.g. inside a
+        ``lax.cond`` branch, whose operands it does not overwrite); False: fresh outputs.
 
     Returns:
-      The new (W, ν), each [I, O], and with ``input_grad`` dx: ``weight`` and ``nu`` are
-      aliased to the new W and ν, so in place inside a jitted program that does not read them
-      after.
+      The new (W, ν), each [I, O], and with ``input_grad`` dx.
     """
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
@@ -140,7 +143,13 @@ def dense_rmsprop_step(
         )
     operands = (x, dz, jnp.reshape(jnp.asarray(lr, jnp.float32), (1,)), weight, nu)
     step = functools.partial(
-        _step, decay=decay, eps=eps, block=block, num_warps=num_warps, input_grad=input_grad
+        _step,
+        decay=decay,
+        eps=eps,
+        block=block,
+        num_warps=num_warps,
+        input_grad=input_grad,
+        in_place=in_place,
     )
     if interpret is not None:
         return step(*operands, interpret=interpret)
@@ -151,7 +160,7 @@ def dense_rmsprop_step(
     )
 
 
-def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, interpret):
+def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in_place, interpret):
     """The ``pallas_call`` of `dense_rmsprop_step` (lr [1])."""
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
@@ -174,7 +183,7 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in
             matrix,
         ],
         out_specs=out_specs,
-        input_output_aliases={3: 0, 4: 1},
+        input_output_aliases={3: 0, 4: 1} if in_place else {},
         interpret=interpret,
         compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
     )(x, dz, lr, weight, nu)

@@ -77,6 +77,9 @@ FUSED_RMSPROP_TILE = (dense_rmsprop.BLOCK, dense_rmsprop.BLOCK)
 """The fused step's tile of W (rows, columns): `dense_rmsprop.dense_rmsprop_step`'s ``block``."""
 FUSED_RMSPROP_WARPS = 4
 """The fused step's Triton warps per program."""
+FUSED_RMSPROP_IN_PLACE = True
+"""The fused step's W and ν aliased to its outputs (`dense_rmsprop.dense_rmsprop_step`'s
+``in_place``); False: fresh outputs."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
@@ -277,6 +280,7 @@ def make_agent(
                 hp.lr,
                 FUSED_RMSPROP_TILE,
                 FUSED_RMSPROP_WARPS,
+                FUSED_RMSPROP_IN_PLACE,
             )
             return loss_aux, grads, {path: step}
         batch_size = batch.action.shape[0]
@@ -291,6 +295,7 @@ def make_agent(
             hp.lr,
             FUSED_RMSPROP_TILE,
             FUSED_RMSPROP_WARPS,
+            FUSED_RMSPROP_IN_PLACE,
         )
         return (loss, (td_error, q_taken)), grads, steps
 

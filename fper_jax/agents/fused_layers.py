@@ -110,6 +110,7 @@ def split_value_and_grad(
     lr: jax.Array,
     block: tuple[int, int] = (BLOCK, BLOCK),
     num_warps: int = 4,
+    in_place: bool = True,
 ) -> tuple[tuple[jax.Array, Any], Any, tuple[jax.Array, jax.Array]]:
     """The loss, its gradient, and the Dense layer's RMSprop step, with the backward split at
     the layer (one pass: dz from the layers above, dx = dz Wᵀ from the kernel, then the layers
@@ -123,8 +124,8 @@ def split_value_and_grad(
       path: the layer's path.
       nu: [I, O] RMSprop's ν of the layer's kernel.
       lr: [] learning rate.
-      block, num_warps: `dense_rmsprop.dense_rmsprop_step`'s (``block[1]`` widened to O, so
-        that a tile spans W's columns).
+      block, num_warps, in_place: `dense_rmsprop.dense_rmsprop_step`'s (``block[1]`` widened
+        to O, so that a tile spans W's columns).
 
     Returns:
       ((loss, aux), grads, (new W, new ν)): ``grads`` like ``params``, the layer's bias
@@ -145,6 +146,7 @@ def split_value_and_grad(
         block=(block[0], max(block[1], fan_out)),
         num_warps=num_warps,
         input_grad=True,
+        in_place=in_place,
     )
     (below,) = input_vjp(dx)
     grads = jax.tree.map(jnp.add, above, below)
@@ -171,6 +173,7 @@ def dense_steps(
     lr: jax.Array,
     block: tuple[int, int] = (BLOCK, BLOCK),
     num_warps: int = 4,
+    in_place: bool = True,
 ) -> dict[Path, tuple[jax.Array, jax.Array]]:
     """Each layer's (W, ν) after `dense_rmsprop.dense_rmsprop_step` from its x and dz
     ({path: [B, I]}, {path: [B, O]}, e.g. `apply_probed`'s) and the params and optimizer state
@@ -185,5 +188,6 @@ def dense_steps(
             lr,
             block=block,
             num_warps=num_warps,
+            in_place=in_place,
         )
     return steps

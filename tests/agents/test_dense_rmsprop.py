@@ -148,3 +148,27 @@ def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
         spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec()
     ).lower(lowering_platforms=("cuda",))
     assert re.findall(r"custom_call @(\S+?)\(", lowered.as_text()) == ["__gpu$xla.gpu.triton"]
+
+
+def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
+    """``in_place=False``: the same W and ν, bit for bit; lowered for a GPU, the Triton call
+    aliases W and ν to its outputs only in place."""
+    x, dz, weight = layer(jax.random.key(6))
+    nu = jnp.full_like(weight, 1e-4)
+    in_place = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3)
+    fresh = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3, in_place=False)
+    for a, b in zip(in_place, fresh, strict=True):
+        np.testing.assert_array_equal(a, b)
+    spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+
+    def aliases(in_place):
+        step = jax.jit(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, in_place=in_place))
+        text = (
+            step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
+            .lower(lowering_platforms=("cuda",))
+            .as_text()
+        )
+        return re.findall(r"operand_index = (\d+)", text)
+
+    assert aliases(True) == ["3", "4"]
+    assert aliases(False) == []
