@@ -121,9 +121,9 @@ def dense_rmsprop_step(
       num_warps: Triton's warps per program (static).
       input_grad: also return dx = dz Wᵀ [B, I] of the old W, the gradient the backward
         passes to the layer below (static; a tile must span W's columns: ``block[1] >= O``).
-      in_place: ``weight`` and ``nu`` aliased to the new W and ν (static): in place where the
-        program reads them nowhere after, else XLA copies them first (e.g. inside a
-        ``lax.cond`` branch, whose operands it does not overwrite); False: fresh outputs.
+      in_place: ``weight`` and ``nu`` aliased to the new W and ν (static): in place where XLA
+        may overwrite them (no reader after, not a buffer it must keep), else XLA copies them
+        first; False: fresh outputs.
 
     Returns:
       The new (W, ν), each [I, O], and with ``input_grad`` dx.
