@@ -58,10 +58,9 @@ def instruction_parts(hlo: str) -> dict[str, str]:
             opcode, rest = parsed
             frame = roofline._FRAME.search(line)
             if frame is None and opcode == "fusion":
-                fused = roofline.called(rest, "calls")
-                roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
-                frame = roofline._FRAME.search(roots[0]) if roots else None
-            name = line.split("=", 1)[0].strip().removeprefix("ROOT ").lstrip("%")
+                root = roofline.fused_root(computations, rest)
+                frame = roofline._FRAME.search(root) if root else None
+            name = roofline.instruction_name(line)
             path = frames.get(int(frame.group(1))) if frame else None
             parts[normal(name)] = roofline.part_of(path)
     return parts

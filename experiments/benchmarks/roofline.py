@@ -376,6 +376,18 @@ def parse_instruction(line: str) -> tuple[str, str] | None:
     return match.group(2), match.group(3)
 
 
+def instruction_name(line: str) -> str:
+    """The name an HLO instruction line defines (``%fusion.3 = ...`` -> ``fusion.3``)."""
+    return line.split("=", 1)[0].strip().removeprefix("ROOT ").lstrip("%")
+
+
+def fused_root(computations: dict[str, list[str]], rest: str) -> str | None:
+    """The ROOT line of the computation a fusion instruction (``rest`` of its line) calls."""
+    fused = called(rest, "calls")
+    roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
+    return roots[0] if roots else None
+
+
 def called(rest: str, *attributes: str) -> list[str]:
     """The computations an instruction calls through ``attributes`` (body=, to_apply=, ...)."""
     names = []
@@ -479,9 +491,8 @@ def kernels_by_part(
             continue
         frame = _FRAME.search(line)
         if frame is None and opcode == "fusion":
-            fused = called(rest, "calls")
-            roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
-            frame = _FRAME.search(roots[0]) if roots else None
+            root = fused_root(computations, rest)
+            frame = _FRAME.search(root) if root else None
         counts[part_of(frames.get(int(frame.group(1))) if frame else None)] += 1
     return counts
 
@@ -695,21 +706,19 @@ def large_kernels(hlo: str, chunk: int, min_bytes: int) -> list[tuple[str, str, 
     for opcode, rest, line in launches(computations, train_step_while_body(computations, chunk)):
         if opcode in CONTROL_FLOW:
             continue
-        match = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.+?)\s+[\w\-]+\(", line)
-        name, shape = match.group(1), match.group(2)
-        size = result_bytes(shape.split("{")[0] if not shape.startswith("(") else shape)
+        shape = _INSTRUCTION.match(line).group(1)
+        size = result_bytes(shape)
         if size < min_bytes:
             continue
         kind = opcode
         if opcode == "fusion":
-            fused = called(rest, "calls")
-            roots = [x for x in computations.get(fused[0], []) if "ROOT" in x] if fused else []
-            root = parse_instruction(roots[0]) if roots else None
+            root = fused_root(computations, rest)
+            root = parse_instruction(root) if root else None
             kind = f"fusion:{root[0]}" if root else opcode
         elif opcode == "custom-call":
             target = re.search(r'custom_call_target="([^"]+)"', rest)
             kind = f"custom-call:{target.group(1)}" if target else opcode
-        rows.append((name, kind, shape.split("{")[0], size))
+        rows.append((instruction_name(line), kind, shape.split("{")[0], size))
     return sorted(rows, key=lambda row: -row[3])
 
 
