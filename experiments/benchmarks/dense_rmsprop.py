@@ -8,12 +8,14 @@ dz [R, 32, 128]:
 
 * ``xla``: g = xᵀ dz (einsum), then the agents' optax RMSprop (`base.make_optimizer`,
   `base.optimizer_step`) of W by g: what `agents.dueling_dqn` compiles today;
-* ``fused RxC/wW``: `dense_rmsprop.dense_rmsprop_step` with tiles of R x C (``--tiles``) and
-  W warps per program (``--warps``), compiled for the GPU; in Pallas' interpreter on a CPU,
-  which times nothing useful and only checks the script;
-* ``xla + dx`` and ``fused + dx``: the same, also computing dx = dz Wᵀ [R, 32, 512] (the
-  backward's gradient for the layer below; XLA: one more gemm reading W; fused:
-  ``input_grad=True``, for tiles spanning W's 128 columns).
+* ``fused SPEC``: `dense_rmsprop.dense_rmsprop_step` with the `dense_rmsprop.Kernel` of each
+  SPEC of ``--kernels`` (`roofline.parse_kernel`'s ``RxC/wW[/outer|/xla][/lN][/sS]``: tiles
+  of R x C, W warps per program, g by outer products or by XLA's fusion, N row tiles per
+  program, S pipelining stages), compiled for the GPU; in Pallas' interpreter on a CPU, which
+  times nothing useful and only checks the script;
+* ``xla + dx`` and ``fused + dx SPEC`` (``--dx-kernels``, tiles spanning W's 128 columns):
+  the same, also computing dx = dz Wᵀ [R, 32, 512] (the backward's gradient for the layer
+  below; XLA: one more gemm reading W; fused: ``input_grad=True``).
 
 Each call runs ``--steps`` steps in a ``fori_loop`` with W and ν carried (donated, so updated in
 place); best of ``--repeats``. The minimal traffic per step: ``fused`` reads x, dz, W, ν and
@@ -32,6 +34,7 @@ import argparse
 import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
+import roofline
 
 from fper_jax.agents import dense_rmsprop, fused_layers
 from fper_jax.agents.base import make_optimizer, optimizer_step
@@ -55,12 +58,12 @@ def xla_step(input_grad: bool):
     return step
 
 
-def fused_step(block: tuple[int, int], num_warps: int, input_grad: bool):
+def fused_step(kernel: dense_rmsprop.Kernel, input_grad: bool):
     """One run's step as one kernel (Pallas' interpreter where lowered for a CPU)."""
 
     def step(x, dz, weight, nu, lr):
         return dense_rmsprop.dense_rmsprop_step(
-            x, dz, weight, nu, lr, block=block, num_warps=num_warps, input_grad=input_grad
+            x, dz, weight, nu, lr, kernel=kernel, input_grad=input_grad
         )
 
     return step
@@ -94,20 +97,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=100, help="steps per timed call")
     p.add_argument("--seconds", type=float, default=1.0)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--tiles", default="64x64,64x128,128x128,32x128", help="fused tiles, RxC")
-    p.add_argument("--warps", default="4,8", help="comma list of Triton warps per program")
+    p.add_argument(
+        "--kernels",
+        default="64x64/w4,32x128/w4,64x64/w4/outer,32x128/w4/outer,64x64/w4/xla",
+        help="comma list of fused kernels, RxC/wW[/outer|/xla][/lN][/sS]",
+    )
+    p.add_argument(
+        "--dx-kernels",
+        default="32x128/w4,32x128/w4/outer,32x128/w4/xla",
+        help="the same, with dx (tiles spanning W's 128 columns)",
+    )
     args = p.parse_args(argv)
     paths = {}  # name: (step, with dx, the XLA row it is compared with)
-    for input_grad in (False, True):
+    for input_grad, specs in ((False, args.kernels), (True, args.dx_kernels)):
         reference = "xla + dx" if input_grad else "xla"
         paths[reference] = (xla_step(input_grad), input_grad, reference)
-        for tile in args.tiles.split(","):
-            block = tuple(int(n) for n in tile.split("x"))
-            if input_grad and block[1] < FAN_OUT:
-                continue  # dx needs a tile spanning W's columns
-            for warps in [int(w) for w in args.warps.split(",")]:
-                name = f"fused{' + dx' if input_grad else ''} {tile}/w{warps}"
-                paths[name] = (fused_step(block, warps, input_grad), input_grad, reference)
+        for spec in [s for s in specs.split(",") if s.strip()]:
+            kernel = roofline.parse_kernel(spec)
+            name = f"fused{' + dx' if input_grad else ''} {spec}"
+            paths[name] = (fused_step(kernel, input_grad), input_grad, reference)
     print("# RMSprop step of W2 [512, 128]: XLA's kernels vs one fused kernel\n")
     for line in benchtools.machine_lines():
         print(line)

@@ -7,7 +7,7 @@
 # (tcmp and roofp with --flat-optimizer) tvar (tcmp's rows with the flags in TARGS, on the
 # paths in TVAR_KERNELS) tflag (tcmp's rows on TVAR_KERNELS with XLA_FLAGS=TFLAGS) ktime
 # (kernel_times.py at each of KT_RUNS runs on KT_KERNELS, extra flags KT_ARGS) dense
-# (dense_rmsprop.py at 1, 64, 1024 runs) dtest (the fused kernel's tests, compiled) tfused
+# (dense_rmsprop.py at DENSE_RUNS runs, extra flags DENSE_ARGS) dtest (the fused kernel's tests, compiled) tfused
 # (CartPole at FUSED_RUNS runs for each MODE:TILE of FUSED_SET, --fused-rmsprop MODE
 # --fused-tile TILE, on TVAR_KERNELS) hfused (each HFUSED_SET MODE:TILE's HLO at 1,024 runs and
 # its kernels of >= 100 MB, copies included) pcli (the CLI on both replay paths, and the write
@@ -86,7 +86,7 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   tflag) XLA_FLAGS="${TFLAGS:---xla_gpu_enable_triton_gemm=false}" step ${CMP_LIM:-100} \
            python $B/train_throughput.py --only cartpole --cartpole-runs ${CMP_RUNS:-1,64} \
            --no-env-only --replay-kernels ${TVAR_KERNELS:-pallas} ;;
-  dense) step 120 python $B/dense_rmsprop.py --runs 1,64,1024 ;;
+  dense) step ${DENSE_LIM:-120} python $B/dense_rmsprop.py --runs ${DENSE_RUNS:-1,64,1024} ${DENSE_ARGS:-} ;;
   dtest) step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_dense_rmsprop.py tests/agents/test_fused_rmsprop.py ;;
   tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on:64x64/w4/fresh on-dx:64x128/w4 \

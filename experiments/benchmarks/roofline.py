@@ -64,7 +64,7 @@ from fper_jax import (  # noqa: E402
     replay,
 )
 from fper_jax.agents import base as agent_base  # noqa: E402
-from fper_jax.agents import dueling_dqn, losses  # noqa: E402
+from fper_jax.agents import dense_rmsprop, dueling_dqn, losses  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
@@ -128,6 +128,27 @@ def cartpole_config(chunk: int, replay_kernels: str = "jax") -> TrainConfig:
     )
 
 
+def parse_kernel(spec: str) -> dense_rmsprop.Kernel:
+    """`dense_rmsprop.Kernel` of ``RxC/wW`` (tile R x C, W warps) and optional parts:
+    ``fresh`` (not in place), ``outer`` or ``xla`` (g's computation), ``lN`` (N row tiles per
+    program) and ``sS`` (S pipelining stages), e.g. ``32x128/w4/outer/l4/s2``."""
+    tile, warps, *rest = spec.split("/")
+    settings = {
+        "block": tuple(int(n) for n in tile.split("x")),
+        "num_warps": int(warps.removeprefix("w")),
+    }
+    for part in rest:
+        if part == "fresh":
+            settings["in_place"] = False
+        elif part in dense_rmsprop.GRAD_BY:
+            settings["grad_by"] = part
+        elif part[0] in "ls" and part[1:].isdigit():
+            settings["loop" if part[0] == "l" else "num_stages"] = int(part[1:])
+        else:
+            raise ValueError(f"a fused kernel part {part!r} in {spec!r}: fresh, outer, xla, lN, sS")
+    return dense_rmsprop.Kernel(**settings)
+
+
 def use_dqn_paths(
     target_copy: str = "branch",
     online_forward: str = "when-double",
@@ -157,8 +178,8 @@ def use_dqn_paths(
     ``off`` or ``on`` on a GPU (`agents.dense_rmsprop`'s step of the layers it takes; never on
     a CPU, where it is Pallas' interpreter), or ``on-dx``: ``on`` with the backward split at
     the fused layer (`dueling_dqn.FUSED_RMSPROP_INPUT_GRAD`); ``flat_optimizer`` turns it off
-    (its state is not per leaf). ``fused_tile``: its tile and warps, ``RxC/wW``, and
-    ``RxC/wW/fresh`` for fresh outputs instead of W and ν updated in place.
+    (its state is not per leaf). ``fused_tile``: its `dense_rmsprop.Kernel`, `parse_kernel`'s
+    ``RxC/wW[/...]``.
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
@@ -175,10 +196,7 @@ def use_dqn_paths(
     dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
         INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
     )
-    tile, warps, *where = fused_tile.split("/")
-    dueling_dqn.FUSED_RMSPROP_TILE = tuple(int(n) for n in tile.split("x"))
-    dueling_dqn.FUSED_RMSPROP_WARPS = int(warps.removeprefix("w"))
-    dueling_dqn.FUSED_RMSPROP_IN_PLACE = where != ["fresh"]
+    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(fused_tile)
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -288,8 +306,9 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fused-tile",
         default="64x64/w4",
-        help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW; RxC/wW/fresh: "
-        "fresh outputs, not W and nu in place",
+        help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW, with optional "
+        "parts: /fresh (not in place), /outer or /xla (g's computation), /lN (N row tiles per "
+        "program), /sS (S pipelining stages)",
     )
 
 

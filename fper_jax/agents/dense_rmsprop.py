@@ -17,14 +17,19 @@ float32 operations and order::
 With ``input_grad`` the kernel also writes dx = dz Wᵀ [B, I] (the backward's gradient for the
 layer below) from the tiles of the old W it reads anyway, where a tile spans W's columns.
 
-Compiled for a GPU (Triton) the tile's product may round apart from XLA's product (both may use
-TF32); in Pallas' interpreter (the CPU) it is XLA's dot of the same tile.
+`Kernel` says how: the tiles of W over Triton programs (and how many tiles one program walks),
+whether W and ν are updated in place, and how a tile's g is computed: Triton's dot (which may
+round apart from XLA's product: both may use TF32), a float32 sum of the B outer products (no
+dot, so no change of register layout between g and the W tile), or no kernel at all (``xla``:
+g as a broadcast product summed over B, left to XLA's fusion). In Pallas' interpreter (the
+CPU) the kernel's products are XLA's.
 
 `fper_jax.agents.fused_layers` puts it in an agent's update.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -37,22 +42,82 @@ EPS = 1e-8
 BLOCK = 64
 """A tile's rows and columns by default (each dimension of W must be a multiple of its tile
 side, or a smaller power of two than it: then one tile spans that dimension)."""
+GRAD_BY = ("dot", "outer", "xla")
 
 
-def _kernel(x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *dx_out, decay, eps):
-    """x_ref [B, bi], dz_ref [B, bo], lr_ref [1], weight_ref and nu_ref [bi, bo] (aliased to
-    weight_out and nu_out); with ``dx_out`` ([B, bi], bo = O) also dx = dz Wᵀ of the old W."""
-    x = x_ref[...]
-    dz = dz_ref[...]
-    weight = weight_ref[...]  # read before the aliased write
-    if dx_out:
-        dx_out[0][...] = jax.lax.dot_general(dz, weight, (((1,), (1,)), ((), ())))  # dz Wᵀ
-    grad = jax.lax.dot_general(x, dz, (((0,), (0,)), ((), ())))  # [bi, bo] = xᵀ dz
-    decay, eps = jnp.float32(decay), jnp.float32(eps)  # optax's hyperparameters are float32
-    nu = (1 - decay) * grad**2 + decay * nu_ref[...]
+@dataclasses.dataclass(frozen=True)
+class Kernel:
+    """How `dense_rmsprop_step` computes the step (static: part of the compiled program).
+
+    Attributes:
+      block: (rows, columns) of a tile of W (powers of two >= 16).
+      num_warps: Triton's warps per program.
+      in_place: W and ν aliased to the new W and ν: in place where XLA may overwrite them (no
+        reader after, not a buffer it must keep), else XLA copies them first; False: fresh
+        outputs.
+      grad_by: a tile's g = xᵀ dz by ``dot`` (Triton's), ``outer`` (Σ_b of x_b's and dz_b's
+        outer product, float32, in the kernel) or ``xla`` (no kernel: the step in jax.numpy).
+      loop: row tiles per program, walked in a loop (a program's rows: ``block[0] * loop``).
+      num_stages: Triton's software-pipelining stages of that loop.
+    """
+
+    block: tuple[int, int] = (BLOCK, BLOCK)
+    num_warps: int = 4
+    in_place: bool = True
+    grad_by: str = "dot"
+    loop: int = 1
+    num_stages: int = 1
+
+    def __post_init__(self):
+        if self.grad_by not in GRAD_BY:
+            raise ValueError(f"Kernel.grad_by must be one of {GRAD_BY}; got {self.grad_by!r}")
+        if self.loop < 1 or self.num_stages < 1 or self.num_warps < 1:
+            raise ValueError(
+                f"Kernel.loop, num_stages and num_warps must be >= 1; got {self.loop}, "
+                f"{self.num_stages}, {self.num_warps}"
+            )
+
+
+DEFAULT_KERNEL = Kernel()
+
+
+def _rmsprop(grad, weight, nu, lr, decay, eps):
+    """optax's RMSprop of one tile (float32 hyperparameters, optax's order): (new W, new ν)."""
+    decay, eps = jnp.float32(decay), jnp.float32(eps)
+    nu = (1 - decay) * grad**2 + decay * nu
     update = (1 / (jnp.sqrt(nu) + eps)) * grad
-    weight_out[...] = weight + (-lr_ref[0]) * update
-    nu_out[...] = nu
+    return weight + (-lr) * update, nu
+
+
+def _kernel(
+    x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *dx_out, decay, eps, kernel
+):
+    """x_ref [B, bi * loop], dz_ref [B, bo], lr_ref [1], weight_ref and nu_ref [bi * loop, bo]
+    (aliased to weight_out and nu_out in place); with ``dx_out`` ([B, bi * loop], bo = O) also
+    dx = dz Wᵀ of the old W. The program walks its ``kernel.loop`` row tiles of bi rows."""
+    batch = x_ref.shape[0]
+    rows = x_ref.shape[1] // kernel.loop
+
+    def tile_step(k):
+        r = pl.ds(k * rows, rows) if kernel.loop > 1 else slice(None)
+        weight = weight_ref[r, :]  # read before the aliased write
+        if dx_out:
+            dz = dz_ref[...]
+            dx_out[0][:, r] = jax.lax.dot_general(dz, weight, (((1,), (1,)), ((), ())))  # dz Wᵀ
+        if kernel.grad_by == "dot":
+            grad = jax.lax.dot_general(x_ref[:, r], dz_ref[...], (((0,), (0,)), ((), ())))
+        else:  # Σ_b x_b dz_bᵀ, in the tile's own layout
+            grad = x_ref[0, r][:, None] * dz_ref[0, :][None, :]
+            for b in range(1, batch):
+                grad = grad + x_ref[b, r][:, None] * dz_ref[b, :][None, :]
+        weight, nu = _rmsprop(grad, weight, nu_ref[r, :], lr_ref[0], decay, eps)
+        weight_out[r, :] = weight
+        nu_out[r, :] = nu
+
+    if kernel.loop == 1:
+        tile_step(0)
+    else:
+        jax.lax.fori_loop(0, kernel.loop, lambda k, carry: (tile_step(k), carry)[1], 0)
 
 
 MIN_SIDE = 16
@@ -74,23 +139,20 @@ def tile(size: int, block: int = BLOCK) -> int | None:
     return None
 
 
-def supports(
-    batch: int, fan_in: int, fan_out: int, block: tuple[int, int] = (BLOCK, BLOCK)
-) -> bool:
+def supports(batch: int, fan_in: int, fan_out: int, kernel: Kernel = DEFAULT_KERNEL) -> bool:
     """Whether `dense_rmsprop_step` takes a layer of these sizes: a power-of-two batch of at
-    least `MIN_SIDE` and tiles of ``block`` (rows, columns) along both dimensions of W
-    (`tile`)."""
+    least `MIN_SIDE` and tiles of ``kernel.block`` (rows, columns) along both dimensions of W
+    (`tile`), the rows a whole number of ``kernel.loop`` tiles."""
+    rows, cols = tile(fan_in, kernel.block[0]), tile(fan_out, kernel.block[1])
     return (
         _power_of_two(batch)
-        and tile(fan_in, block[0]) is not None
-        and tile(fan_out, block[1]) is not None
+        and rows is not None
+        and cols is not None
+        and fan_in % (rows * kernel.loop) == 0
     )
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("decay", "eps", "interpret", "block", "num_warps", "input_grad", "in_place"),
-)
+@functools.partial(jax.jit, static_argnames=("decay", "eps", "interpret", "kernel", "input_grad"))
 def dense_rmsprop_step(
     x: jax.Array,
     dz: jax.Array,
@@ -100,10 +162,8 @@ def dense_rmsprop_step(
     decay: float = DECAY,
     eps: float = EPS,
     interpret: bool | None = None,
-    block: tuple[int, int] = (BLOCK, BLOCK),
-    num_warps: int = 4,
+    kernel: Kernel = DEFAULT_KERNEL,
     input_grad: bool = False,
-    in_place: bool = True,
 ) -> tuple[jax.Array, ...]:
     """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g.
 
@@ -117,40 +177,35 @@ def dense_rmsprop_step(
       interpret: the Pallas interpreter (True) or the compiled kernel (False: a GPU, Triton);
         None (default): the interpreter where the program is lowered for a CPU, else the kernel
         (chosen when lowering, so a program lowered for a GPU gets the kernel).
-      block: (rows, columns) of a program's tile of W (static; powers of two >= 16).
-      num_warps: Triton's warps per program (static).
+      kernel: the tiles, warps, aliasing, g's computation and loop (static; `Kernel`).
       input_grad: also return dx = dz Wᵀ [B, I] of the old W, the gradient the backward
         passes to the layer below (static; a tile must span W's columns: ``block[1] >= O``).
-      in_place: ``weight`` and ``nu`` aliased to the new W and ν (static): in place where XLA
-        may overwrite them (no reader after, not a buffer it must keep), else XLA copies them
-        first; False: fresh outputs.
 
     Returns:
       The new (W, ν), each [I, O], and with ``input_grad`` dx.
     """
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
-    if not supports(batch, fan_in, fan_out, block):
+    block = kernel.block
+    if not supports(batch, fan_in, fan_out, kernel):
+        loop = f" in loops of {kernel.loop} row tiles" if kernel.loop > 1 else ""
         raise ValueError(
             f"dense_rmsprop_step takes a power-of-two batch >= {MIN_SIDE} and W's sides multiples"
-            f" of the tile {block[0]}x{block[1]} (or powers of two from {MIN_SIDE} below it); "
-            f"got B {batch}, W [{fan_in}, {fan_out}]"
+            f" of the tile {block[0]}x{block[1]} (or powers of two from {MIN_SIDE} below it)"
+            f"{loop}; got B {batch}, W [{fan_in}, {fan_out}]"
         )
     if input_grad and tile(fan_out, block[1]) != fan_out:
         raise ValueError(
             f"dense_rmsprop_step with input_grad needs a tile spanning W's {fan_out} columns; "
             f"got the tile {block[0]}x{block[1]}"
         )
-    operands = (x, dz, jnp.reshape(jnp.asarray(lr, jnp.float32), (1,)), weight, nu)
-    step = functools.partial(
-        _step,
-        decay=decay,
-        eps=eps,
-        block=block,
-        num_warps=num_warps,
-        input_grad=input_grad,
-        in_place=in_place,
-    )
+    lr = jnp.asarray(lr, jnp.float32)
+    if kernel.grad_by == "xla":
+        grad = jnp.sum(x[:, :, None] * dz[:, None, :], axis=0)
+        new = _rmsprop(grad, weight, nu, lr, decay, eps)
+        return (*new, dz @ weight.T) if input_grad else new
+    operands = (x, dz, jnp.reshape(lr, (1,)), weight, nu)
+    step = functools.partial(_step, decay=decay, eps=eps, kernel=kernel, input_grad=input_grad)
     if interpret is not None:
         return step(*operands, interpret=interpret)
     return jax.lax.platform_dependent(
@@ -160,11 +215,12 @@ def dense_rmsprop_step(
     )
 
 
-def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in_place, interpret):
+def _step(x, dz, lr, weight, nu, *, decay, eps, kernel, input_grad, interpret):
     """The ``pallas_call`` of `dense_rmsprop_step` (lr [1])."""
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
-    bi, bo = tile(fan_in, block[0]), tile(fan_out, block[1])
+    bi = tile(fan_in, kernel.block[0]) * kernel.loop  # a program's rows
+    bo = tile(fan_out, kernel.block[1])
     matrix = pl.BlockSpec((bi, bo), lambda i, j: (i, j))
     out_shape = [jax.ShapeDtypeStruct(weight.shape, weight.dtype)] * 2
     out_specs = [matrix, matrix]
@@ -172,7 +228,7 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in
         out_shape.append(jax.ShapeDtypeStruct(x.shape, x.dtype))
         out_specs.append(pl.BlockSpec((batch, bi), lambda i, j: (0, i)))
     outputs = pl.pallas_call(
-        functools.partial(_kernel, decay=decay, eps=eps),
+        functools.partial(_kernel, decay=decay, eps=eps, kernel=kernel),
         out_shape=out_shape,
         grid=(fan_in // bi, fan_out // bo),
         in_specs=[
@@ -183,8 +239,10 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, block, num_warps, input_grad, in
             matrix,
         ],
         out_specs=out_specs,
-        input_output_aliases={3: 0, 4: 1} if in_place else {},
+        input_output_aliases={3: 0, 4: 1} if kernel.in_place else {},
         interpret=interpret,
-        compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
+        compiler_params=pltriton.CompilerParams(
+            num_warps=kernel.num_warps, num_stages=kernel.num_stages
+        ),
     )(x, dz, lr, weight, nu)
     return tuple(outputs)

@@ -73,13 +73,8 @@ FUSED_RMSPROP_ON_GPU = False
 """`make_agent`'s ``fused_rmsprop`` default on a GPU (with RMSprop): off until it is measured
 there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_throughput.py)."""
 
-FUSED_RMSPROP_TILE = (dense_rmsprop.BLOCK, dense_rmsprop.BLOCK)
-"""The fused step's tile of W (rows, columns): `dense_rmsprop.dense_rmsprop_step`'s ``block``."""
-FUSED_RMSPROP_WARPS = 4
-"""The fused step's Triton warps per program."""
-FUSED_RMSPROP_IN_PLACE = True
-"""The fused step's W and ν aliased to its outputs (`dense_rmsprop.dense_rmsprop_step`'s
-``in_place``); False: fresh outputs."""
+FUSED_RMSPROP_KERNEL = dense_rmsprop.DEFAULT_KERNEL
+"""The fused step's tiles, warps, aliasing and gradient (`dense_rmsprop.Kernel`)."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
@@ -181,7 +176,7 @@ def make_agent(
         return {
             path: fan_out
             for path, (fan_in, fan_out) in torso_layers.items()
-            if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_TILE)
+            if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_KERNEL)
         }
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
@@ -278,9 +273,7 @@ def make_agent(
                 path,
                 fused_layers.kernel_nu(state.opt_state, path),
                 hp.lr,
-                FUSED_RMSPROP_TILE,
-                FUSED_RMSPROP_WARPS,
-                FUSED_RMSPROP_IN_PLACE,
+                FUSED_RMSPROP_KERNEL,
             )
             return loss_aux, grads, {path: step}
         batch_size = batch.action.shape[0]
@@ -293,9 +286,7 @@ def make_agent(
             {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
             {path: d[:batch_size] for path, d in dz.items()},
             hp.lr,
-            FUSED_RMSPROP_TILE,
-            FUSED_RMSPROP_WARPS,
-            FUSED_RMSPROP_IN_PLACE,
+            FUSED_RMSPROP_KERNEL,
         )
         return (loss, (td_error, q_taken)), grads, steps
 

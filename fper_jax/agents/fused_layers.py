@@ -17,6 +17,7 @@ which XLA drops.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -24,7 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fper_jax.agents.dense_rmsprop import BLOCK, dense_rmsprop_step
+from fper_jax.agents.dense_rmsprop import DEFAULT_KERNEL, Kernel, dense_rmsprop_step
 
 Path = tuple[str, ...]
 """A flax submodule's path in its network, e.g. ("MLP_0", "Dense_1")."""
@@ -108,9 +109,7 @@ def split_value_and_grad(
     path: Path,
     nu: jax.Array,
     lr: jax.Array,
-    block: tuple[int, int] = (BLOCK, BLOCK),
-    num_warps: int = 4,
-    in_place: bool = True,
+    kernel: Kernel = DEFAULT_KERNEL,
 ) -> tuple[tuple[jax.Array, Any], Any, tuple[jax.Array, jax.Array]]:
     """The loss, its gradient, and the Dense layer's RMSprop step, with the backward split at
     the layer (one pass: dz from the layers above, dx = dz Wᵀ from the kernel, then the layers
@@ -124,8 +123,8 @@ def split_value_and_grad(
       path: the layer's path.
       nu: [I, O] RMSprop's ν of the layer's kernel.
       lr: [] learning rate.
-      block, num_warps, in_place: `dense_rmsprop.dense_rmsprop_step`'s (``block[1]`` widened
-        to O, so that a tile spans W's columns).
+      kernel: `dense_rmsprop.dense_rmsprop_step`'s (its ``block[1]`` widened to O, so that a
+        tile spans W's columns).
 
     Returns:
       ((loss, aux), grads, (new W, new ν)): ``grads`` like ``params``, the layer's bias
@@ -137,16 +136,15 @@ def split_value_and_grad(
     loss, loss_vjp, aux = jax.vjp(loss_fn, params, z, has_aux=True)
     above, dz = loss_vjp(jnp.ones_like(loss))
     fan_out = layer["kernel"].shape[1]
+    block = (kernel.block[0], max(kernel.block[1], fan_out))
     weight, nu, dx = dense_rmsprop_step(
         x,
         dz,
         layer["kernel"],
         nu,
         lr,
-        block=(block[0], max(block[1], fan_out)),
-        num_warps=num_warps,
+        kernel=dataclasses.replace(kernel, block=block),
         input_grad=True,
-        in_place=in_place,
     )
     (below,) = input_vjp(dx)
     grads = jax.tree.map(jnp.add, above, below)
@@ -171,13 +169,11 @@ def dense_steps(
     inputs: dict[Path, jax.Array],
     dz: dict[Path, jax.Array],
     lr: jax.Array,
-    block: tuple[int, int] = (BLOCK, BLOCK),
-    num_warps: int = 4,
-    in_place: bool = True,
+    kernel: Kernel = DEFAULT_KERNEL,
 ) -> dict[Path, tuple[jax.Array, jax.Array]]:
-    """Each layer's (W, ν) after `dense_rmsprop.dense_rmsprop_step` from its x and dz
-    ({path: [B, I]}, {path: [B, O]}, e.g. `apply_probed`'s) and the params and optimizer state
-    before the step; for `replace_steps`."""
+    """Each layer's (W, ν) after `dense_rmsprop.dense_rmsprop_step` (with ``kernel``) from its
+    x and dz ({path: [B, I]}, {path: [B, O]}, e.g. `apply_probed`'s) and the params and
+    optimizer state before the step; for `replace_steps`."""
     steps = {}
     for path, x in inputs.items():
         steps[path] = dense_rmsprop_step(
@@ -186,8 +182,6 @@ def dense_steps(
             _get(old_params, ("params", *path, "kernel")),
             kernel_nu(old_opt_state, path),
             lr,
-            block=block,
-            num_warps=num_warps,
-            in_place=in_place,
+            kernel=kernel,
         )
     return steps

@@ -31,8 +31,20 @@ def optax_steps(x_steps, dz_steps, weight, lr):
     return params["w"], state.inner_state[0].nu["w"]
 
 
-@pytest.mark.parametrize("block", [(64, 64), (32, 64), (128, 16)])
-def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(block):
+Kernel = dense_rmsprop.Kernel
+KERNELS = [
+    Kernel(block=(64, 64)),
+    Kernel(block=(32, 64)),
+    Kernel(block=(128, 16)),
+    Kernel(block=(32, 64), grad_by="outer"),
+    Kernel(block=(32, 64), loop=2),
+    Kernel(block=(16, 64), grad_by="outer", loop=4, num_stages=2),
+    Kernel(grad_by="xla"),
+]
+
+
+@pytest.mark.parametrize("kernel", KERNELS, ids=str)
+def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(kernel):
     lr = jnp.float32(1e-3)
     keys = jax.random.split(jax.random.key(0), 3)
     steps = [layer(k) for k in keys]
@@ -40,7 +52,7 @@ def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(block):
     expected_w, expected_nu = optax_steps([s[0] for s in steps], [s[1] for s in steps], weight, lr)
     w, nu = weight, jnp.zeros_like(weight)
     for x, dz, _ in steps:
-        w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr, block=block)
+        w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr, kernel=kernel)
     np.testing.assert_allclose(nu, expected_nu, rtol=1e-5, atol=1e-12)
     np.testing.assert_allclose(w, expected_w, rtol=1e-5, atol=1e-7)
     assert float(jnp.max(jnp.abs(w - weight))) > 1e-4  # the steps moved W
@@ -107,26 +119,40 @@ def test_lowers_for_a_gpu_to_one_triton_kernel_vmapped():
     assert calls == ["__gpu$xla.gpu.triton"]
 
 
-def test_input_grad_is_dz_times_the_old_weights_transposed():
+@pytest.mark.parametrize(
+    "kernel",
+    [
+        Kernel(block=(64, 32)),
+        Kernel(block=(32, 32), grad_by="outer", loop=2),
+        Kernel(block=(64, 32), grad_by="xla"),
+    ],
+    ids=str,
+)
+def test_input_grad_is_dz_times_the_old_weights_transposed(kernel):
     """``input_grad``: dx = dz Wᵀ of W before the step, per vmapped run, and the same W and ν
-    as without it."""
+    as without it. dx within TF32's rounding of each product (2⁻¹⁰ of Σ|dz||W|: compiled for a
+    GPU, Triton's dot may round its inputs to TF32); on a CPU it is float32's."""
     xs, dzs, weights = jax.vmap(lambda k: layer(k, fan_in=128, fan_out=32))(
         jax.random.split(jax.random.key(4), 2)
     )
     nus = jnp.zeros_like(weights)
     lrs = jnp.asarray([1e-3, 1e-2], jnp.float32)
-    block = (64, 32)
     with_dx = jax.vmap(
-        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=block, input_grad=True)
+        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel, input_grad=True)
     )(xs, dzs, weights, nus, lrs)
-    without = jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=block))(
+    without = jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel))(
         xs, dzs, weights, nus, lrs
     )
     assert len(with_dx) == 3 and len(without) == 2
     np.testing.assert_array_equal(with_dx[0], without[0])
     np.testing.assert_array_equal(with_dx[1], without[1])
+    dzs, weights = np.asarray(dzs, np.float64), np.asarray(weights, np.float64)
     expected_dx = np.einsum("rbo,rio->rbi", dzs, weights)
-    np.testing.assert_allclose(with_dx[2], expected_dx, rtol=1e-5, atol=1e-7)
+    scale = np.einsum("rbo,rio->rbi", np.abs(dzs), np.abs(weights))
+    error = np.abs(np.asarray(with_dx[2], np.float64) - expected_dx)
+    assert np.all(error <= 2.0**-10 * scale + 1e-9), float(np.max(error / scale))
+    if jax.default_backend() == "cpu":
+        np.testing.assert_allclose(with_dx[2], expected_dx, rtol=1e-5, atol=1e-7)
 
 
 def test_input_grad_needs_a_tile_spanning_the_columns():
@@ -142,7 +168,9 @@ def test_input_grad_needs_a_tile_spanning_the_columns():
 def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
     spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     step = jax.jit(
-        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, block=(64, 128), input_grad=True)
+        lambda *a: dense_rmsprop.dense_rmsprop_step(
+            *a, kernel=Kernel(block=(64, 128)), input_grad=True
+        )
     )
     lowered = step.trace(
         spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec()
@@ -151,18 +179,19 @@ def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
 
 
 def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
-    """``in_place=False``: the same W and ν, bit for bit; lowered for a GPU, the Triton call
+    """``Kernel(in_place=False)``: the same W and ν, bit for bit; lowered for a GPU, the Triton call
     aliases W and ν to its outputs only in place."""
     x, dz, weight = layer(jax.random.key(6))
     nu = jnp.full_like(weight, 1e-4)
     in_place = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3)
-    fresh = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3, in_place=False)
+    fresh = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3, kernel=Kernel(in_place=False))
     for a, b in zip(in_place, fresh, strict=True):
         np.testing.assert_array_equal(a, b)
     spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
 
     def aliases(in_place):
-        step = jax.jit(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, in_place=in_place))
+        kernel = Kernel(in_place=in_place)
+        step = jax.jit(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel))
         text = (
             step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
             .lower(lowering_platforms=("cuda",))
@@ -172,3 +201,44 @@ def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
 
     assert aliases(True) == ["3", "4"]
     assert aliases(False) == []
+
+
+def test_an_outer_product_loop_lowers_for_a_gpu_to_one_triton_kernel():
+    """g by outer products, 4 row tiles per program in a pipelined loop, with dx: still one
+    Triton call; the ``xla`` kernel lowers to none."""
+    spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+
+    def calls(kernel):
+        step = jax.jit(
+            lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel, input_grad=True)
+        )
+        text = (
+            step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
+            .lower(lowering_platforms=("cuda",))
+            .as_text()
+        )
+        return re.findall(r"custom_call @(\S+?)\(", text)
+
+    looped = Kernel(block=(32, 128), grad_by="outer", loop=4, num_stages=2)
+    assert calls(looped) == ["__gpu$xla.gpu.triton"]
+    assert calls(Kernel(block=(32, 128), grad_by="xla")) == []
+
+
+def test_a_loop_must_divide_the_rows_and_settings_are_checked():
+    x, dz, weight = layer(jax.random.key(7), fan_in=128, fan_out=64)
+    kernel = Kernel(block=(64, 64), loop=4)
+    assert not dense_rmsprop.supports(32, 128, 64, kernel)
+    assert dense_rmsprop.supports(32, 256, 64, kernel)
+    message = (
+        "dense_rmsprop_step takes a power-of-two batch >= 16 and W's sides multiples of the tile "
+        "64x64 (or powers of two from 16 below it) in loops of 4 row tiles; got B 32, W [128, 64]"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3, kernel=kernel)
+    with pytest.raises(
+        ValueError,
+        match=re.escape("Kernel.grad_by must be one of ('dot', 'outer', 'xla'); got 'fft'"),
+    ):
+        Kernel(grad_by="fft")
+    with pytest.raises(ValueError, match="Kernel.loop, num_stages and num_warps must be >= 1"):
+        Kernel(loop=0)
