@@ -179,7 +179,8 @@ def use_dqn_paths(
     a CPU, where it is Pallas' interpreter), or ``on-dx``: ``on`` with the backward split at
     the fused layer (`dueling_dqn.FUSED_RMSPROP_INPUT_GRAD`); ``flat_optimizer`` turns it off
     (its state is not per leaf). ``fused_tile``: its `dense_rmsprop.Kernel`, `parse_kernel`'s
-    ``RxC/wW[/...]``.
+    ``RxC/wW[/...]``, and a last part ``/unordered``: the kernel not ordered after the
+    backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False).
     """
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
@@ -196,7 +197,12 @@ def use_dqn_paths(
     dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
         INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
     )
-    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(fused_tile)
+    *kernel_parts, last = fused_tile.split("/")
+    unordered = last == "unordered"
+    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(
+        "/".join(kernel_parts) if unordered else fused_tile
+    )
+    dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD = not unordered
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -308,7 +314,7 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="64x64/w4",
         help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW, with optional "
         "parts: /fresh (not in place), /outer or /xla (g's computation), /lN (N row tiles per "
-        "program), /sS (S pipelining stages)",
+        "program), /sS (S pipelining stages); last, /unordered: not ordered after the backward",
     )
 
 

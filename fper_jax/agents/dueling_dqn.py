@@ -75,6 +75,10 @@ there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_thr
 
 FUSED_RMSPROP_KERNEL = dense_rmsprop.DEFAULT_KERNEL
 """The fused step's tiles, warps, aliasing and gradient (`dense_rmsprop.Kernel`)."""
+FUSED_RMSPROP_AFTER_BACKWARD = True
+"""Without ``fused_input_grad``: the kernel ordered after the backward (whose dz Wᵀ reads the
+old W; `fused_layers.dense_steps`' ``after``), so that W and ν are updated in place without a
+copy; False: no order (XLA copies W and ν for an in-place kernel)."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
@@ -287,6 +291,9 @@ def make_agent(
             {path: d[:batch_size] for path, d in dz.items()},
             hp.lr,
             FUSED_RMSPROP_KERNEL,
+            after=fused_layers.without_kernels(grads, list(fused))
+            if FUSED_RMSPROP_AFTER_BACKWARD
+            else None,
         )
         return (loss, (td_error, q_taken)), grads, steps
 

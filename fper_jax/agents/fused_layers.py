@@ -152,6 +152,15 @@ def split_value_and_grad(
     return (loss, aux), grads, (weight, nu)
 
 
+def without_kernels(tree: Any, paths: Sequence[Path]) -> Any:
+    """``tree`` (like the params) with the kernels of the Dense layers at ``paths`` left out
+    (None): e.g. the gradients a barrier must wait for, less the fused layers' own (dead code
+    once `replace_steps` puts the kernel's W in)."""
+    for path in paths:
+        tree = _replace(tree, ("params", *path, "kernel"), None)
+    return tree
+
+
 def replace_steps(params: Any, opt_state: Any, steps: dict[Path, tuple[jax.Array, jax.Array]]):
     """``params`` and ``opt_state`` (after optax's step) with each layer's kernel and its ν
     replaced by ``steps[path]`` = (W, ν)."""
@@ -170,18 +179,21 @@ def dense_steps(
     dz: dict[Path, jax.Array],
     lr: jax.Array,
     kernel: Kernel = DEFAULT_KERNEL,
+    after: Any = None,
 ) -> dict[Path, tuple[jax.Array, jax.Array]]:
     """Each layer's (W, ν) after `dense_rmsprop.dense_rmsprop_step` (with ``kernel``) from its
     x and dz ({path: [B, I]}, {path: [B, O]}, e.g. `apply_probed`'s) and the params and
-    optimizer state before the step; for `replace_steps`."""
+    optimizer state before the step; for `replace_steps`.
+
+    ``after``: values (e.g. the backward's gradients) computed before the kernels run, through
+    an optimization barrier with each W and ν: then every read of the old W in them (the
+    backward's dz Wᵀ) comes first, and an in-place kernel may overwrite W without XLA copying
+    it. None: no order is imposed."""
     steps = {}
     for path, x in inputs.items():
-        steps[path] = dense_rmsprop_step(
-            x,
-            dz[path],
-            _get(old_params, ("params", *path, "kernel")),
-            kernel_nu(old_opt_state, path),
-            lr,
-            kernel=kernel,
-        )
+        weight = _get(old_params, ("params", *path, "kernel"))
+        nu = kernel_nu(old_opt_state, path)
+        if after is not None:
+            weight, nu, _ = jax.lax.optimization_barrier((weight, nu, after))
+        steps[path] = dense_rmsprop_step(x, dz[path], weight, nu, lr, kernel=kernel)
     return steps

@@ -260,3 +260,23 @@ def test_the_backward_is_split_at_one_fused_layer_of_at_most_the_max_width(
     )
     assert uses_the_kernel(agent)
     assert calls == ([("MLP_0", "Dense_1")] if split else [])
+
+
+@pytest.mark.parametrize("after_backward", [True, False])
+def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatch, after_backward):
+    """Without the split, XLA's backward reads the old W (dz Wᵀ): `FUSED_RMSPROP_AFTER_BACKWARD`
+    puts W and ν through an optimization barrier with the other gradients, so the in-place
+    kernel comes after that read; the barrier holds W2 [64, 32] and not the fused layer's own
+    (dead) gradient, whose dot XLA still drops."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_AFTER_BACKWARD", after_backward)
+    _, fused_agent = agents(False)
+    hp = AgentHParams.create()
+    state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+    args = state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp
+    text = jax.jit(fused_agent.learn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    barriers = re.findall(r"stablehlo.optimization_barrier .*? : (.*)", text)
+    assert len(barriers) == int(after_backward)
+    if after_backward:
+        shapes = barriers[0]
+        assert shapes.startswith("tensor<64x32xf32>, tensor<64x32xf32>, ")  # W2 and its ν
+        assert shapes.count("tensor<64x32xf32>") == 2  # not W2's gradient
