@@ -10,8 +10,8 @@
 # (dense_rmsprop.py at DENSE_RUNS runs, extra flags DENSE_ARGS, limit DENSE_LIM s) dtest (the
 # fused kernel's tests, compiled) tfused (CartPole at FUSED_RUNS runs for each MODE:TILE of
 # FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) hfused (each HFUSED_SET
-# MODE:TILE's HLO at 1,024 runs and its kernels of >= 100 MB, copies included) pcli (the CLI on both replay paths, and the write
-# of 1,000 entries on the Pallas path) cmdbuf;
+# MODE:TILE's HLO at 1,024 runs and its kernels of >= 100 MB, copies included) pcli (the CLI
+# on both replay paths, and the write of 1,000 entries on the Pallas path) cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
