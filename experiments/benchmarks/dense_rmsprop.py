@@ -20,7 +20,8 @@ dz [R, 32, 128]:
 Each call runs ``--steps`` steps in a ``fori_loop`` with W and ν carried (donated, so updated in
 place); best of ``--repeats``. The minimal traffic per step: ``fused`` reads x, dz, W, ν and
 writes W, ν; ``xla`` also writes g and reads it back; ``+ dx`` writes dx, and for XLA reads W
-once more. GB/s = those bytes / time.
+once more. GB/s = those bytes / time (for a ``/xla`` row too: as if XLA's fusion kept g out of
+memory, which it may not).
 
 Usage::
 

@@ -132,20 +132,32 @@ def parse_kernel(spec: str) -> dense_rmsprop.Kernel:
     """`dense_rmsprop.Kernel` of ``RxC/wW`` (tile R x C, W warps) and optional parts:
     ``fresh`` (not in place), ``outer`` or ``xla`` (g's computation), ``lN`` (N row tiles per
     program) and ``sS`` (S pipelining stages), e.g. ``32x128/w4/outer/l4/s2``."""
-    tile, warps, *rest = spec.split("/")
-    settings = {
-        "block": tuple(int(n) for n in tile.split("x")),
-        "num_warps": int(warps.removeprefix("w")),
+    parts = spec.split("/")
+    if (
+        len(parts) < 2
+        or not re.fullmatch(r"\d+x\d+", parts[0])
+        or not re.fullmatch(r"w\d+", parts[1])
+    ):
+        raise ValueError(f"a fused kernel {spec!r}: RxC/wW[/fresh][/outer|/xla][/lN][/sS]")
+    settings: dict[str, Any] = {
+        "block": tuple(int(n) for n in parts[0].split("x")),
+        "num_warps": int(parts[1][1:]),
     }
-    for part in rest:
+    for part in parts[2:]:
         if part == "fresh":
-            settings["in_place"] = False
-        elif part in dense_rmsprop.GRAD_BY:
-            settings["grad_by"] = part
-        elif part[0] in "ls" and part[1:].isdigit():
-            settings["loop" if part[0] == "l" else "num_stages"] = int(part[1:])
+            key, value = "in_place", False
+        elif part in ("outer", "xla"):
+            key, value = "grad_by", part
+        elif re.fullmatch(r"[ls]\d+", part):
+            key, value = ("loop" if part[0] == "l" else "num_stages"), int(part[1:])
         else:
-            raise ValueError(f"a fused kernel part {part!r} in {spec!r}: fresh, outer, xla, lN, sS")
+            key = value = None
+        if key is None or key in settings:
+            raise ValueError(
+                f"a fused kernel part {part!r} in {spec!r}: each of fresh, outer or xla, lN, "
+                "sS at most once"
+            )
+        settings[key] = value
     return dense_rmsprop.Kernel(**settings)
 
 
@@ -197,12 +209,9 @@ def use_dqn_paths(
     dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
         INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
     )
-    *kernel_parts, last = fused_tile.split("/")
-    unordered = last == "unordered"
-    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(
-        "/".join(kernel_parts) if unordered else fused_tile
-    )
-    dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD = not unordered
+    kernel_spec = fused_tile.removesuffix("/unordered")
+    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(kernel_spec)
+    dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD = kernel_spec == fused_tile
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))

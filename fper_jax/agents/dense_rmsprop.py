@@ -4,9 +4,10 @@ step's kernel (a Pallas kernel; issue 22: the wide sweep's largest avoidable tra
 A dense layer z = x W + b has the weight gradient g = xᵀ dz (x [B, I] its inputs, dz [B, O] the
 loss's gradient at its outputs). XLA computes g as one kernel that writes it ([I, O]) and updates
 W and RMSprop's ν in a second kernel that reads it back. With B small (DQN's batch of 32) g is
-cheap to recompute, so here each program of the kernel computes one [bi, bo] tile of g from x
-and dz and updates that tile of ν and W at once: g never goes to memory, which saves a write
-and a read of [I, O] floats per step (a third of the optimizer's traffic).
+cheap to recompute, so here each program of the kernel computes a [bi, bo] tile of g (or
+several, one after another) from x and dz and updates that tile of ν and W at once: g never
+goes to memory, which saves a write and a read of [I, O] floats per step (a third of the
+optimizer's traffic).
 
 The step is `base.make_optimizer("rmsprop")`'s (PyTorch's defaults through optax), in optax's
 float32 operations and order::
@@ -44,6 +45,13 @@ BLOCK = 64
 side, or a smaller power of two than it: then one tile spans that dimension)."""
 GRAD_BY = ("dot", "outer", "xla")
 
+MIN_SIDE = 16
+"""The smallest side Triton's dot takes (a tile's rows, columns, and the batch it sums over)."""
+
+
+def _power_of_two(size: int) -> bool:
+    return size >= MIN_SIDE and size & (size - 1) == 0
+
 
 @dataclasses.dataclass(frozen=True)
 class Kernel:
@@ -69,6 +77,9 @@ class Kernel:
     num_stages: int = 1
 
     def __post_init__(self):
+        object.__setattr__(self, "block", tuple(self.block))  # hashable: a static argument
+        if len(self.block) != 2 or not all(_power_of_two(side) for side in self.block):
+            raise ValueError(f"Kernel.block must be two powers of two >= 16; got {self.block}")
         if self.grad_by not in GRAD_BY:
             raise ValueError(f"Kernel.grad_by must be one of {GRAD_BY}; got {self.grad_by!r}")
         if self.loop < 1 or self.num_stages < 1 or self.num_warps < 1:
@@ -92,9 +103,10 @@ def _rmsprop(grad, weight, nu, lr, decay, eps):
 def _kernel(
     x_ref, dz_ref, lr_ref, weight_ref, nu_ref, weight_out, nu_out, *dx_out, decay, eps, kernel
 ):
-    """x_ref [B, bi * loop], dz_ref [B, bo], lr_ref [1], weight_ref and nu_ref [bi * loop, bo]
-    (aliased to weight_out and nu_out in place); with ``dx_out`` ([B, bi * loop], bo = O) also
-    dx = dz Wᵀ of the old W. The program walks its ``kernel.loop`` row tiles of bi rows."""
+    """One program: x_ref [B, P], dz_ref [B, bo], lr_ref [1], weight_ref and nu_ref [P, bo]
+    (aliased to weight_out and nu_out where ``kernel.in_place``), P = bi * ``kernel.loop``
+    rows walked as ``kernel.loop`` tiles of bi; with ``dx_out`` ([B, P], bo = O) also
+    dx = dz Wᵀ of the old W."""
     batch = x_ref.shape[0]
     rows = x_ref.shape[1] // kernel.loop
 
@@ -114,18 +126,14 @@ def _kernel(
         weight_out[r, :] = weight
         nu_out[r, :] = nu
 
+    def body(k, carry):
+        tile_step(k)
+        return carry
+
     if kernel.loop == 1:
         tile_step(0)
     else:
-        jax.lax.fori_loop(0, kernel.loop, lambda k, carry: (tile_step(k), carry)[1], 0)
-
-
-MIN_SIDE = 16
-"""The smallest side Triton's dot takes (a tile's rows, columns, and the batch it sums over)."""
-
-
-def _power_of_two(size: int) -> bool:
-    return size >= MIN_SIDE and size & (size - 1) == 0
+        jax.lax.fori_loop(0, kernel.loop, body, 0)
 
 
 def tile(size: int, block: int = BLOCK) -> int | None:
@@ -165,7 +173,8 @@ def dense_rmsprop_step(
     kernel: Kernel = DEFAULT_KERNEL,
     input_grad: bool = False,
 ) -> tuple[jax.Array, ...]:
-    """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g.
+    """The RMSprop step of W by g = xᵀ dz, in one kernel that never stores g (with
+    ``kernel.grad_by="xla"``: in jax.numpy, fused as XLA chooses).
 
     Args:
       x: [B, I] float32, the layer's inputs (B a power of two >= 16: `supports`).
@@ -179,7 +188,8 @@ def dense_rmsprop_step(
         (chosen when lowering, so a program lowered for a GPU gets the kernel).
       kernel: the tiles, warps, aliasing, g's computation and loop (static; `Kernel`).
       input_grad: also return dx = dz Wᵀ [B, I] of the old W, the gradient the backward
-        passes to the layer below (static; a tile must span W's columns: ``block[1] >= O``).
+        passes to the layer below (static; a tile must span W's columns:
+        ``kernel.block[1] >= O``).
 
     Returns:
       The new (W, ν), each [I, O], and with ``input_grad`` dx.
@@ -219,20 +229,20 @@ def _step(x, dz, lr, weight, nu, *, decay, eps, kernel, input_grad, interpret):
     """The ``pallas_call`` of `dense_rmsprop_step` (lr [1])."""
     batch, fan_in = x.shape
     fan_out = dz.shape[1]
-    bi = tile(fan_in, kernel.block[0]) * kernel.loop  # a program's rows
+    rows = tile(fan_in, kernel.block[0]) * kernel.loop  # a program's rows
     bo = tile(fan_out, kernel.block[1])
-    matrix = pl.BlockSpec((bi, bo), lambda i, j: (i, j))
+    matrix = pl.BlockSpec((rows, bo), lambda i, j: (i, j))
     out_shape = [jax.ShapeDtypeStruct(weight.shape, weight.dtype)] * 2
     out_specs = [matrix, matrix]
     if input_grad:  # one column tile (j = 0): program i writes dx's columns of its rows of W
         out_shape.append(jax.ShapeDtypeStruct(x.shape, x.dtype))
-        out_specs.append(pl.BlockSpec((batch, bi), lambda i, j: (0, i)))
+        out_specs.append(pl.BlockSpec((batch, rows), lambda i, j: (0, i)))
     outputs = pl.pallas_call(
         functools.partial(_kernel, decay=decay, eps=eps, kernel=kernel),
         out_shape=out_shape,
-        grid=(fan_in // bi, fan_out // bo),
+        grid=(fan_in // rows, fan_out // bo),
         in_specs=[
-            pl.BlockSpec((batch, bi), lambda i, j: (0, i)),
+            pl.BlockSpec((batch, rows), lambda i, j: (0, i)),
             pl.BlockSpec((batch, bo), lambda i, j: (0, j)),
             pl.BlockSpec((1,), lambda i, j: (0,)),
             matrix,

@@ -76,9 +76,10 @@ there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_thr
 FUSED_RMSPROP_KERNEL = dense_rmsprop.DEFAULT_KERNEL
 """The fused step's tiles, warps, aliasing and gradient (`dense_rmsprop.Kernel`)."""
 FUSED_RMSPROP_AFTER_BACKWARD = True
-"""Without ``fused_input_grad``: the kernel ordered after the backward (whose dz Wᵀ reads the
-old W; `fused_layers.dense_steps`' ``after``), so that W and ν are updated in place without a
-copy; False: no order (XLA copies W and ν for an in-place kernel)."""
+"""Where the backward is not split at the fused layer: an in-place kernel (not ``grad_by`` xla)
+ordered after the backward, whose dz Wᵀ reads the old W (`fused_layers.dense_steps`'
+``after``), so that XLA need not copy W and ν for it; False: no order. Whether this removes
+the copies seen on a GPU is not yet measured."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
@@ -125,16 +126,16 @@ def make_agent(
         apart from the same row of a B-row one). The results differ only by that rounding.
       fused_rmsprop: the RMSprop step of each torso layer's weights that
         `dense_rmsprop.supports` (the paper's [512, 128] layer at batch 32) as one kernel
-        that computes the weight gradient xᵀ dz per tile (`dense_rmsprop.dense_rmsprop_step`;
-        the Pallas interpreter on a CPU), instead of XLA's gradient kernel and optax's update:
-        a write and a read of the gradient fewer. Needs ``optimizer="rmsprop"``. None
-        (default): `FUSED_RMSPROP_ON_GPU` on a GPU with RMSprop, else off. The results differ
-        from optax's by float rounding only.
+        that computes the weight gradient xᵀ dz per tile (`dense_rmsprop.dense_rmsprop_step`
+        with `FUSED_RMSPROP_KERNEL`; the Pallas interpreter on a CPU), instead of XLA's
+        gradient kernel and optax's update: a write and a read of the gradient fewer. Needs
+        ``optimizer="rmsprop"``. None (default): `FUSED_RMSPROP_ON_GPU` on a GPU with
+        RMSprop, else off. The results differ from optax's by float rounding only.
       fused_input_grad: with ``fused_rmsprop``, where one layer is fused and it is at most
-        `SPLIT_MAX_WIDTH` wide, split the backward at it: the kernel also computes the
-        gradient for the layer below, dx = dz Wᵀ, from the W it reads anyway
-        (`fused_layers.split_value_and_grad`), one more read of W fewer. None (default):
-        `FUSED_RMSPROP_INPUT_GRAD`.
+        `SPLIT_MAX_WIDTH` wide (a power of two: a tile spans it), split the backward at it:
+        the kernel also computes the gradient for the layer below, dx = dz Wᵀ, from the W
+        it reads anyway (`fused_layers.split_value_and_grad`), one more read of W fewer.
+        None (default): `FUSED_RMSPROP_INPUT_GRAD`.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -259,7 +260,8 @@ def make_agent(
         obs = loss_obs(batch, q_t_online)  # B rows, or 2B with joint_forward
         probes = {path: jnp.zeros((obs.shape[0], width)) for path, width in fused.items()}
         split = FUSED_RMSPROP_INPUT_GRAD if fused_input_grad is None else fused_input_grad
-        if split and len(fused) == 1 and max(fused.values()) <= SPLIT_MAX_WIDTH:
+        width = max(fused.values())
+        if split and len(fused) == 1 and width <= SPLIT_MAX_WIDTH and width & (width - 1) == 0:
             (path,) = fused
 
             def input_fn(params):  # the layer's input (what its output feeds is dead code)
@@ -281,6 +283,8 @@ def make_agent(
             )
             return loss_aux, grads, {path: step}
         batch_size = batch.action.shape[0]
+        kernel = FUSED_RMSPROP_KERNEL
+        ordered = FUSED_RMSPROP_AFTER_BACKWARD and kernel.in_place and kernel.grad_by != "xla"
         (loss, (td_error, q_taken, inputs)), (grads, dz) = jax.value_and_grad(
             loss_fn, argnums=(0, 6), has_aux=True
         )(state.params, *loss_args, probes)
@@ -290,10 +294,8 @@ def make_agent(
             {path: x[:batch_size] for path, x in inputs.items()},  # s_{t-1}'s rows
             {path: d[:batch_size] for path, d in dz.items()},
             hp.lr,
-            FUSED_RMSPROP_KERNEL,
-            after=fused_layers.without_kernels(grads, list(fused))
-            if FUSED_RMSPROP_AFTER_BACKWARD
-            else None,
+            kernel,
+            after=fused_layers.without_kernels(grads, list(fused)) if ordered else None,
         )
         return (loss, (td_error, q_taken)), grads, steps
 

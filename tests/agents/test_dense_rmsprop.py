@@ -58,11 +58,16 @@ def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(kernel):
     assert float(jnp.max(jnp.abs(w - weight))) > 1e-4  # the steps moved W
 
 
-def test_vmapped_runs_each_follow_their_own_learning_rate():
+@pytest.mark.parametrize(
+    "kernel",
+    [Kernel(), Kernel(block=(16, 64), grad_by="outer", loop=4), Kernel(grad_by="xla")],
+    ids=str,
+)
+def test_vmapped_runs_each_follow_their_own_learning_rate(kernel):
     runs = 3
     lrs = jnp.asarray([1e-3, 3e-4, 1e-2], jnp.float32)
     xs, dzs, weights = jax.vmap(layer)(jax.random.split(jax.random.key(1), runs))
-    step = jax.jit(jax.vmap(dense_rmsprop.dense_rmsprop_step))
+    step = jax.jit(jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel)))
     w, nu = step(xs, dzs, weights, jnp.zeros_like(weights), lrs)
     for r in range(runs):
         expected_w, expected_nu = optax_steps([xs[r]], [dzs[r]], weights[r], lrs[r])
@@ -123,6 +128,7 @@ def test_lowers_for_a_gpu_to_one_triton_kernel_vmapped():
     "kernel",
     [
         Kernel(block=(64, 32)),
+        Kernel(block=(32, 32), loop=2),
         Kernel(block=(32, 32), grad_by="outer", loop=2),
         Kernel(block=(64, 32), grad_by="xla"),
     ],
@@ -240,5 +246,13 @@ def test_a_loop_must_divide_the_rows_and_settings_are_checked():
         match=re.escape("Kernel.grad_by must be one of ('dot', 'outer', 'xla'); got 'fft'"),
     ):
         Kernel(grad_by="fft")
-    with pytest.raises(ValueError, match="Kernel.loop, num_stages and num_warps must be >= 1"):
-        Kernel(loop=0)
+    for settings in ({"loop": 0}, {"num_stages": 0}, {"num_warps": 0}):
+        with pytest.raises(ValueError, match="Kernel.loop, num_stages and num_warps must be >= 1"):
+            Kernel(**settings)
+    for block in ((64, 48), (8, 64), (64,)):
+        with pytest.raises(ValueError, match=re.escape(f"two powers of two >= 16; got {block}")):
+            Kernel(block=block)
+    assert Kernel(block=[32, 64]) == Kernel(block=(32, 64))  # a list is kept as a tuple
+    # a loop over a side below the tile: the side is one tile, so only loop 1 takes it
+    assert dense_rmsprop.supports(32, 32, 64, Kernel(block=(64, 64)))
+    assert not dense_rmsprop.supports(32, 32, 64, Kernel(block=(64, 64), loop=2))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fper_jax import loop
-from fper_jax.agents import dueling_dqn, fused_layers
+from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
 from fper_jax.config import TracedConfig, TrainConfig
 from fper_jax.envs.cartpole import make_cartpole
@@ -280,3 +280,23 @@ def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatc
         shapes = barriers[0]
         assert shapes.startswith("tensor<64x32xf32>, tensor<64x32xf32>, ")  # W2 and its ν
         assert shapes.count("tensor<64x32xf32>") == 2  # not W2's gradient
+    # the kernel's W and ν are the barrier's outputs (not the old W beside it)
+    jaxpr = jax.make_jaxpr(fused_agent.learn)(*args).jaxpr
+    barrier_out = [
+        v for e in jaxpr.eqns if "optimization_barrier" in str(e.primitive) for v in e.outvars
+    ]
+    (kernel_call,) = [e for e in jaxpr.eqns if e.params.get("name") == "dense_rmsprop_step"]
+    weight_and_nu = kernel_call.invars[2:4]
+    assert all((v in barrier_out) == after_backward for v in weight_and_nu)
+
+
+def test_no_barrier_where_nothing_is_updated_in_place(monkeypatch):
+    """Fresh outputs, or the step in jax.numpy (``grad_by="xla"``): no barrier is needed."""
+    _, fused_agent = agents(False)
+    hp = AgentHParams.create()
+    state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+    args = state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp
+    for kernel in (dense_rmsprop.Kernel(in_place=False), dense_rmsprop.Kernel(grad_by="xla")):
+        monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_KERNEL", kernel)
+        text = str(jax.make_jaxpr(fused_agent.learn)(*args))
+        assert "optimization_barrier" not in text
