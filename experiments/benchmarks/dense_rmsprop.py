@@ -100,12 +100,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument(
         "--kernels",
-        default="64x64/w4,32x128/w4,64x64/w4/outer,32x128/w4/outer,64x64/w4/xla",
+        default="64x64/w4,32x128/w4,64x64/w4/outer,32x128/w4/outer,32x128/w4/outer/l4/s2,"
+        "64x64/w4/xla",
         help="comma list of fused kernels, RxC/wW[/outer|/xla][/lN][/sS]",
     )
     p.add_argument(
         "--dx-kernels",
-        default="32x128/w4,32x128/w4/outer,32x128/w4/xla",
+        default="32x128/w4,32x128/w4/outer,16x128/w4/outer,32x128/w4/outer/l4/s2,32x128/w4/xla",
         help="the same, with dx (tiles spanning W's 128 columns)",
     )
     args = p.parse_args(argv)

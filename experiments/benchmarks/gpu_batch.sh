@@ -89,13 +89,13 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
   dense) step ${DENSE_LIM:-120} python $B/dense_rmsprop.py --runs ${DENSE_RUNS:-1,64,1024} ${DENSE_ARGS:-} ;;
   dtest) step 240 python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_dense_rmsprop.py tests/agents/test_fused_rmsprop.py ;;
-  tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on:64x64/w4/fresh on-dx:64x128/w4 \
-                    on-dx:64x128/w4/fresh}; do  # optax, fused (W and nu in place or fresh)
+  tfused) for F in ${FUSED_SET:-off:64x64/w4 on:64x64/w4 on:64x64/w4/unordered on-dx:32x128/w4 \
+                    on-dx:32x128/w4/outer on:64x64/w4/outer on:64x64/w4/xla}; do  # optax, fused
             step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
               --cartpole-runs ${FUSED_RUNS:-1,64,1024} --no-env-only \
               --replay-kernels ${TVAR_KERNELS:-pallas} --fused-rmsprop ${F%%:*} --fused-tile ${F#*:}
           done ;;
-  hfused) for F in ${HFUSED_SET:-on:64x64/w4 on:64x64/w4/fresh}; do  # the step's big kernels
+  hfused) for F in ${HFUSED_SET:-on:64x64/w4 on:64x64/w4/unordered}; do  # the step's big kernels
             d="$OUT/hlo_fused_${F//[:\/]/_}"
             step 150 python $B/roofline.py --widths 1024 --replay-kernels pallas \
               --fused-rmsprop ${F%%:*} --fused-tile ${F#*:} --hlo-dir "$d"
