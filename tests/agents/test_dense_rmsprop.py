@@ -21,13 +21,18 @@ def layer(key, batch=32, fan_in=128, fan_out=64):
     return x, dz, weight
 
 
-def optax_steps(x_steps, dz_steps, weight, lr):
-    """optax's RMSprop (PyTorch's defaults) of W by g = xᵀ dz, one step per (x, dz)."""
+def optax_steps(x_steps, dz_steps, weight, lr, kernel=None):
+    """optax's RMSprop (PyTorch's defaults) of W by g = xᵀ dz, one step per (x, dz); g at
+    XLA's default precision for a ``dot`` kernel (compiled for a GPU both products may use
+    TF32, which rounds their inputs alike), else at float32's (``outer`` and ``xla`` sum the
+    float32 products)."""
+    precision = None if kernel is None or kernel.grad_by == "dot" else "highest"
     tx = make_optimizer("rmsprop", lr)
     params = {"w": weight}
     state = tx.init(params)
     for x, dz in zip(x_steps, dz_steps, strict=True):
-        params, state = optimizer_step(tx, {"w": x.T @ dz}, state, params, lr)
+        grad = jnp.matmul(x.T, dz, precision=precision)
+        params, state = optimizer_step(tx, {"w": grad}, state, params, lr)
     return params["w"], state.inner_state[0].nu["w"]
 
 
@@ -49,7 +54,9 @@ def test_three_steps_equal_optax_rmsprop_of_the_same_gradient(kernel):
     keys = jax.random.split(jax.random.key(0), 3)
     steps = [layer(k) for k in keys]
     weight = steps[0][2]
-    expected_w, expected_nu = optax_steps([s[0] for s in steps], [s[1] for s in steps], weight, lr)
+    expected_w, expected_nu = optax_steps(
+        [s[0] for s in steps], [s[1] for s in steps], weight, lr, kernel
+    )
     w, nu = weight, jnp.zeros_like(weight)
     for x, dz, _ in steps:
         w, nu = dense_rmsprop.dense_rmsprop_step(x, dz, w, nu, lr, kernel=kernel)
@@ -70,7 +77,7 @@ def test_vmapped_runs_each_follow_their_own_learning_rate(kernel):
     step = jax.jit(jax.vmap(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel)))
     w, nu = step(xs, dzs, weights, jnp.zeros_like(weights), lrs)
     for r in range(runs):
-        expected_w, expected_nu = optax_steps([xs[r]], [dzs[r]], weights[r], lrs[r])
+        expected_w, expected_nu = optax_steps([xs[r]], [dzs[r]], weights[r], lrs[r], kernel)
         np.testing.assert_allclose(nu[r], expected_nu, rtol=1e-5, atol=1e-12)
         np.testing.assert_allclose(w[r], expected_w, rtol=1e-5, atol=1e-7)
 
