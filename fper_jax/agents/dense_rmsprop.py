@@ -49,7 +49,8 @@ MIN_SIDE = 16
 """The smallest side Triton's dot takes (a tile's rows, columns, and the batch it sums over)."""
 
 
-def _power_of_two(size: int) -> bool:
+def power_of_two(size: int) -> bool:
+    """Whether ``size`` is a power of two of at least `MIN_SIDE` (a side a tile can span)."""
     return size >= MIN_SIDE and size & (size - 1) == 0
 
 
@@ -78,7 +79,7 @@ class Kernel:
 
     def __post_init__(self):
         object.__setattr__(self, "block", tuple(self.block))  # hashable: a static argument
-        if len(self.block) != 2 or not all(_power_of_two(side) for side in self.block):
+        if len(self.block) != 2 or not all(power_of_two(side) for side in self.block):
             raise ValueError(f"Kernel.block must be two powers of two >= 16; got {self.block}")
         if self.grad_by not in GRAD_BY:
             raise ValueError(f"Kernel.grad_by must be one of {GRAD_BY}; got {self.grad_by!r}")
@@ -109,15 +110,15 @@ def _kernel(
     dx = dz Wᵀ of the old W."""
     batch = x_ref.shape[0]
     rows = x_ref.shape[1] // kernel.loop
+    dz = dz_ref[...] if dx_out or kernel.grad_by == "dot" else None  # once for all row tiles
 
     def tile_step(k):
         r = pl.ds(k * rows, rows) if kernel.loop > 1 else slice(None)
         weight = weight_ref[r, :]  # read before the aliased write
         if dx_out:
-            dz = dz_ref[...]
             dx_out[0][:, r] = jax.lax.dot_general(dz, weight, (((1,), (1,)), ((), ())))  # dz Wᵀ
         if kernel.grad_by == "dot":
-            grad = jax.lax.dot_general(x_ref[:, r], dz_ref[...], (((0,), (0,)), ((), ())))
+            grad = jax.lax.dot_general(x_ref[:, r], dz, (((0,), (0,)), ((), ())))
         else:  # Σ_b x_b dz_bᵀ, in the tile's own layout
             grad = x_ref[0, r][:, None] * dz_ref[0, :][None, :]
             for b in range(1, batch):
@@ -142,7 +143,7 @@ def tile(size: int, block: int = BLOCK) -> int | None:
     it)."""
     if size % block == 0:
         return block
-    if size < block and _power_of_two(size):
+    if size < block and power_of_two(size):
         return size
     return None
 
@@ -153,7 +154,7 @@ def supports(batch: int, fan_in: int, fan_out: int, kernel: Kernel = DEFAULT_KER
     (`tile`), the rows a whole number of ``kernel.loop`` tiles."""
     rows, cols = tile(fan_in, kernel.block[0]), tile(fan_out, kernel.block[1])
     return (
-        _power_of_two(batch)
+        power_of_two(batch)
         and rows is not None
         and cols is not None
         and fan_in % (rows * kernel.loop) == 0

@@ -261,7 +261,12 @@ def make_agent(
         probes = {path: jnp.zeros((obs.shape[0], width)) for path, width in fused.items()}
         split = FUSED_RMSPROP_INPUT_GRAD if fused_input_grad is None else fused_input_grad
         width = max(fused.values())
-        if split and len(fused) == 1 and width <= SPLIT_MAX_WIDTH and width & (width - 1) == 0:
+        if (
+            split
+            and len(fused) == 1
+            and width <= SPLIT_MAX_WIDTH
+            and dense_rmsprop.power_of_two(width)
+        ):
             (path,) = fused
 
             def input_fn(params):  # the layer's input (what its output feeds is dead code)

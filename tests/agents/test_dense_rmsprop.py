@@ -178,17 +178,26 @@ def test_input_grad_needs_a_tile_spanning_the_columns():
         dense_rmsprop.dense_rmsprop_step(x, dz, weight, weight, 1e-3, input_grad=True)
 
 
-def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
+def lowered_for_a_gpu(kernel=dense_rmsprop.DEFAULT_KERNEL, input_grad=False) -> str:
+    """The program text of the paper's W2 [512, 128] step at batch 32, lowered for a GPU."""
     spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     step = jax.jit(
-        lambda *a: dense_rmsprop.dense_rmsprop_step(
-            *a, kernel=Kernel(block=(64, 128)), input_grad=True
-        )
+        lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel, input_grad=input_grad)
     )
-    lowered = step.trace(
-        spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec()
-    ).lower(lowering_platforms=("cuda",))
-    assert re.findall(r"custom_call @(\S+?)\(", lowered.as_text()) == ["__gpu$xla.gpu.triton"]
+    return (
+        step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
+        .lower(lowering_platforms=("cuda",))
+        .as_text()
+    )
+
+
+def custom_calls(text: str) -> list[str]:
+    return re.findall(r"custom_call @(\S+?)\(", text)
+
+
+def test_input_grad_lowers_for_a_gpu_to_one_triton_kernel():
+    text = lowered_for_a_gpu(Kernel(block=(64, 128)), input_grad=True)
+    assert custom_calls(text) == ["__gpu$xla.gpu.triton"]
 
 
 def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
@@ -200,17 +209,9 @@ def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
     fresh = dense_rmsprop.dense_rmsprop_step(x, dz, weight, nu, 1e-3, kernel=Kernel(in_place=False))
     for a, b in zip(in_place, fresh, strict=True):
         np.testing.assert_array_equal(a, b)
-    spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
 
     def aliases(in_place):
-        kernel = Kernel(in_place=in_place)
-        step = jax.jit(lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel))
-        text = (
-            step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
-            .lower(lowering_platforms=("cuda",))
-            .as_text()
-        )
-        return re.findall(r"operand_index = (\d+)", text)
+        return re.findall(r"operand_index = (\d+)", lowered_for_a_gpu(Kernel(in_place=in_place)))
 
     assert aliases(True) == ["3", "4"]
     assert aliases(False) == []
@@ -219,22 +220,10 @@ def test_fresh_outputs_are_the_in_place_step_s_and_lower_without_aliases():
 def test_an_outer_product_loop_lowers_for_a_gpu_to_one_triton_kernel():
     """g by outer products, 4 row tiles per program in a pipelined loop, with dx: still one
     Triton call; the ``xla`` kernel lowers to none."""
-    spec = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-
-    def calls(kernel):
-        step = jax.jit(
-            lambda *a: dense_rmsprop.dense_rmsprop_step(*a, kernel=kernel, input_grad=True)
-        )
-        text = (
-            step.trace(spec(32, 512), spec(32, 128), spec(512, 128), spec(512, 128), spec())
-            .lower(lowering_platforms=("cuda",))
-            .as_text()
-        )
-        return re.findall(r"custom_call @(\S+?)\(", text)
-
     looped = Kernel(block=(32, 128), grad_by="outer", loop=4, num_stages=2)
-    assert calls(looped) == ["__gpu$xla.gpu.triton"]
-    assert calls(Kernel(block=(32, 128), grad_by="xla")) == []
+    assert custom_calls(lowered_for_a_gpu(looped, input_grad=True)) == ["__gpu$xla.gpu.triton"]
+    xla = Kernel(block=(32, 128), grad_by="xla")
+    assert custom_calls(lowered_for_a_gpu(xla, input_grad=True)) == []
 
 
 def test_a_loop_must_divide_the_rows_and_settings_are_checked():

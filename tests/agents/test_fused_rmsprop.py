@@ -262,6 +262,13 @@ def test_the_backward_is_split_at_one_fused_layer_of_at_most_the_max_width(
     assert calls == ([("MLP_0", "Dense_1")] if split else [])
 
 
+def learn_args(agent):
+    """(state, batch, weights, hp): one unbatched `learn` call's arguments."""
+    hp = AgentHParams.create()
+    state = agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
+    return state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp
+
+
 @pytest.mark.parametrize("after_backward", [True, False])
 def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatch, after_backward):
     """Without the split, XLA's backward reads the old W (dz Wᵀ): `FUSED_RMSPROP_AFTER_BACKWARD`
@@ -270,9 +277,7 @@ def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatc
     (dead) gradient, whose dot XLA still drops."""
     monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_AFTER_BACKWARD", after_backward)
     _, fused_agent = agents(False)
-    hp = AgentHParams.create()
-    state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
-    args = state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp
+    args = learn_args(fused_agent)
     text = jax.jit(fused_agent.learn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     barriers = re.findall(r"stablehlo.optimization_barrier .*? : (.*)", text)
     assert len(barriers) == int(after_backward)
@@ -293,9 +298,7 @@ def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatc
 def test_no_barrier_where_nothing_is_updated_in_place(monkeypatch):
     """Fresh outputs, or the step in jax.numpy (``grad_by="xla"``): no barrier is needed."""
     _, fused_agent = agents(False)
-    hp = AgentHParams.create()
-    state = fused_agent.init(jax.random.key(0), jnp.zeros(OBS_SHAPE), hp)
-    args = state, random_batch(jax.random.key(1)), jnp.ones(BATCH), hp
+    args = learn_args(fused_agent)
     for kernel in (dense_rmsprop.Kernel(in_place=False), dense_rmsprop.Kernel(grad_by="xla")):
         monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_KERNEL", kernel)
         text = str(jax.make_jaxpr(fused_agent.learn)(*args))
