@@ -64,7 +64,7 @@ from fper_jax import (  # noqa: E402
     replay,
 )
 from fper_jax.agents import base as agent_base  # noqa: E402
-from fper_jax.agents import dense_rmsprop, dueling_dqn, losses  # noqa: E402
+from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_dqn, losses  # noqa: E402
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
@@ -161,6 +161,21 @@ def parse_kernel(spec: str) -> dense_rmsprop.Kernel:
     return dense_rmsprop.Kernel(**settings)
 
 
+def parse_update_kernel(spec: str) -> fused_dqn.Kernel:
+    """`fused_dqn.Kernel` of ``cN/wW`` (chunk N, W warps) and optional parts ``sS`` (S
+    pipelining stages) and ``fresh`` (not in place), e.g. ``c64/w8/s2``."""
+    match = re.fullmatch(r"c(\d+)/w(\d+)((?:/s\d+)?)((?:/fresh)?)", spec)
+    if match is None:
+        raise ValueError(f"a fused update kernel {spec!r}: cN/wW[/sS][/fresh]")
+    chunk, warps, stages, fresh = match.groups()
+    return fused_dqn.Kernel(
+        chunk=int(chunk),
+        num_warps=int(warps),
+        num_stages=int(stages[2:]) if stages else 1,
+        in_place=not fresh,
+    )
+
+
 def use_dqn_paths(
     target_copy: str = "branch",
     online_forward: str = "when-double",
@@ -169,6 +184,7 @@ def use_dqn_paths(
     joint_forward: str = "auto",
     fused_rmsprop: str = "auto",
     fused_tile: str = "64x64/w4",
+    fused_update: str = "auto",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -192,8 +208,16 @@ def use_dqn_paths(
     the fused layer (`dueling_dqn.FUSED_RMSPROP_INPUT_GRAD`); ``flat_optimizer`` turns it off
     (its state is not per leaf). ``fused_tile``: its `dense_rmsprop.Kernel`, `parse_kernel`'s
     ``RxC/wW[/...]``, and a last part ``/unordered``: the kernel not ordered after the
-    backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False).
+    backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False). ``fused_update``: ``auto``
+    (the library's `dueling_dqn.FUSED_UPDATE_ON_GPU`), ``off``, or a `fused_dqn.Kernel` as
+    `parse_update_kernel`'s ``cN/wW[/sS][/fresh]``: the whole update as one kernel per run on a
+    GPU (`agents.fused_dqn`), before ``fused_rmsprop``; ``flat_optimizer`` turns it off.
     """
+    on = "off" if flat_optimizer else fused_update
+    dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
+    dueling_dqn.FUSED_UPDATE_KERNEL = (
+        parse_update_kernel(on) if on not in ("auto", "off") else fused_dqn.DEFAULT_KERNEL
+    )
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
         "off": 0,
@@ -242,9 +266,10 @@ def use_dqn_paths(
 JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
 FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
 INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
+FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
 
 
-def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str]:
+def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str]:
     """`use_dqn_paths`' arguments from `add_dqn_path_args`' parsed flags."""
     return (
         args.target_copy,
@@ -254,6 +279,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, st
         args.joint_forward,
         args.fused_rmsprop,
         args.fused_tile,
+        args.fused_update,
     )
 
 
@@ -262,7 +288,8 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
     return (
         f"DQN target copy {args.target_copy}, online forward on s_t {args.online_forward}, "
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
-        f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile})"
+        f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
+        f"update {args.fused_update}"
     )
 
 
@@ -324,6 +351,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         help="the fused RMSprop's tile of W and Triton warps per program, RxC/wW, with optional "
         "parts: /fresh (not in place), /outer or /xla (g's computation), /lN (N row tiles per "
         "program), /sS (S pipelining stages); last, /unordered: not ordered after the backward",
+    )
+    parser.add_argument(
+        "--fused-update",
+        default="auto",
+        help="DQN whole update as one Pallas kernel per run (agents.fused_dqn) on a GPU: auto "
+        "(the library's default), off, or its kernel cN/wW[/sS][/fresh] (chunk N of the first "
+        "layer, W warps, S pipelining stages, fresh: not in place)",
     )
 
 
@@ -664,7 +698,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool, str, str, str, str],
+    paths: tuple[str, str, bool, str, str, str, str, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:

@@ -93,7 +93,7 @@ class Kernel:
 DEFAULT_KERNEL = Kernel()
 
 
-def _rmsprop(grad, weight, nu, lr, decay, eps):
+def rmsprop_update(grad, weight, nu, lr, decay, eps):
     """optax's RMSprop of one tile (float32 hyperparameters, optax's order): (new W, new ν)."""
     decay, eps = jnp.float32(decay), jnp.float32(eps)
     nu = (1 - decay) * grad**2 + decay * nu
@@ -123,7 +123,7 @@ def _kernel(
             grad = x_ref[0, r][:, None] * dz_ref[0, :][None, :]
             for b in range(1, batch):
                 grad = grad + x_ref[b, r][:, None] * dz_ref[b, :][None, :]
-        weight, nu = _rmsprop(grad, weight, nu_ref[r, :], lr_ref[0], decay, eps)
+        weight, nu = rmsprop_update(grad, weight, nu_ref[r, :], lr_ref[0], decay, eps)
         weight_out[r, :] = weight
         nu_out[r, :] = nu
 
@@ -213,7 +213,7 @@ def dense_rmsprop_step(
     lr = jnp.asarray(lr, jnp.float32)
     if kernel.grad_by == "xla":
         grad = jnp.sum(x[:, :, None] * dz[:, None, :], axis=0)
-        new = _rmsprop(grad, weight, nu, lr, decay, eps)
+        new = rmsprop_update(grad, weight, nu, lr, decay, eps)
         return (*new, dz @ weight.T) if input_grad else new
     operands = (x, dz, jnp.reshape(lr, (1,)), weight, nu)
     step = functools.partial(_step, decay=decay, eps=eps, kernel=kernel, input_grad=input_grad)

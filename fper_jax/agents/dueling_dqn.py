@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from fper_jax.agents import dense_rmsprop, fused_layers
+from fper_jax.agents import dense_rmsprop, fused_dqn, fused_layers
 from fper_jax.agents.base import (
     Agent,
     AgentHParams,
@@ -83,6 +83,10 @@ the copies seen on a GPU is not yet measured."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
+
+FUSED_UPDATE_ON_GPU = False
+"""``fused_update``'s default on a GPU (off until measured there)."""
+FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
 
 
@@ -98,6 +102,7 @@ def make_agent(
     joint_forward: bool | None = None,
     fused_rmsprop: bool | None = None,
     fused_input_grad: bool | None = None,
+    fused_update: bool | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -136,6 +141,12 @@ def make_agent(
         the kernel also computes the gradient for the layer below, dx = dz Wᵀ, from the W
         it reads anyway (`fused_layers.split_value_and_grad`), one more read of W fewer.
         None (default): `FUSED_RMSPROP_INPUT_GRAD`.
+      fused_update: the whole update (forwards, δ, loss, backward, RMSprop) as one kernel per
+        run (`fused_dqn.update` with `FUSED_UPDATE_KERNEL`; the Pallas interpreter on a CPU)
+        where `fused_dqn.supports` the network and batch; it takes precedence over
+        ``fused_rmsprop``. Needs ``optimizer="rmsprop"``; True with a network it does not take
+        raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where
+        supported. The results differ from optax's by float rounding only.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -155,6 +166,8 @@ def make_agent(
     make_optimizer(optimizer, 1e-3)  # validates the name before anything is traced
     if fused_rmsprop and optimizer != "rmsprop":
         raise ValueError(f"fused_rmsprop needs optimizer 'rmsprop', got {optimizer!r}")
+    if fused_update and optimizer != "rmsprop":
+        raise ValueError(f"fused_update needs optimizer 'rmsprop', got {optimizer!r}")
     # The torso's Dense layers: path in the network -> (fan_in, fan_out).
     torso_layers = {
         ("MLP_0", f"Dense_{i}"): sides
@@ -183,6 +196,45 @@ def make_agent(
             for path, (fan_in, fan_out) in torso_layers.items()
             if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_KERNEL)
         }
+
+    def use_fused_update(batch_size: int) -> bool:
+        """Whether ``learn`` is `fused_dqn.update` (``fused_update`` or its default)."""
+        supported = fused_dqn.supports(
+            math.prod(obs_shape), torso, num_actions, batch_size, FUSED_UPDATE_KERNEL
+        )
+        if fused_update is None:
+            on_gpu = optimizer == "rmsprop" and jax.default_backend() == "gpu"
+            return FUSED_UPDATE_ON_GPU and on_gpu and supported
+        if fused_update and not supported:
+            raise ValueError(
+                f"fused_update takes two torso layers (H1 a multiple of "
+                f"{FUSED_UPDATE_KERNEL.chunk}, H2 a power of two >= 16), a power-of-two batch "
+                f">= 16, observations of at most {fused_dqn.MAX_OBS} values and at most "
+                f"{fused_dqn.MAX_ACTIONS} actions; got torso {torso}, batch {batch_size}, "
+                f"observation {obs_shape}, {num_actions} actions"
+            )
+        return fused_update
+
+    def fused_step(state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams):
+        """(params, opt_state, loss, δ, Q(s, a)) of `fused_dqn.update`."""
+        flat = lambda obs: jnp.reshape(obs, (obs.shape[0], -1))  # noqa: E731
+        out = fused_dqn.update(
+            state.params,
+            state.target_params,
+            fused_layers.rmsprop_nu(state.opt_state),
+            flat(batch.obs),
+            flat(batch.next_obs),
+            batch.action,
+            batch.reward,
+            discount(hp.gamma, batch.terminated),
+            weights,
+            hp.lr,
+            hp.double,
+            huber_delta=huber_delta,
+            kernel=FUSED_UPDATE_KERNEL,
+        )
+        opt_state = fused_layers.stepped_state(state.opt_state, hp.lr, out.nu)
+        return out.params, opt_state, out.loss, out.td_error, out.q_taken
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
         batch_shape_of(obs_example, obs_shape)
@@ -308,6 +360,9 @@ def make_agent(
         state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams
     ) -> tuple[DQNState, jax.Array, dict[str, jax.Array]]:
         chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
+        if use_fused_update(batch.action.shape[0]):
+            params, opt_state, loss, td_error, q_taken = fused_step(state, batch, weights, hp)
+            return finish(state, params, opt_state, loss, td_error, q_taken)
         tx = make_optimizer(optimizer, hp.lr)
         # The bootstrap side of Eq. (8) carries no gradient: computed outside the loss, and the
         # online net's Q(s_t, ·) in the loss's forward (joint_forward, cut off there) or only
@@ -333,6 +388,11 @@ def make_agent(
             (loss, (td_error, q_taken)), grads, steps = fused_grads(state, loss_args, fused, hp)
             params, opt_state = optimizer_step(tx, grads, state.opt_state, state.params, hp.lr)
             params, opt_state = fused_layers.replace_steps(params, opt_state, steps)
+        return finish(state, params, opt_state, loss, td_error, q_taken)
+
+    def finish(state: DQNState, params, opt_state, loss, td_error, q_taken):
+        """``learn``'s result from the new params and optimizer state: the target copy where
+        due, the update count, the metrics."""
         update_count = state.update_count + 1
         copy_target = update_count % target_period == 0
         new_state = DQNState(

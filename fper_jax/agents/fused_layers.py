@@ -24,7 +24,9 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 
+from fper_jax.agents.base import with_learning_rate
 from fper_jax.agents.dense_rmsprop import DEFAULT_KERNEL, Kernel, dense_rmsprop_step
 
 Path = tuple[str, ...]
@@ -95,6 +97,14 @@ def with_rmsprop_nu(opt_state: Any, nu: Any) -> Any:
     """``opt_state`` (``base.make_optimizer("rmsprop")``'s) with RMSprop's ν tree ``nu``."""
     inner = opt_state.inner_state
     return opt_state._replace(inner_state=(inner[0]._replace(nu=nu), *inner[1:]))
+
+
+def stepped_state(opt_state: Any, lr: jax.Array, nu: Any) -> Any:
+    """``base.make_optimizer("rmsprop")``'s state after one step done outside optax: its step
+    count advanced (as optax's, saturating), the learning rate ``lr`` held, ν ``nu``."""
+    opt_state = with_learning_rate(opt_state, lr)
+    opt_state = opt_state._replace(count=optax.safe_increment(opt_state.count))
+    return with_rmsprop_nu(opt_state, nu)
 
 
 def kernel_nu(opt_state: Any, path: Path) -> jax.Array:

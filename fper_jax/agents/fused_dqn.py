@@ -1,0 +1,369 @@
+"""The Dueling DQN's whole update in one Pallas kernel (issue 22: at one run the update is ~40
+small XLA kernels, each a launch; at many runs it reads the weights several times over).
+
+One program per run does what `dueling_dqn`'s ``learn`` does with optax, for the network
+obs [B, D] -> ReLU Dense(H1) -> ReLU Dense(H2) -> value Dense(1) and advantage Dense(A),
+Eq. (4), RMSprop (`base.make_optimizer("rmsprop")`):
+
+1. forwards: the target net on s_t, the online net on s_{t-1}, and the online net on s_t where
+   the run is Double DQN (a branch in the kernel). The torso walks H1 in chunks of C: a chunk
+   of the first layer (D products per unit, no dot) feeds the second layer's dot, so the
+   hidden layer [B, H1] is never stored;
+2. δ of Eq. (8) (argmax by the target or, with ``double``, the online net; first index on
+   ties), the IS-weighted loss ½ δ² or Huber, and its gradient at Q(s_{t-1}, a_{t-1});
+3. the backward through the heads and the second torso layer's ReLU, then per chunk, from
+   the old weights: the first layer's chunk again, dW2's chunk hᵀ dz2 and dh1 = dz2 W2ᵀ, and
+   RMSprop's step of that chunk of W2, W1 and b1 in place; last the heads' and b2's steps.
+
+The gradient, the hidden activations and the old weights never go to memory: a run's update
+reads the online weights about three times (two forwards and the backward; L2-resident at one
+run), the target's once, ν once, and writes the weights and ν once. The products round apart
+from XLA's (Triton's dot may use TF32, as XLA's may; sums go in another order), so results
+equal optax's within float rounding. In Pallas' interpreter (the CPU) the products are XLA's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
+
+from fper_jax.agents.dense_rmsprop import DECAY, EPS, power_of_two, rmsprop_update
+
+CHUNK = 64
+"""Units of the first torso layer per step of the torso's loop."""
+MAX_OBS = 32
+"""The widest flattened observation: the first layer is D products per unit, unrolled."""
+MAX_ACTIONS = 16
+
+
+@dataclasses.dataclass(frozen=True)
+class Kernel:
+    """How the update is compiled (static).
+
+    Attributes:
+      chunk: units of H1 per step of the torso's loop (a power of two >= 16 dividing H1).
+      num_warps: Triton's warps for a run's program.
+      num_stages: Triton's software-pipelining stages of the loops.
+      in_place: the weights and ν aliased to the new ones (XLA copies them first where it
+        must keep the old ones).
+    """
+
+    chunk: int = CHUNK
+    num_warps: int = 4
+    num_stages: int = 1
+    in_place: bool = True
+
+    def __post_init__(self):
+        if not power_of_two(self.chunk):
+            raise ValueError(f"Kernel.chunk must be a power of two >= 16; got {self.chunk}")
+        if self.num_warps < 1 or self.num_stages < 1:
+            raise ValueError(
+                f"Kernel.num_warps and num_stages must be >= 1; got {self.num_warps}, "
+                f"{self.num_stages}"
+            )
+
+
+DEFAULT_KERNEL = Kernel()
+
+
+class Layers(NamedTuple):
+    """The network's parameters (or their ν) in the kernel's order, flax's shapes."""
+
+    w1: Any  # [D, H1]
+    b1: Any  # [H1]
+    w2: Any  # [H1, H2]
+    b2: Any  # [H2]
+    wv: Any  # [H2, 1]
+    bv: Any  # [1]
+    wa: Any  # [H2, A]
+    ba: Any  # [A]
+
+
+def layers(tree: Any) -> Layers:
+    """`Layers` of a `networks.DuelingQNetwork`'s variables (or a like tree, e.g. ν)."""
+    p = tree["params"]
+    torso = p["MLP_0"]
+    return Layers(
+        torso["Dense_0"]["kernel"],
+        torso["Dense_0"]["bias"],
+        torso["Dense_1"]["kernel"],
+        torso["Dense_1"]["bias"],
+        p["value"]["kernel"],
+        p["value"]["bias"],
+        p["advantage"]["kernel"],
+        p["advantage"]["bias"],
+    )
+
+
+def variables(lay: Layers) -> dict:
+    """The inverse of `layers`: a DuelingQNetwork's variables tree."""
+    return {
+        "params": {
+            "MLP_0": {
+                "Dense_0": {"bias": lay.b1, "kernel": lay.w1},
+                "Dense_1": {"bias": lay.b2, "kernel": lay.w2},
+            },
+            "advantage": {"bias": lay.ba, "kernel": lay.wa},
+            "value": {"bias": lay.bv, "kernel": lay.wv},
+        }
+    }
+
+
+def supports(
+    obs_dim: int,
+    torso: tuple[int, ...],
+    num_actions: int,
+    batch: int,
+    kernel: Kernel = DEFAULT_KERNEL,
+) -> bool:
+    """Whether `update` takes this network and batch: two torso layers, H1 a multiple of the
+    chunk, H2 and B powers of two >= 16 (Triton's dot), D <= `MAX_OBS`, A <= `MAX_ACTIONS`."""
+    if len(torso) != 2:
+        return False
+    h1, h2 = torso
+    return (
+        h1 % kernel.chunk == 0
+        and power_of_two(h2)
+        and power_of_two(batch)
+        and 1 <= obs_dim <= MAX_OBS
+        and 2 <= num_actions <= MAX_ACTIONS
+    )
+
+
+def _dot(a, b, contract):
+    return jax.lax.dot_general(a, b, (contract, ((), ())))
+
+
+def _kernel(
+    obs_ref,
+    next_obs_ref,
+    action_ref,
+    reward_ref,
+    discount_ref,
+    weight_ref,
+    hp_ref,
+    *refs,
+    huber_delta,
+    kernel,
+    num_actions,
+):
+    """One run: obs_ref, next_obs_ref [B, D]; action_ref [B] int32; reward_ref, discount_ref,
+    weight_ref [B]; hp_ref [2] (lr, double as 0 / 1); then the online `Layers`, the target's,
+    ν's, the new online and new ν (aliased where ``kernel.in_place``), and the outputs δ,
+    Q(s_{t-1}, a_{t-1}) [B] and the loss [1]."""
+    online, target, nu = Layers(*refs[0:8]), Layers(*refs[8:16]), Layers(*refs[16:24])
+    new, new_nu = Layers(*refs[24:32]), Layers(*refs[32:40])
+    td_out, q_out, loss_out = refs[40:43]
+    batch, obs_dim = obs_ref.shape
+    hidden = online.w1.shape[1]
+    chunk = kernel.chunk
+    lr = hp_ref[0]
+
+    def first_layer(x_ref, p, k):  # z1 of units [kC, (k+1)C): [B, C]
+        cols = pl.ds(k * chunk, chunk)
+        z = x_ref[:, 0][:, None] * p.w1[0, cols][None, :]
+        for i in range(1, obs_dim):
+            z = z + x_ref[:, i][:, None] * p.w1[i, cols][None, :]
+        return z + p.b1[cols][None, :]
+
+    def torso(x_ref, p):  # z2 [B, H2]
+        def body(k, acc):
+            h1 = jnp.maximum(first_layer(x_ref, p, k), 0.0)
+            return acc + _dot(h1, p.w2[pl.ds(k * chunk, chunk), :], ((1,), (0,)))
+
+        acc = jnp.zeros((batch, p.w2.shape[1]), jnp.float32)
+        acc = jax.lax.fori_loop(0, hidden // chunk, body, acc)
+        return acc + p.b2[...][None, :]
+
+    def heads(z2, p):  # (h2 [B, H2], [Q(·, a) [B] for each a])
+        h2 = jnp.maximum(z2, 0.0)
+        value = jnp.sum(h2 * p.wv[:, 0][None, :], axis=1) + p.bv[0]
+        adv = [jnp.sum(h2 * p.wa[:, a][None, :], axis=1) + p.ba[a] for a in range(num_actions)]
+        mean = functools.reduce(jnp.add, adv) / num_actions
+        return h2, [(value + a) - mean for a in adv]
+
+    def q_values(x_ref, p):
+        return heads(torso(x_ref, p), p)[1]
+
+    z2 = torso(obs_ref, online)
+    h2, q_tm1 = heads(z2, online)
+    q_t_target = q_values(next_obs_ref, target)
+    selector = jax.lax.cond(
+        hp_ref[1] > 0, lambda: q_values(next_obs_ref, online), lambda: q_t_target
+    )
+    best, bootstrap = selector[0], q_t_target[0]  # argmax, first index on ties
+    for a in range(1, num_actions):
+        better = selector[a] > best
+        best = jnp.where(better, selector[a], best)
+        bootstrap = jnp.where(better, q_t_target[a], bootstrap)
+    action = action_ref[...]
+    q_taken = q_tm1[0]
+    for a in range(1, num_actions):
+        q_taken = jnp.where(action == a, q_tm1[a], q_taken)
+    td = (reward_ref[...] + discount_ref[...] * bootstrap) - q_taken
+    weight = weight_ref[...]
+    if huber_delta is None:
+        per_sample, slope = 0.5 * jnp.square(td), td
+    else:
+        quadratic = jnp.minimum(jnp.abs(td), huber_delta)
+        per_sample = 0.5 * quadratic**2 + huber_delta * (jnp.abs(td) - quadratic)
+        slope = jnp.clip(td, -huber_delta, huber_delta)
+    td_out[...] = td
+    q_out[...] = q_taken
+    loss_out[0] = jnp.sum(weight * per_sample) / batch
+
+    # The backward: dL/dQ(s_{t-1}, a_{t-1}) = -(w / B) ℓ'(δ), through Eq. (4) and the heads.
+    d_q = -(weight / batch) * slope  # [B] = dL/dV
+    d_adv = [jnp.where(action == a, d_q, 0.0) - d_q / num_actions for a in range(num_actions)]
+    d_h2 = d_q[:, None] * online.wv[:, 0][None, :]
+    for a in range(num_actions):
+        d_h2 = d_h2 + d_adv[a][:, None] * online.wa[:, a][None, :]
+    d_z2 = jnp.where(z2 > 0, d_h2, 0.0)  # [B, H2]
+
+    def step(grad, w_ref, nu_ref, w_out, nu_out, index):
+        weight_new, nu_new = rmsprop_update(grad, w_ref[index], nu_ref[index], lr, DECAY, EPS)
+        w_out[index] = weight_new
+        nu_out[index] = nu_new
+
+    def layer_step(name, grad, index):
+        step(
+            grad,
+            getattr(online, name),
+            getattr(nu, name),
+            getattr(new, name),
+            getattr(new_nu, name),
+            index,
+        )
+
+    def body(k, carry):  # chunk k of H1: reads of the old W1, b1, W2 before their writes
+        cols = pl.ds(k * chunk, chunk)
+        z1 = first_layer(obs_ref, online, k)
+        d_h1 = _dot(d_z2, online.w2[cols, :], ((1,), (1,)))  # dz2 W2ᵀ [B, C]
+        layer_step("w2", _dot(jnp.maximum(z1, 0.0), d_z2, ((0,), (0,))), (cols, slice(None)))
+        d_z1 = jnp.where(z1 > 0, d_h1, 0.0)
+        for i in range(obs_dim):
+            layer_step("w1", jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0), (i, cols))
+        layer_step("b1", jnp.sum(d_z1, axis=0), (cols,))
+        return carry
+
+    jax.lax.fori_loop(0, hidden // chunk, body, 0)
+    layer_step("b2", jnp.sum(d_z2, axis=0), (slice(None),))
+    layer_step("wv", jnp.sum(h2 * d_q[:, None], axis=0), (slice(None), 0))
+    layer_step("bv", jnp.sum(d_q), (0,))
+    for a in range(num_actions):
+        layer_step("wa", jnp.sum(h2 * d_adv[a][:, None], axis=0), (slice(None), a))
+        layer_step("ba", jnp.sum(d_adv[a]), (a,))
+
+
+class Update(NamedTuple):
+    """`update`'s result for one run."""
+
+    params: Any  # the new online variables
+    nu: Any  # RMSprop's new ν, like params
+    td_error: jax.Array  # [B] δ
+    q_taken: jax.Array  # [B] Q(s_{t-1}, a_{t-1})
+    loss: jax.Array  # [] the IS-weighted loss
+
+
+@functools.partial(jax.jit, static_argnames=("huber_delta", "kernel", "interpret"))
+def update(
+    params: Any,
+    target_params: Any,
+    nu: Any,
+    obs: jax.Array,
+    next_obs: jax.Array,
+    action: jax.Array,
+    reward: jax.Array,
+    discount: jax.Array,
+    weights: jax.Array,
+    lr: jax.Array,
+    double: jax.Array,
+    huber_delta: float | None = None,
+    kernel: Kernel = DEFAULT_KERNEL,
+    interpret: bool | None = None,
+) -> Update:
+    """One learner update of a Dueling DQN run (Eq. 8, Algorithm 1 line 17 with RMSprop) in one
+    kernel.
+
+    Args:
+      params, target_params: online and target variables of a `networks.DuelingQNetwork`
+        with two torso layers (`supports`).
+      nu: RMSprop's ν, like params.
+      obs, next_obs: [B, D] float32 s_{t-1} and s_t, flattened.
+      action: [B] int a_{t-1}.
+      reward, discount: [B] float32 r_t and γ (1 - terminated).
+      weights: [B] float32 IS weights.
+      lr: [] learning rate. double: [] bool, Double DQN's argmax.
+      huber_delta: None for ½ δ², else the Huber threshold (static).
+      kernel: `Kernel` (static).
+      interpret: Pallas' interpreter (True) or Triton (False); None: the interpreter where
+        lowered for a CPU.
+
+    Returns:
+      `Update`.
+    """
+    online, target, moments = layers(params), layers(target_params), layers(nu)
+    batch, obs_dim = obs.shape
+    num_actions = online.wa.shape[1]
+    torso = (online.w1.shape[1], online.w2.shape[1])
+    if online.w1.shape[0] != obs_dim or not supports(obs_dim, torso, num_actions, batch, kernel):
+        raise ValueError(
+            f"fused_dqn.update takes two torso layers (H1 a multiple of {kernel.chunk}, H2 a "
+            f"power of two >= 16), a power-of-two batch >= 16, obs <= {MAX_OBS} wide and 2 to "
+            f"{MAX_ACTIONS} actions; got obs [{batch}, {obs_dim}], W1 {online.w1.shape}, torso "
+            f"{torso}, {num_actions} actions"
+        )
+    hp = jnp.stack([jnp.asarray(lr, jnp.float32), jnp.asarray(double).astype(jnp.float32)])
+    operands = (
+        obs.astype(jnp.float32),
+        next_obs.astype(jnp.float32),
+        action.astype(jnp.int32),
+        reward.astype(jnp.float32),
+        discount.astype(jnp.float32),
+        weights.astype(jnp.float32),
+        hp,
+        *online,
+        *target,
+        *moments,
+    )
+    call = functools.partial(_call, huber_delta=huber_delta, kernel=kernel, num_actions=num_actions)
+    if interpret is not None:
+        outputs = call(*operands, interpret=interpret)
+    else:
+        outputs = jax.lax.platform_dependent(
+            *operands,
+            cpu=functools.partial(call, interpret=True),
+            default=functools.partial(call, interpret=False),
+        )
+    return Update(
+        params=variables(Layers(*outputs[0:8])),
+        nu=variables(Layers(*outputs[8:16])),
+        td_error=outputs[16],
+        q_taken=outputs[17],
+        loss=outputs[18][0],
+    )
+
+
+def _call(*operands, huber_delta, kernel, num_actions, interpret):
+    """The ``pallas_call`` of `update`: one program, whole arrays."""
+    batch = operands[0].shape[0]
+    weights_and_nu = operands[7:15] + operands[23:31]  # online, then ν: the new ones' shapes
+    out_shape = [jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in weights_and_nu]
+    out_shape += [jax.ShapeDtypeStruct((batch,), jnp.float32)] * 2
+    out_shape += [jax.ShapeDtypeStruct((1,), jnp.float32)]
+    aliases = {7 + i: i for i in range(8)} | {23 + i: 8 + i for i in range(8)}
+    return pl.pallas_call(
+        functools.partial(_kernel, huber_delta=huber_delta, kernel=kernel, num_actions=num_actions),
+        out_shape=out_shape,
+        input_output_aliases=aliases if kernel.in_place else {},
+        interpret=interpret,
+        compiler_params=pltriton.CompilerParams(
+            num_warps=kernel.num_warps, num_stages=kernel.num_stages
+        ),
+    )(*operands)

@@ -1,0 +1,247 @@
+"""DQN with ``fused_update``: the whole update as one kernel (`fused_dqn`, Pallas' interpreter
+on a CPU) equals optax's update within float rounding, per run under a named vmap, for Double
+DQN and DQN, squared and Huber losses, odd observation and action counts; the loop trains alike;
+lowered for a GPU the update is one Triton kernel and no XLA product; the switch's checks."""
+
+import functools
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fper_jax import loop
+from fper_jax.agents import dueling_dqn, fused_dqn, fused_layers
+from fper_jax.agents.base import AgentHParams
+from fper_jax.config import TracedConfig, TrainConfig
+from fper_jax.envs.cartpole import make_cartpole
+from tests.agents.transitions import random_transitions
+
+BATCH = 16
+TORSO = (64, 32)  # two chunks of 32 with Kernel(chunk=32); one of 64 by default
+AXIS = "runs"
+# Compiled for a GPU both XLA's products and Triton's may use TF32 (10 mantissa bits).
+RTOL = 1e-5 if jax.default_backend() == "cpu" else 3e-3
+
+
+def assert_trees_close(a, b, rtol=RTOL, atol=1e-7):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
+
+
+def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=None):
+    """(optax agent, fused agent, their start, the runs' hps): two runs under a named vmap, the
+    same init, the second Double DQN with its own learning rate, a target net of its own and
+    ν > 0 (RMSprop's first step from ν = 0 is g / (0.1 |g| + ε), ill-conditioned for tiny g)."""
+    if kernel is not None:
+        monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
+    make = functools.partial(
+        dueling_dqn.make_agent,
+        obs_shape,
+        num_actions,
+        torso=TORSO,
+        huber_delta=huber_delta,
+        axis_name=AXIS,
+    )
+    optax_agent, fused_agent = make(fused_update=False), make(fused_update=True)
+    hps = jax.tree.map(lambda x: jnp.stack([x, x]), AgentHParams.create())
+    hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
+
+    def start(hp):
+        state = optax_agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
+        other = optax_agent.init(jax.random.key(1), jnp.zeros(obs_shape), hp)
+        nu = jax.tree.map(lambda x: jnp.full_like(x, 1e-4), state.params)
+        return state.replace(
+            target_params=other.params,
+            opt_state=fused_layers.with_rmsprop_nu(state.opt_state, nu),
+        )
+
+    return optax_agent, fused_agent, jax.vmap(start)(hps), hps
+
+
+def batches(step, obs_shape, num_actions):
+    keys = jax.random.split(jax.random.key(step + 10), 2)
+    one = functools.partial(
+        random_transitions,
+        batch=BATCH,
+        obs_shape=obs_shape,
+        num_actions=num_actions,
+        terminated_p=0.2,
+    )
+    return jax.vmap(lambda k: one(k))(keys)
+
+
+@pytest.mark.parametrize(
+    "obs_shape, num_actions, huber_delta, chunk",
+    [((4,), 2, None, 64), ((4,), 2, 0.5, 32), ((2, 3), 3, None, 32)],
+)
+def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
+    monkeypatch, obs_shape, num_actions, huber_delta, chunk
+):
+    """δ, the metrics, the parameters, the target net, RMSprop's ν and the step count after
+    each of three updates match optax's; the Double DQN run's δ differs from the DQN run's on
+    the same data (the kernel's branch matters)."""
+    kernel = fused_dqn.Kernel(chunk=chunk)
+    optax_agent, fused_agent, start, hps = two_runs(
+        obs_shape, num_actions, huber_delta, kernel, monkeypatch
+    )
+    weights = jnp.linspace(0.5, 1.0, BATCH)[None].repeat(2, 0)
+    learn = [jax.jit(jax.vmap(a.learn, axis_name=AXIS)) for a in (optax_agent, fused_agent)]
+    states = [start, start]
+    for step in range(3):
+        batch = batches(step, obs_shape, num_actions)
+        (states[0], td_a, info_a), (states[1], td_b, info_b) = (
+            f(s, batch, weights, hps) for f, s in zip(learn, states, strict=True)
+        )
+        np.testing.assert_allclose(td_b, td_a, rtol=RTOL, atol=1e-6)
+        for name in info_a:
+            np.testing.assert_allclose(info_b[name], info_a[name], rtol=RTOL, atol=1e-7)
+        assert_trees_close(states[1].params, states[0].params)
+        assert_trees_close(states[1].target_params, states[0].target_params)
+        assert_trees_close(states[1].opt_state, states[0].opt_state, atol=1e-12)
+    np.testing.assert_array_equal(states[1].opt_state.count, [3, 3])
+    np.testing.assert_array_equal(states[1].opt_state.hyperparams["learning_rate"], hps.lr)
+    # same init and data, the second run Double DQN: its targets differ
+    same = start.replace(params=jax.tree.map(lambda x: jnp.stack([x[0]] * 2), start.params))
+    same = same.replace(
+        target_params=jax.tree.map(lambda x: jnp.stack([x[0]] * 2), start.target_params)
+    )
+    one_batch = jax.tree.map(lambda x: jnp.stack([x[0]] * 2), batches(0, obs_shape, num_actions))
+    _, td, _ = learn[1](same, one_batch, weights, hps.replace(lr=jnp.asarray([1e-3, 1e-3])))
+    assert float(jnp.max(jnp.abs(td[0] - td[1]))) > 1e-3
+
+
+def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
+    """The compiled loop (scan, vmap over PER and FPER runs) with the fused update: after 21
+    learner updates the agents' parameters and optimizer states equal optax's."""
+    config = TrainConfig(
+        env="cartpole",
+        hidden=TORSO,
+        batch_size=BATCH,
+        capacity=64,
+        learning_starts=5,
+        total_steps=25,
+        eval_every=25,
+        eval_episodes=1,
+        run_width=0,
+    )
+    env = make_cartpole()
+    specs = [loop.RunSpec("per", 1.0, 0), loop.RunSpec("fper", 0.9, 1)]
+    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
+    make_agent = dueling_dqn.make_agent
+    agents = []
+    for fused in (False, True):
+        monkeypatch.setattr(
+            loop.dueling_dqn, "make_agent", functools.partial(make_agent, fused_update=fused)
+        )
+        init, run = loop.make_sweep(config, env=env, eval_env=env)
+        states, _ = run(init(keys, hps), hps, 25)
+        agents.append(jax.device_get(states.agent))
+    optax_states, fused_states = agents
+    np.testing.assert_array_equal(fused_states.update_count, 21)
+    assert_trees_close(fused_states.params, optax_states.params, rtol=1e-4, atol=1e-6)
+    assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=1e-4, atol=1e-10)
+
+
+def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
+    """The paper's network's vmapped learn (3 runs, batch 32) lowered for a GPU."""
+    if monkeypatch is not None:
+        monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
+    agent = dueling_dqn.make_agent((4,), 2, fused_update=True, axis_name=AXIS)
+    hp = AgentHParams.create()
+    state = agent.init(jax.random.key(0), jnp.zeros(4), hp)
+    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
+    batch = random_transitions(jax.random.key(1), 32, (4,), num_actions=2)
+    args = stack(state), stack(batch), jnp.ones((3, 32)), stack(hp)
+    learn = jax.jit(jax.vmap(agent.learn, axis_name=AXIS))
+    return learn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+
+
+def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_and_no_xla_product():
+    text = lowered_learn()
+    assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
+    assert not re.search(r"stablehlo\.dot_general", text)
+
+
+def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch):
+    aliases = lambda text: re.findall(r"operand_index = (\d+)", text)  # noqa: E731
+    assert aliases(lowered_learn()) == [str(i) for i in (*range(7, 15), *range(23, 31))]
+    assert aliases(lowered_learn(fused_dqn.Kernel(in_place=False), monkeypatch)) == []
+    optax_agent, fused_agent, start, hps = two_runs((4,), 2)
+    batch = batches(0, (4,), 2)
+    weights = jnp.ones((2, BATCH))
+    in_place = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", fused_dqn.Kernel(in_place=False))
+    fresh_agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
+    fresh = jax.jit(jax.vmap(fresh_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
+    for a, b in zip(jax.tree.leaves(in_place), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def uses_the_kernel(agent, obs_shape=(4,)) -> bool:
+    hp = AgentHParams.create()
+    state = agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
+    batch = random_transitions(jax.random.key(1), BATCH, obs_shape, num_actions=2)
+    jaxpr = jax.make_jaxpr(agent.learn)(state, batch, jnp.ones(BATCH), hp)
+    return "pallas_call" in str(jaxpr)
+
+
+@pytest.mark.parametrize(
+    "backend, on_gpu, optimizer, torso, expected",
+    [
+        ("cpu", True, "rmsprop", TORSO, False),
+        ("gpu", True, "rmsprop", TORSO, True),
+        ("gpu", True, "adam", TORSO, False),
+        ("gpu", False, "rmsprop", TORSO, False),
+        ("gpu", True, "rmsprop", (64, 32, 32), False),  # three torso layers: optax
+    ],
+)
+def test_default_follows_the_gpu_switch(monkeypatch, backend, on_gpu, optimizer, torso, expected):
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", on_gpu)
+    agent = dueling_dqn.make_agent((4,), 2, torso=torso, optimizer=optimizer)
+    assert uses_the_kernel(agent) == expected
+
+
+def test_fused_update_needs_rmsprop_and_a_network_it_takes():
+    with pytest.raises(
+        ValueError, match=re.escape("fused_update needs optimizer 'rmsprop', got 'adam'")
+    ):
+        dueling_dqn.make_agent((4,), 2, optimizer="adam", fused_update=True)
+    agent = dueling_dqn.make_agent((4,), 2, torso=(48, 32), fused_update=True)
+    message = (
+        "fused_update takes two torso layers (H1 a multiple of 64, H2 a power of two >= 16), "
+        "a power-of-two batch >= 16, observations of at most 32 values and at most 16 actions; "
+        "got torso (48, 32), batch 16, observation (4,), 2 actions"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        uses_the_kernel(agent)
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"chunk": 48}, "Kernel.chunk must be a power of two >= 16; got 48"),
+        ({"num_warps": 0}, "Kernel.num_warps and num_stages must be >= 1; got 0, 1"),
+    ],
+)
+def test_kernel_refuses_bad_settings(settings, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        fused_dqn.Kernel(**settings)
+
+
+def test_update_refuses_a_batch_it_does_not_take():
+    agent = dueling_dqn.make_agent((4,), 2, torso=TORSO)
+    state = agent.init(jax.random.key(0), jnp.zeros(4), AgentHParams.create())
+    nu = fused_layers.rmsprop_nu(state.opt_state)
+    obs, column = jnp.zeros((12, 4)), jnp.zeros(12)
+    message = (
+        "fused_dqn.update takes two torso layers (H1 a multiple of 64, H2 a power of two >= "
+        "16), a power-of-two batch >= 16, obs <= 32 wide and 2 to 16 actions; got obs [12, 4], "
+        "W1 (4, 64), torso (64, 32), 2 actions"
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        fused_dqn.update(
+            state.params, state.params, nu, obs, obs, column, column, column, column, 1e-3, False
+        )
