@@ -13,8 +13,8 @@ fixed batch per run, the DQN state carried (donated, so updated in place):
 
 ``--double`` makes every run Double DQN (one more online forward). Each call runs ``--steps``
 updates in a ``fori_loop``; best of ``--repeats``. The minimal traffic of a run's update: the
-online weights read by two passes (forward and backward; three with Double DQN), the target's
-read once, ν read once, the weights and ν written once: GB/s = R x those bytes / time. The
+online weights read by two passes (the forwards and the backward), the target's read once, ν
+read once, the weights and ν written once: GB/s = R x those bytes / time. The
 last columns are the largest differences from the ``xla`` row after one update.
 
 Usage::
@@ -46,11 +46,11 @@ def parameters() -> int:
     return torso + (TORSO[-1] + 1) * (1 + ACTIONS)
 
 
-def traffic(runs: int, double: bool) -> float:
-    """Bytes of R runs' updates at the minimum: weights read 2 (3) times, target once, ν once,
+def traffic(runs: int) -> float:
+    """Bytes of R runs' updates at the minimum: weights read twice, target once, ν once,
     weights and ν written once; the batch."""
     batch = BATCH * (2 * OBS + 4) * F32
-    return runs * (parameters() * F32 * (2 + double + 1 + 1 + 2) + batch)
+    return runs * (parameters() * F32 * (2 + 1 + 1 + 2) + batch)
 
 
 def program(agent, steps: int):
@@ -90,7 +90,7 @@ def measure(runs, name, fused, kernel, inputs, first, args) -> str:
     finally:
         dueling_dqn.FUSED_UPDATE_KERNEL = DEFAULT_KERNEL
     us = 1e6 / timing.rate
-    gbs = traffic(runs, args.double) / (us * 1e-6) / 1e9
+    gbs = traffic(runs) / (us * 1e-6) / 1e9
     diffs = ["–", "–"]
     if "xla" in first and name != "xla":
         diffs = [

@@ -5,10 +5,11 @@ One program per run does what `dueling_dqn`'s ``learn`` does with optax, for the
 obs [B, D] -> ReLU Dense(H1) -> ReLU Dense(H2) -> value Dense(1) and advantage Dense(A),
 Eq. (4), RMSprop (`base.make_optimizer("rmsprop")`):
 
-1. forwards: the target net on s_t, the online net on s_{t-1}, and the online net on s_t where
-   the run is Double DQN (a branch in the kernel). The torso walks H1 in chunks of C: a chunk
-   of the first layer (D products per unit, no dot) feeds the second layer's dot, so the
-   hidden layer [B, H1] is never stored;
+1. forwards: the online net on s_{t-1}, the target net on s_t, and the online net on s_t where
+   the run is Double DQN (a branch in the kernel), in one loop over H1 in chunks of C: a
+   chunk of the first layer (D products per unit, no dot) feeds the second layer's dot, so
+   the hidden layer [B, H1] is never stored, and a chunk of the online W2 is read once for
+   both its forwards;
 2. δ of Eq. (8) (argmax by the target or, with ``double``, the online net; first index on
    ties), the IS-weighted loss ½ δ² or Huber, and its gradient at Q(s_{t-1}, a_{t-1});
 3. the backward through the heads and the second torso layer's ReLU, then per chunk, from
@@ -16,8 +17,8 @@ Eq. (4), RMSprop (`base.make_optimizer("rmsprop")`):
    RMSprop's step of that chunk of W2, W1 and b1 in place; last the heads' and b2's steps.
 
 The gradient, the hidden activations and the old weights never go to memory: a run's update
-reads the online weights about three times (two forwards and the backward; L2-resident at one
-run), the target's once, ν once, and writes the weights and ν once. The products round apart
+reads the online weights twice (the forwards and the backward; L2-resident at one run), the
+target's once, ν once, and writes the weights and ν once. The products round apart
 from XLA's (Triton's dot may use TF32, as XLA's may; sums go in another order), so results
 equal optax's within float rounding. In Pallas' interpreter (the CPU) the products are XLA's.
 """
@@ -172,31 +173,38 @@ def _kernel(
             z = z + x_ref[:, i][:, None] * p.w1[i, cols][None, :]
         return z + p.b1[cols][None, :]
 
-    def torso(x_ref, p):  # z2 [B, H2]
-        def body(k, acc):
-            h1 = jnp.maximum(first_layer(x_ref, p, k), 0.0)
-            return acc + _dot(h1, p.w2[pl.ds(k * chunk, chunk), :], ((1,), (0,)))
+    double = hp_ref[1] > 0
+    w2_cols = online.w2.shape[1]
 
-        acc = jnp.zeros((batch, p.w2.shape[1]), jnp.float32)
-        acc = jax.lax.fori_loop(0, hidden // chunk, body, acc)
-        return acc + p.b2[...][None, :]
+    def forward(k, acc):  # chunk k of every forward's second layer, one read of W2's rows
+        rows = pl.ds(k * chunk, chunk)
+        w2 = online.w2[rows, :]
+        on_tm1, tgt_t, on_t = acc
 
-    def heads(z2, p):  # (h2 [B, H2], [Q(·, a) [B] for each a])
+        def layer(x_ref, p, w):
+            return _dot(jnp.maximum(first_layer(x_ref, p, k), 0.0), w, ((1,), (0,)))
+
+        on_t = jax.lax.cond(double, lambda: on_t + layer(next_obs_ref, online, w2), lambda: on_t)
+        return (
+            on_tm1 + layer(obs_ref, online, w2),
+            tgt_t + layer(next_obs_ref, target, target.w2[rows, :]),
+            on_t,
+        )
+
+    zeros = jnp.zeros((batch, w2_cols), jnp.float32)
+    on_tm1, tgt_t, on_t = jax.lax.fori_loop(0, hidden // chunk, forward, (zeros,) * 3)
+
+    def heads(acc, p):  # (z2, h2 [B, H2], [Q(·, a) [B] for each a]) from x W2's sum
+        z2 = acc + p.b2[...][None, :]
         h2 = jnp.maximum(z2, 0.0)
         value = jnp.sum(h2 * p.wv[:, 0][None, :], axis=1) + p.bv[0]
         adv = [jnp.sum(h2 * p.wa[:, a][None, :], axis=1) + p.ba[a] for a in range(num_actions)]
         mean = functools.reduce(jnp.add, adv) / num_actions
-        return h2, [(value + a) - mean for a in adv]
+        return z2, h2, [(value + a) - mean for a in adv]
 
-    def q_values(x_ref, p):
-        return heads(torso(x_ref, p), p)[1]
-
-    z2 = torso(obs_ref, online)
-    h2, q_tm1 = heads(z2, online)
-    q_t_target = q_values(next_obs_ref, target)
-    selector = jax.lax.cond(
-        hp_ref[1] > 0, lambda: q_values(next_obs_ref, online), lambda: q_t_target
-    )
+    z2, h2, q_tm1 = heads(on_tm1, online)
+    q_t_target = heads(tgt_t, target)[2]
+    selector = jax.lax.cond(double, lambda: heads(on_t, online)[2], lambda: q_t_target)
     best, bootstrap = selector[0], q_t_target[0]  # argmax, first index on ties
     for a in range(1, num_actions):
         better = selector[a] > best
