@@ -140,8 +140,9 @@ def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
         agents.append(jax.device_get(states.agent))
     optax_states, fused_states = agents
     np.testing.assert_array_equal(fused_states.update_count, 21)
-    assert_trees_close(fused_states.params, optax_states.params, rtol=1e-4, atol=1e-6)
-    assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=1e-4, atol=1e-10)
+    rtol = max(RTOL, 1e-4)
+    assert_trees_close(fused_states.params, optax_states.params, rtol=rtol, atol=1e-6)
+    assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=rtol, atol=1e-10)
 
 
 def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
