@@ -83,11 +83,11 @@ the copies seen on a GPU is not yet measured."""
 FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
-
-FUSED_UPDATE_ON_GPU = False
-"""``fused_update``'s default on a GPU (off until measured there)."""
-FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
+FUSED_UPDATE_ON_GPU = False
+"""`make_agent`'s ``fused_update`` default on a GPU: off until measured there."""
+FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
+"""The `fused_dqn.Kernel` of ``fused_update``."""
 
 
 def make_agent(
@@ -209,8 +209,9 @@ def make_agent(
             raise ValueError(
                 f"fused_update takes two torso layers (H1 a multiple of "
                 f"{FUSED_UPDATE_KERNEL.chunk}, H2 a power of two >= 16), a power-of-two batch "
-                f">= 16, observations of at most {fused_dqn.MAX_OBS} values and at most "
-                f"{fused_dqn.MAX_ACTIONS} actions; got torso {torso}, batch {batch_size}, "
+                f">= 16, observations of at most {fused_dqn.MAX_OBS} values, at most "
+                f"{fused_dqn.MAX_ACTIONS} actions and H2 x max(chunk, batch) <= "
+                f"{fused_dqn.MAX_TILE}; got torso {torso}, batch {batch_size}, "
                 f"observation {obs_shape}, {num_actions} actions"
             )
         return fused_update

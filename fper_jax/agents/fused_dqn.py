@@ -16,11 +16,15 @@ Eq. (4), RMSprop (`base.make_optimizer("rmsprop")`):
    the old weights: the first layer's chunk again, dW2's chunk hᵀ dz2 and dh1 = dz2 W2ᵀ, and
    RMSprop's step of that chunk of W2, W1 and b1 in place; last the heads' and b2's steps.
 
-The gradient, the hidden activations and the old weights never go to memory: a run's update
-reads the online weights twice (the forwards and the backward; L2-resident at one run), the
-target's once, ν once, and writes the weights and ν once. The products round apart
-from XLA's (Triton's dot may use TF32, as XLA's may; sums go in another order), so results
-equal optax's within float rounding. In Pallas' interpreter (the CPU) the products are XLA's.
+The gradient and the hidden activations never go to memory: a run's update reads W2 (96% of
+the paper's weights) twice (the forwards and the backward; L2-resident at one run), the
+target's once, ν once, and writes the weights and ν once; the small first layer and the batch
+are read again where used (from cache). The backward loads every old weight and ν of a chunk
+before a barrier and stores the new ones after it, so the in-place writes never race a read.
+
+The products round apart from XLA's (Triton's dot may use TF32, as XLA's may; sums go in
+another order), so results equal optax's within float rounding. In Pallas' interpreter (the
+CPU) the products are XLA's.
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ CHUNK = 64
 MAX_OBS = 32
 """The widest flattened observation: the first layer is D products per unit, unrolled."""
 MAX_ACTIONS = 16
+MAX_TILE = 64 * 128
+"""The most values of a [C, H2] chunk of W2 and of the [B, H2] layer a program holds: the
+paper's network's (chunk 64, batch 32, H2 128). Larger tiles would want more registers and
+shared memory per program than Triton may give; not compiled yet."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +132,8 @@ def supports(
     kernel: Kernel = DEFAULT_KERNEL,
 ) -> bool:
     """Whether `update` takes this network and batch: two torso layers, H1 a multiple of the
-    chunk, H2 and B powers of two >= 16 (Triton's dot), D <= `MAX_OBS`, A <= `MAX_ACTIONS`."""
+    chunk, H2 and B powers of two >= 16 (Triton's dot), D <= `MAX_OBS`, A <= `MAX_ACTIONS`,
+    chunk x H2 and B x H2 at most `MAX_TILE`."""
     if len(torso) != 2:
         return False
     h1, h2 = torso
@@ -134,6 +143,7 @@ def supports(
         and power_of_two(batch)
         and 1 <= obs_dim <= MAX_OBS
         and 2 <= num_actions <= MAX_ACTIONS
+        and max(kernel.chunk, batch) * h2 <= MAX_TILE
     )
 
 
@@ -153,6 +163,7 @@ def _kernel(
     huber_delta,
     kernel,
     num_actions,
+    interpret,
 ):
     """One run: obs_ref, next_obs_ref [B, D]; action_ref [B] int32; reward_ref, discount_ref,
     weight_ref [B]; hp_ref [2] (lr, double as 0 / 1); then the online `Layers`, the target's,
@@ -166,12 +177,16 @@ def _kernel(
     chunk = kernel.chunk
     lr = hp_ref[0]
 
-    def first_layer(x_ref, p, k):  # z1 of units [kC, (k+1)C): [B, C]
+    def first_rows(p, k):  # (W1's rows [C] each, b1 [C]) of units [kC, (k+1)C)
         cols = pl.ds(k * chunk, chunk)
-        z = x_ref[:, 0][:, None] * p.w1[0, cols][None, :]
+        return [p.w1[i, cols] for i in range(obs_dim)], p.b1[cols]
+
+    def first_layer(x_ref, rows):  # z1 [B, C] of a chunk's (W1 rows, b1)
+        w1, b1 = rows
+        z = x_ref[:, 0][:, None] * w1[0][None, :]
         for i in range(1, obs_dim):
-            z = z + x_ref[:, i][:, None] * p.w1[i, cols][None, :]
-        return z + p.b1[cols][None, :]
+            z = z + x_ref[:, i][:, None] * w1[i][None, :]
+        return z + b1[None, :]
 
     double = hp_ref[1] > 0
     w2_cols = online.w2.shape[1]
@@ -181,13 +196,17 @@ def _kernel(
         w2 = online.w2[rows, :]
         on_tm1, tgt_t, on_t = acc
 
-        def layer(x_ref, p, w):
-            return _dot(jnp.maximum(first_layer(x_ref, p, k), 0.0), w, ((1,), (0,)))
+        online_rows, target_rows = first_rows(online, k), first_rows(target, k)
 
-        on_t = jax.lax.cond(double, lambda: on_t + layer(next_obs_ref, online, w2), lambda: on_t)
+        def layer(x_ref, first, w):
+            return _dot(jnp.maximum(first_layer(x_ref, first), 0.0), w, ((1,), (0,)))
+
+        on_t = jax.lax.cond(
+            double, lambda: on_t + layer(next_obs_ref, online_rows, w2), lambda: on_t
+        )
         return (
-            on_tm1 + layer(obs_ref, online, w2),
-            tgt_t + layer(next_obs_ref, target, target.w2[rows, :]),
+            on_tm1 + layer(obs_ref, online_rows, w2),
+            tgt_t + layer(next_obs_ref, target_rows, target.w2[rows, :]),
             on_t,
         )
 
@@ -234,39 +253,44 @@ def _kernel(
         d_h2 = d_h2 + d_adv[a][:, None] * online.wa[:, a][None, :]
     d_z2 = jnp.where(z2 > 0, d_h2, 0.0)  # [B, H2]
 
-    def step(grad, w_ref, nu_ref, w_out, nu_out, index):
-        weight_new, nu_new = rmsprop_update(grad, w_ref[index], nu_ref[index], lr, DECAY, EPS)
-        w_out[index] = weight_new
-        nu_out[index] = nu_new
+    def loaded(name, grad, index):
+        """(name, g, old weights, old ν, index): the loads of a step, before the barrier."""
+        return name, grad, getattr(online, name)[index], getattr(nu, name)[index], index
 
-    def layer_step(name, grad, index):
-        step(
-            grad,
-            getattr(online, name),
-            getattr(nu, name),
-            getattr(new, name),
-            getattr(new_nu, name),
-            index,
-        )
+    def store(steps):  # RMSprop of each loaded step, after the barrier
+        if not interpret:
+            pltriton.debug_barrier()  # every thread's loads of the old values are done
+        for name, grad, old, moment, index in steps:
+            weight, moment = rmsprop_update(grad, old, moment, lr, DECAY, EPS)
+            getattr(new, name)[index] = weight
+            getattr(new_nu, name)[index] = moment
 
-    def body(k, carry):  # chunk k of H1: reads of the old W1, b1, W2 before their writes
+    def body(k, carry):  # chunk k of H1: the old W1, b1, W2 and their ν loaded once
         cols = pl.ds(k * chunk, chunk)
-        z1 = first_layer(obs_ref, online, k)
-        d_h1 = _dot(d_z2, online.w2[cols, :], ((1,), (1,)))  # dz2 W2ᵀ [B, C]
-        layer_step("w2", _dot(jnp.maximum(z1, 0.0), d_z2, ((0,), (0,))), (cols, slice(None)))
+        w2 = online.w2[cols, :]
+        first = first_rows(online, k)
+        z1 = first_layer(obs_ref, first)
+        d_h1 = _dot(d_z2, w2, ((1,), (1,)))  # dz2 W2ᵀ [B, C], the old W2
+        g2 = _dot(jnp.maximum(z1, 0.0), d_z2, ((0,), (0,)))  # h1ᵀ dz2 [C, H2]
         d_z1 = jnp.where(z1 > 0, d_h1, 0.0)
+        steps = [("w2", g2, w2, nu.w2[cols, :], (cols, slice(None)))]
         for i in range(obs_dim):
-            layer_step("w1", jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0), (i, cols))
-        layer_step("b1", jnp.sum(d_z1, axis=0), (cols,))
+            g1 = jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0)
+            steps.append(("w1", g1, first[0][i], nu.w1[i, cols], (i, cols)))
+        steps.append(("b1", jnp.sum(d_z1, axis=0), first[1], nu.b1[cols], (cols,)))
+        store(steps)
         return carry
 
     jax.lax.fori_loop(0, hidden // chunk, body, 0)
-    layer_step("b2", jnp.sum(d_z2, axis=0), (slice(None),))
-    layer_step("wv", jnp.sum(h2 * d_q[:, None], axis=0), (slice(None), 0))
-    layer_step("bv", jnp.sum(d_q), (0,))
+    steps = [
+        loaded("b2", jnp.sum(d_z2, axis=0), (slice(None),)),
+        loaded("wv", jnp.sum(h2 * d_q[:, None], axis=0), (slice(None), 0)),
+        loaded("bv", jnp.sum(d_q), (0,)),
+    ]
     for a in range(num_actions):
-        layer_step("wa", jnp.sum(h2 * d_adv[a][:, None], axis=0), (slice(None), a))
-        layer_step("ba", jnp.sum(d_adv[a]), (a,))
+        steps.append(loaded("wa", jnp.sum(h2 * d_adv[a][:, None], axis=0), (slice(None), a)))
+        steps.append(loaded("ba", jnp.sum(d_adv[a]), (a,)))
+    store(steps)
 
 
 class Update(NamedTuple):
@@ -323,8 +347,9 @@ def update(
     if online.w1.shape[0] != obs_dim or not supports(obs_dim, torso, num_actions, batch, kernel):
         raise ValueError(
             f"fused_dqn.update takes two torso layers (H1 a multiple of {kernel.chunk}, H2 a "
-            f"power of two >= 16), a power-of-two batch >= 16, obs <= {MAX_OBS} wide and 2 to "
-            f"{MAX_ACTIONS} actions; got obs [{batch}, {obs_dim}], W1 {online.w1.shape}, torso "
+            f"power of two >= 16), a power-of-two batch >= 16, obs <= {MAX_OBS} wide, 2 to "
+            f"{MAX_ACTIONS} actions and H2 x max(chunk, batch) <= {MAX_TILE}; got obs "
+            f"[{batch}, {obs_dim}], W1 {online.w1.shape}, torso "
             f"{torso}, {num_actions} actions"
         )
     hp = jnp.stack([jnp.asarray(lr, jnp.float32), jnp.asarray(double).astype(jnp.float32)])
@@ -367,7 +392,13 @@ def _call(*operands, huber_delta, kernel, num_actions, interpret):
     out_shape += [jax.ShapeDtypeStruct((1,), jnp.float32)]
     aliases = {7 + i: i for i in range(8)} | {23 + i: 8 + i for i in range(8)}
     return pl.pallas_call(
-        functools.partial(_kernel, huber_delta=huber_delta, kernel=kernel, num_actions=num_actions),
+        functools.partial(
+            _kernel,
+            huber_delta=huber_delta,
+            kernel=kernel,
+            num_actions=num_actions,
+            interpret=interpret,
+        ),
         out_shape=out_shape,
         input_output_aliases=aliases if kernel.in_place else {},
         interpret=interpret,

@@ -46,7 +46,11 @@ def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=
     )
     optax_agent, fused_agent = make(fused_update=False), make(fused_update=True)
     hps = jax.tree.map(lambda x: jnp.stack([x, x]), AgentHParams.create())
-    hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
+    hps = hps.replace(
+        lr=jnp.asarray([1e-3, 3e-3]),
+        gamma=jnp.asarray([0.99, 0.9]),
+        double=jnp.asarray([False, True]),
+    )
 
     def start(hp):
         state = optax_agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
@@ -108,8 +112,90 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
         target_params=jax.tree.map(lambda x: jnp.stack([x[0]] * 2), start.target_params)
     )
     one_batch = jax.tree.map(lambda x: jnp.stack([x[0]] * 2), batches(0, obs_shape, num_actions))
-    _, td, _ = learn[1](same, one_batch, weights, hps.replace(lr=jnp.asarray([1e-3, 1e-3])))
+    same_hps = hps.replace(lr=jnp.asarray([1e-3, 1e-3]), gamma=jnp.asarray([0.99, 0.99]))
+    _, td, _ = learn[1](same, one_batch, weights, same_hps)
     assert float(jnp.max(jnp.abs(td[0] - td[1]))) > 1e-3
+
+
+def one_update(state, batch, hp, torso=TORSO, weights=None):
+    """(optax's (state, δ, metrics), the fused update's) of one unbatched run."""
+    num_actions = state.params["params"]["advantage"]["bias"].shape[0]
+    obs_shape = batch.obs.shape[1:]
+    weights = jnp.linspace(0.5, 1.0, batch.action.shape[0]) if weights is None else weights
+    return [
+        jax.jit(dueling_dqn.make_agent(obs_shape, num_actions, torso=torso, fused_update=f).learn)(
+            state, batch, weights, hp
+        )
+        for f in (False, True)
+    ]
+
+
+def start_state(key, obs_shape=(4,), num_actions=2, torso=TORSO, nu=1e-4):
+    agent = dueling_dqn.make_agent(obs_shape, num_actions, torso=torso)
+    hp = AgentHParams.create()
+    state = agent.init(key, jnp.zeros(obs_shape), hp)
+    other = agent.init(jax.random.fold_in(key, 1), jnp.zeros(obs_shape), hp)
+    moments = jax.tree.map(lambda x: jnp.full_like(x, nu), state.params)
+    return state.replace(
+        target_params=other.params,
+        opt_state=fused_layers.with_rmsprop_nu(state.opt_state, moments),
+    )
+
+
+def assert_updates_close(reference, fused):
+    (state_a, td_a, info_a), (state_b, td_b, info_b) = reference, fused
+    np.testing.assert_allclose(td_b, td_a, rtol=RTOL, atol=1e-6)
+    for name in info_a:
+        np.testing.assert_allclose(info_b[name], info_a[name], rtol=RTOL, atol=1e-7)
+    assert_trees_close(state_b.params, state_a.params)
+    assert_trees_close(state_b.opt_state, state_a.opt_state, atol=1e-12)
+
+
+def test_the_paper_s_network_at_batch_32_one_unbatched_run():
+    """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (eight chunks of 64), no vmap."""
+    state = start_state(jax.random.key(3), torso=(512, 128))
+    batch = random_transitions(jax.random.key(4), 32, (4,), num_actions=2, terminated_p=0.2)
+    hp = AgentHParams.create()
+    assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)))
+
+
+def test_double_dqn_argmax_ties_take_the_first_action():
+    """The online advantage head's columns are equal, so Double DQN's argmax over Q(s_t, ·) is
+    a tie on every transition: the first action's target value, as jnp.argmax; the target
+    net's values differ across actions, so another pick would change δ."""
+    state = start_state(jax.random.key(5), num_actions=3)
+    heads = state.params["params"]["advantage"]
+    tied = {
+        "kernel": jnp.repeat(heads["kernel"][:, :1], 3, axis=1),
+        "bias": jnp.zeros(3),
+    }
+    params = {"params": {**state.params["params"], "advantage": tied}}
+    state = state.replace(params=params)
+    batch = random_transitions(jax.random.key(6), BATCH, (4,), num_actions=3)
+    hp = AgentHParams.create().replace(double=jnp.asarray(True))
+    reference, fused = one_update(state, batch, hp)
+    assert_updates_close(reference, fused)
+    last_pick = hp.replace(double=jnp.asarray(False))  # the target's own argmax: other δ
+    assert float(jnp.max(jnp.abs(one_update(state, batch, last_pick)[1][1] - fused[1]))) > 1e-3
+
+
+def test_relu_at_exactly_zero_passes_no_gradient():
+    """Half the batch's observations are zeros and b1 is 0 or negative, so those rows' z1 is
+    exactly b1 (0 at half the units) and z2 exactly b2 (0 at half the units): the backward's
+    masks must be z > 0, as jax.nn.relu's gradient, for b1, b2 and W2 to equal optax's."""
+    state = start_state(jax.random.key(7))
+    torso = state.params["params"]["MLP_0"]
+    units = jnp.arange(TORSO[0])
+    b1 = jnp.where(units % 2 == 0, 0.0, -0.1)
+    b2 = jnp.where(jnp.arange(TORSO[1]) % 2 == 0, 0.0, 0.1)
+    torso = {
+        "Dense_0": {**torso["Dense_0"], "bias": b1},
+        "Dense_1": {**torso["Dense_1"], "bias": b2},
+    }
+    state = state.replace(params={"params": {**state.params["params"], "MLP_0": torso}})
+    batch = random_transitions(jax.random.key(8), BATCH, (4,), num_actions=2)
+    batch = batch._replace(obs=batch.obs.at[::2].set(0.0))
+    assert_updates_close(*one_update(state, batch, AgentHParams.create()))
 
 
 def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
@@ -180,6 +266,50 @@ def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monk
         np.testing.assert_array_equal(a, b)
 
 
+def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
+    """The interpreter keeps inputs and outputs apart; here the kernel reads the online weights
+    and ν through the aliased outputs, as a GPU's in-place kernel does: the update is bit-equal
+    to the fresh one, so each old value is read before it is overwritten. Without the aliases
+    the same reads see uninitialised outputs and differ (the check can fail)."""
+    kernel = fused_dqn._kernel
+
+    def through_outputs(*refs, **statics):
+        refs = list(refs)
+        refs[7:15] = refs[31:39]  # online weights -> the new weights' buffers
+        refs[23:31] = refs[39:47]  # ν -> the new ν's buffers
+        return kernel(*refs, **statics)
+
+    state = start_state(jax.random.key(9), num_actions=3)
+    batch = random_transitions(jax.random.key(10), BATCH, (4,), num_actions=3)
+    nu = fused_layers.rmsprop_nu(state.opt_state)
+    args = (
+        state.params,
+        state.target_params,
+        nu,
+        batch.obs,
+        batch.next_obs,
+        batch.action,
+        batch.reward,
+        jnp.full(BATCH, 0.99),
+        jnp.ones(BATCH),
+        1e-2,
+        True,
+    )
+
+    def run(in_place):
+        jax.clear_caches()
+        kernel_settings = fused_dqn.Kernel(chunk=32, in_place=in_place)
+        return jax.tree.leaves(fused_dqn.update(*args, kernel=kernel_settings, interpret=True))
+
+    fresh = run(False)
+    monkeypatch.setattr(fused_dqn, "_kernel", through_outputs)
+    for a, b in zip(fresh, run(True), strict=True):
+        np.testing.assert_array_equal(a, b)
+    unaliased = run(False)
+    assert not all(np.array_equal(a, b) for a, b in zip(fresh, unaliased, strict=True))
+    jax.clear_caches()
+
+
 def uses_the_kernel(agent, obs_shape=(4,)) -> bool:
     hp = AgentHParams.create()
     state = agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
@@ -213,8 +343,8 @@ def test_fused_update_needs_rmsprop_and_a_network_it_takes():
     agent = dueling_dqn.make_agent((4,), 2, torso=(48, 32), fused_update=True)
     message = (
         "fused_update takes two torso layers (H1 a multiple of 64, H2 a power of two >= 16), "
-        "a power-of-two batch >= 16, observations of at most 32 values and at most 16 actions; "
-        "got torso (48, 32), batch 16, observation (4,), 2 actions"
+        "a power-of-two batch >= 16, observations of at most 32 values, at most 16 actions and "
+        "H2 x max(chunk, batch) <= 8192; got torso (48, 32), batch 16, observation (4,), 2 actions"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
         uses_the_kernel(agent)
@@ -239,8 +369,8 @@ def test_update_refuses_a_batch_it_does_not_take():
     obs, column = jnp.zeros((12, 4)), jnp.zeros(12)
     message = (
         "fused_dqn.update takes two torso layers (H1 a multiple of 64, H2 a power of two >= "
-        "16), a power-of-two batch >= 16, obs <= 32 wide and 2 to 16 actions; got obs [12, 4], "
-        "W1 (4, 64), torso (64, 32), 2 actions"
+        "16), a power-of-two batch >= 16, obs <= 32 wide, 2 to 16 actions and H2 x max(chunk, "
+        "batch) <= 8192; got obs [12, 4], W1 (4, 64), torso (64, 32), 2 actions"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
         fused_dqn.update(
