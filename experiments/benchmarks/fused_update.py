@@ -8,7 +8,7 @@ fixed batch per run, the DQN state carried (donated, so updated in place):
 
 * ``xla``: ``dueling_dqn.make_agent(fused_update=False)``, what the library compiles today;
 * ``fused SPEC``: ``fused_update=True`` with the `fused_dqn.Kernel` of each SPEC of
-  ``--kernels`` (`roofline.parse_update_kernel`'s ``cN/wW[/sS][/fresh]``), compiled for the
+  ``--kernels`` (`roofline.parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select]``), compiled for the
   GPU (in Pallas' interpreter on a CPU, which times nothing useful and only checks the script).
 
 ``--double`` makes every run Double DQN (one more online forward). Each call runs ``--steps``
@@ -109,8 +109,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--double", action="store_true", help="every run Double DQN")
     p.add_argument(
         "--kernels",
-        default="c64/w4,c64/w8,c32/w4,c64/w4/s2",
-        help="comma list of fused kernels, cN/wW[/sS][/fresh]",
+        default="c64/w4,c64/w8,c32/w4,c64/w4/s2,c64/w4/select",
+        help="comma list of fused kernels, cN/wW[/sS][/fresh][/select]",
     )
     args = p.parse_args(argv)
     paths = {"xla": (False, DEFAULT_KERNEL)}

@@ -162,17 +162,19 @@ def parse_kernel(spec: str) -> dense_rmsprop.Kernel:
 
 
 def parse_update_kernel(spec: str) -> fused_dqn.Kernel:
-    """`fused_dqn.Kernel` of ``cN/wW`` (chunk N, W warps) and optional parts ``sS`` (S
-    pipelining stages) and ``fresh`` (not in place), e.g. ``c64/w8/s2``."""
-    match = re.fullmatch(r"c(\d+)/w(\d+)((?:/s\d+)?)((?:/fresh)?)", spec)
+    """`fused_dqn.Kernel` of ``cN/wW`` (chunk N, W warps) and optional parts, in this order:
+    ``sS`` (S pipelining stages), ``fresh`` (not in place), ``select`` (no branch for Double
+    DQN's forward), e.g. ``c64/w8/s2``."""
+    match = re.fullmatch(r"c(\d+)/w(\d+)((?:/s\d+)?)((?:/fresh)?)((?:/select)?)", spec)
     if match is None:
-        raise ValueError(f"a fused update kernel {spec!r}: cN/wW[/sS][/fresh]")
-    chunk, warps, stages, fresh = match.groups()
+        raise ValueError(f"a fused update kernel {spec!r}: cN/wW[/sS][/fresh][/select]")
+    chunk, warps, stages, fresh, select = match.groups()
     return fused_dqn.Kernel(
         chunk=int(chunk),
         num_warps=int(warps),
         num_stages=int(stages[2:]) if stages else 1,
         in_place=not fresh,
+        branch=not select,
     )
 
 
@@ -210,8 +212,9 @@ def use_dqn_paths(
     ``RxC/wW[/...]``, and a last part ``/unordered``: the kernel not ordered after the
     backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False). ``fused_update``: ``auto``
     (the library's `dueling_dqn.FUSED_UPDATE_ON_GPU`), ``off``, or a `fused_dqn.Kernel` as
-    `parse_update_kernel`'s ``cN/wW[/sS][/fresh]``: the whole update as one kernel per run on a
-    GPU (`agents.fused_dqn`), before ``fused_rmsprop``; ``flat_optimizer`` turns it off.
+    `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select]``: the whole update as one kernel
+    per run on a GPU (`agents.fused_dqn`), before ``fused_rmsprop``; ``flat_optimizer`` turns
+    it off.
     """
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
@@ -356,8 +359,8 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "--fused-update",
         default="auto",
         help="DQN whole update as one Pallas kernel per run (agents.fused_dqn) on a GPU: auto "
-        "(the library's default), off, or its kernel cN/wW[/sS][/fresh] (chunk N of the first "
-        "layer, W warps, S pipelining stages, fresh: not in place)",
+        "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select] (chunk N of "
+        "the first layer, W warps, S pipelining stages, fresh: not in place, select: no branch)",
     )
 
 

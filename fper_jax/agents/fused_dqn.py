@@ -61,12 +61,15 @@ class Kernel:
       num_stages: Triton's software-pipelining stages of the loops.
       in_place: the weights and ν aliased to the new ones (XLA copies them first where it
         must keep the old ones).
+      branch: Double DQN's forward on s_t in a branch that only Double DQN runs take; False:
+        computed for every run and picked by a select (no control flow in the kernel).
     """
 
     chunk: int = CHUNK
     num_warps: int = 4
     num_stages: int = 1
     in_place: bool = True
+    branch: bool = True
 
     def __post_init__(self):
         if not power_of_two(self.chunk):
@@ -201,9 +204,12 @@ def _kernel(
         def layer(x_ref, first, w):
             return _dot(jnp.maximum(first_layer(x_ref, first), 0.0), w, ((1,), (0,)))
 
-        on_t = jax.lax.cond(
-            double, lambda: on_t + layer(next_obs_ref, online_rows, w2), lambda: on_t
-        )
+        if kernel.branch:
+            on_t = jax.lax.cond(
+                double, lambda: on_t + layer(next_obs_ref, online_rows, w2), lambda: on_t
+            )
+        else:
+            on_t = on_t + layer(next_obs_ref, online_rows, w2)
         return (
             on_tm1 + layer(obs_ref, online_rows, w2),
             tgt_t + layer(next_obs_ref, target_rows, target.w2[rows, :]),
@@ -223,7 +229,13 @@ def _kernel(
 
     z2, h2, q_tm1 = heads(on_tm1, online)
     q_t_target = heads(tgt_t, target)[2]
-    selector = jax.lax.cond(double, lambda: heads(on_t, online)[2], lambda: q_t_target)
+    if kernel.branch:
+        selector = jax.lax.cond(double, lambda: heads(on_t, online)[2], lambda: q_t_target)
+    else:
+        q_t_online = heads(on_t, online)[2]
+        selector = [
+            jnp.where(double, on, tg) for on, tg in zip(q_t_online, q_t_target, strict=True)
+        ]
     best, bootstrap = selector[0], q_t_target[0]  # argmax, first index on ties
     for a in range(1, num_actions):
         better = selector[a] > best

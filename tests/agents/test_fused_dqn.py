@@ -77,16 +77,21 @@ def batches(step, obs_shape, num_actions):
 
 
 @pytest.mark.parametrize(
-    "obs_shape, num_actions, huber_delta, chunk",
-    [((4,), 2, None, 64), ((4,), 2, 0.5, 32), ((2, 3), 3, None, 32)],
+    "obs_shape, num_actions, huber_delta, chunk, branch",
+    [
+        ((4,), 2, None, 64, True),
+        ((4,), 2, 0.5, 32, True),
+        ((2, 3), 3, None, 32, True),
+        ((4,), 2, None, 32, False),
+    ],
 )
 def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
-    monkeypatch, obs_shape, num_actions, huber_delta, chunk
+    monkeypatch, obs_shape, num_actions, huber_delta, chunk, branch
 ):
     """δ, the metrics, the parameters, the target net, RMSprop's ν and the step count after
-    each of three updates match optax's; the Double DQN run's δ differs from the DQN run's on
-    the same data (the kernel's branch matters)."""
-    kernel = fused_dqn.Kernel(chunk=chunk)
+    each of three updates match optax's, with Double DQN's forward in a branch or a select;
+    the Double DQN run's δ differs from the DQN run's on the same data."""
+    kernel = fused_dqn.Kernel(chunk=chunk, branch=branch)
     optax_agent, fused_agent, start, hps = two_runs(
         obs_shape, num_actions, huber_delta, kernel, monkeypatch
     )
@@ -308,6 +313,20 @@ def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
     unaliased = run(False)
     assert not all(np.array_equal(a, b) for a, b in zip(fresh, unaliased, strict=True))
     jax.clear_caches()
+
+
+def test_double_dqn_by_select_is_the_branch_s_update_bit_for_bit(monkeypatch):
+    """``Kernel(branch=False)`` computes the online forward on s_t for every run and selects:
+    the same operations where it is used, so the same floats."""
+    results = []
+    for branch in (True, False):
+        _, fused_agent, start, hps = two_runs(
+            (4,), 2, kernel=fused_dqn.Kernel(chunk=32, branch=branch), monkeypatch=monkeypatch
+        )
+        learn = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))
+        results.append(learn(start, batches(0, (4,), 2), jnp.ones((2, BATCH)), hps))
+    for a, b in zip(*(jax.tree.leaves(r) for r in results), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def uses_the_kernel(agent, obs_shape=(4,)) -> bool:
