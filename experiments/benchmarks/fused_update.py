@@ -138,7 +138,6 @@ def main(argv: list[str] | None = None) -> None:
         for name, (fused, kernel) in paths.items():
             row = measure(runs, name, fused, kernel, (batch, weights, hps), first, args)
             print(row, flush=True)
-        dueling_dqn.FUSED_UPDATE_KERNEL = DEFAULT_KERNEL
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from fper_jax.agents.base import (
     optimizer_step,
 )
 from fper_jax.agents.losses import discount, dqn_td_error, weighted_td_loss
-from fper_jax.agents.networks import DuelingQNetwork
+from fper_jax.agents.networks import DuelingQNetwork, flatten_obs
 from fper_jax.config import TrainConfig
 
 
@@ -207,24 +207,19 @@ def make_agent(
             return FUSED_UPDATE_ON_GPU and on_gpu and supported
         if fused_update and not supported:
             raise ValueError(
-                f"fused_update takes two torso layers (H1 a multiple of "
-                f"{FUSED_UPDATE_KERNEL.chunk}, H2 a power of two >= 16), a power-of-two batch "
-                f">= 16, observations of at most {fused_dqn.MAX_OBS} values, at most "
-                f"{fused_dqn.MAX_ACTIONS} actions and H2 x max(chunk, batch) <= "
-                f"{fused_dqn.MAX_TILE}; got torso {torso}, batch {batch_size}, "
-                f"observation {obs_shape}, {num_actions} actions"
+                f"fused_update takes {fused_dqn.requirements(FUSED_UPDATE_KERNEL)}; got torso "
+                f"{torso}, batch {batch_size}, observation {obs_shape}, {num_actions} actions"
             )
         return fused_update
 
     def fused_step(state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams):
         """(params, opt_state, loss, δ, Q(s, a)) of `fused_dqn.update`."""
-        flat = lambda obs: jnp.reshape(obs, (obs.shape[0], -1))  # noqa: E731
         out = fused_dqn.update(
             state.params,
             state.target_params,
             fused_layers.rmsprop_nu(state.opt_state),
-            flat(batch.obs),
-            flat(batch.next_obs),
+            flatten_obs(batch.obs, len(obs_shape)),
+            flatten_obs(batch.next_obs, len(obs_shape)),
             batch.action,
             batch.reward,
             discount(hp.gamma, batch.terminated),

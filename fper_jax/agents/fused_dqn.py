@@ -127,6 +127,15 @@ def variables(lay: Layers) -> dict:
     }
 
 
+def requirements(kernel: Kernel = DEFAULT_KERNEL) -> str:
+    """What `supports` asks of the network and batch, for error messages."""
+    return (
+        f"two torso layers (H1 a multiple of {kernel.chunk}, H2 a power of two >= 16), a "
+        f"power-of-two batch >= 16, observations of at most {MAX_OBS} values, 2 to "
+        f"{MAX_ACTIONS} actions and H2 x max(chunk, batch) <= {MAX_TILE}"
+    )
+
+
 def supports(
     obs_dim: int,
     torso: tuple[int, ...],
@@ -358,11 +367,8 @@ def update(
     torso = (online.w1.shape[1], online.w2.shape[1])
     if online.w1.shape[0] != obs_dim or not supports(obs_dim, torso, num_actions, batch, kernel):
         raise ValueError(
-            f"fused_dqn.update takes two torso layers (H1 a multiple of {kernel.chunk}, H2 a "
-            f"power of two >= 16), a power-of-two batch >= 16, obs <= {MAX_OBS} wide, 2 to "
-            f"{MAX_ACTIONS} actions and H2 x max(chunk, batch) <= {MAX_TILE}; got obs "
-            f"[{batch}, {obs_dim}], W1 {online.w1.shape}, torso "
-            f"{torso}, {num_actions} actions"
+            f"fused_dqn.update takes {requirements(kernel)}; got obs [{batch}, {obs_dim}], "
+            f"W1 {online.w1.shape}, torso {torso}, {num_actions} actions"
         )
     hp = jnp.stack([jnp.asarray(lr, jnp.float32), jnp.asarray(double).astype(jnp.float32)])
     operands = (

@@ -14,8 +14,7 @@ import pytest
 from fper_jax import loop
 from fper_jax.agents import dueling_dqn, fused_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
-from fper_jax.config import TracedConfig, TrainConfig
-from fper_jax.envs.cartpole import make_cartpole
+from tests.agents.sweeps import UPDATES, trained_agents
 from tests.agents.transitions import random_transitions
 
 BATCH = 16
@@ -31,9 +30,8 @@ def assert_trees_close(a, b, rtol=RTOL, atol=1e-7):
 
 
 def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=None):
-    """(optax agent, fused agent, their start, the runs' hps): two runs under a named vmap, the
-    same init, the second Double DQN with its own learning rate, a target net of its own and
-    ν > 0 (RMSprop's first step from ν = 0 is g / (0.1 |g| + ε), ill-conditioned for tiny g)."""
+    """(optax agent, fused agent, their start, the runs' hps): two runs under a named vmap from
+    the same `start_state`, the second Double DQN with its own learning rate and discount."""
     if kernel is not None:
         monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     make = functools.partial(
@@ -52,16 +50,8 @@ def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=
         double=jnp.asarray([False, True]),
     )
 
-    def start(hp):
-        state = optax_agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
-        other = optax_agent.init(jax.random.key(1), jnp.zeros(obs_shape), hp)
-        nu = jax.tree.map(lambda x: jnp.full_like(x, 1e-4), state.params)
-        return state.replace(
-            target_params=other.params,
-            opt_state=fused_layers.with_rmsprop_nu(state.opt_state, nu),
-        )
-
-    return optax_agent, fused_agent, jax.vmap(start)(hps), hps
+    start = jax.vmap(lambda hp: start_state(jax.random.key(0), obs_shape, num_actions, hp=hp))
+    return optax_agent, fused_agent, start(hps), hps
 
 
 def batches(step, obs_shape, num_actions):
@@ -122,11 +112,11 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
     assert float(jnp.max(jnp.abs(td[0] - td[1]))) > 1e-3
 
 
-def one_update(state, batch, hp, torso=TORSO, weights=None):
+def one_update(state, batch, hp, torso=TORSO):
     """(optax's (state, δ, metrics), the fused update's) of one unbatched run."""
     num_actions = state.params["params"]["advantage"]["bias"].shape[0]
     obs_shape = batch.obs.shape[1:]
-    weights = jnp.linspace(0.5, 1.0, batch.action.shape[0]) if weights is None else weights
+    weights = jnp.linspace(0.5, 1.0, batch.action.shape[0])
     return [
         jax.jit(dueling_dqn.make_agent(obs_shape, num_actions, torso=torso, fused_update=f).learn)(
             state, batch, weights, hp
@@ -135,12 +125,14 @@ def one_update(state, batch, hp, torso=TORSO, weights=None):
     ]
 
 
-def start_state(key, obs_shape=(4,), num_actions=2, torso=TORSO, nu=1e-4):
+def start_state(key, obs_shape=(4,), num_actions=2, torso=TORSO, hp=None):
+    """A DQN state with a target net of its own and ν = 1e-4 everywhere (RMSprop's first step
+    from ν = 0 is g / (0.1 |g| + ε), ill-conditioned for tiny g)."""
     agent = dueling_dqn.make_agent(obs_shape, num_actions, torso=torso)
-    hp = AgentHParams.create()
+    hp = AgentHParams.create() if hp is None else hp
     state = agent.init(key, jnp.zeros(obs_shape), hp)
     other = agent.init(jax.random.fold_in(key, 1), jnp.zeros(obs_shape), hp)
-    moments = jax.tree.map(lambda x: jnp.full_like(x, nu), state.params)
+    moments = jax.tree.map(lambda x: jnp.full_like(x, 1e-4), state.params)
     return state.replace(
         target_params=other.params,
         opt_state=fused_layers.with_rmsprop_nu(state.opt_state, moments),
@@ -206,31 +198,11 @@ def test_relu_at_exactly_zero_passes_no_gradient():
 def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
     """The compiled loop (scan, vmap over PER and FPER runs) with the fused update: after 21
     learner updates the agents' parameters and optimizer states equal optax's."""
-    config = TrainConfig(
-        env="cartpole",
-        hidden=TORSO,
-        batch_size=BATCH,
-        capacity=64,
-        learning_starts=5,
-        total_steps=25,
-        eval_every=25,
-        eval_episodes=1,
-        run_width=0,
-    )
-    env = make_cartpole()
     specs = [loop.RunSpec("per", 1.0, 0), loop.RunSpec("fper", 0.9, 1)]
-    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
-    make_agent = dueling_dqn.make_agent
-    agents = []
-    for fused in (False, True):
-        monkeypatch.setattr(
-            loop.dueling_dqn, "make_agent", functools.partial(make_agent, fused_update=fused)
-        )
-        init, run = loop.make_sweep(config, env=env, eval_env=env)
-        states, _ = run(init(keys, hps), hps, 25)
-        agents.append(jax.device_get(states.agent))
+    variants = [{"fused_update": False}, {"fused_update": True}]
+    agents = trained_agents(monkeypatch, variants, specs, TORSO, BATCH)
     optax_states, fused_states = agents
-    np.testing.assert_array_equal(fused_states.update_count, 21)
+    np.testing.assert_array_equal(fused_states.update_count, UPDATES)
     rtol = max(RTOL, 1e-4)
     assert_trees_close(fused_states.params, optax_states.params, rtol=rtol, atol=1e-6)
     assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=rtol, atol=1e-10)
@@ -362,7 +334,7 @@ def test_fused_update_needs_rmsprop_and_a_network_it_takes():
     agent = dueling_dqn.make_agent((4,), 2, torso=(48, 32), fused_update=True)
     message = (
         "fused_update takes two torso layers (H1 a multiple of 64, H2 a power of two >= 16), "
-        "a power-of-two batch >= 16, observations of at most 32 values, at most 16 actions and "
+        "a power-of-two batch >= 16, observations of at most 32 values, 2 to 16 actions and "
         "H2 x max(chunk, batch) <= 8192; got torso (48, 32), batch 16, observation (4,), 2 actions"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -388,8 +360,8 @@ def test_update_refuses_a_batch_it_does_not_take():
     obs, column = jnp.zeros((12, 4)), jnp.zeros(12)
     message = (
         "fused_dqn.update takes two torso layers (H1 a multiple of 64, H2 a power of two >= "
-        "16), a power-of-two batch >= 16, obs <= 32 wide, 2 to 16 actions and H2 x max(chunk, "
-        "batch) <= 8192; got obs [12, 4], W1 (4, 64), torso (64, 32), 2 actions"
+        "16), a power-of-two batch >= 16, observations of at most 32 values, 2 to 16 actions and "
+        "H2 x max(chunk, batch) <= 8192; got obs [12, 4], W1 (4, 64), torso (64, 32), 2 actions"
     )
     with pytest.raises(ValueError, match=re.escape(message)):
         fused_dqn.update(

@@ -3,7 +3,6 @@ step from the fused kernel (Pallas' interpreter here), the same update as optax'
 rounding, per run under a named vmap; XLA drops the gradient kernel it replaces; the switch's
 checks and defaults; `fused_layers.apply_probed`'s inputs and output gradients."""
 
-import functools
 import re
 
 import flax.linen as nn
@@ -15,8 +14,7 @@ import pytest
 from fper_jax import loop
 from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
-from fper_jax.config import TracedConfig, TrainConfig
-from fper_jax.envs.cartpole import make_cartpole
+from tests.agents.sweeps import UPDATES, trained_agents
 from tests.agents.transitions import random_transitions
 
 OBS_SHAPE = (4,)
@@ -77,25 +75,11 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(joint_forw
 def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_width, input_grad):
     """The compiled loop (scan, vmap over 3 runs of PER and FPER) with the fused step: after
     21 learner updates the agents' parameters and ν equal optax's within float32 rounding."""
-    config = TrainConfig(
-        env="cartpole",
-        hidden=TORSO,
-        batch_size=BATCH,
-        capacity=64,
-        learning_starts=5,
-        total_steps=25,
-        eval_every=25,
-        eval_episodes=1,
-        run_width=run_width,
-    )
-    env = make_cartpole()
     specs = [
         loop.RunSpec("per", 1.0, 0),
         loop.RunSpec("fper", 0.9, 1),
         loop.RunSpec("fper", 0.5, 2),
     ]
-    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
-    make_agent = dueling_dqn.make_agent
     replace_steps = fused_layers.replace_steps
     traced = []  # the layers whose step the fused kernel took, per trace of learn
 
@@ -104,18 +88,11 @@ def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_
         return replace_steps(params, opt_state, steps)
 
     monkeypatch.setattr(fused_layers, "replace_steps", counted)
-    agents = []
-    for fused in (False, True):
-        fused_agent = functools.partial(
-            make_agent, fused_rmsprop=fused, fused_input_grad=input_grad
-        )
-        monkeypatch.setattr(loop.dueling_dqn, "make_agent", fused_agent)
-        init, run = loop.make_sweep(config, env=env, eval_env=env)
-        states, _ = run(init(keys, hps), hps, 25)
-        agents.append(jax.device_get(states.agent))
+    variants = [{"fused_rmsprop": fused, "fused_input_grad": input_grad} for fused in (False, True)]
+    agents = trained_agents(monkeypatch, variants, specs, TORSO, BATCH, run_width)
     optax_agent, fused_agent = agents
     assert traced and all(layers == [("MLP_0", "Dense_1")] for layers in traced)
-    np.testing.assert_array_equal(fused_agent.update_count, 21)
+    np.testing.assert_array_equal(fused_agent.update_count, UPDATES)
     assert_trees_close(optax_agent.params, fused_agent.params, rtol=1e-4, atol=1e-6)
     assert_trees_close(optax_agent.opt_state, fused_agent.opt_state, rtol=1e-4, atol=1e-10)
 

@@ -1,0 +1,41 @@
+"""A small compiled CartPole sweep for the agents' tests: the DQN states after 25 env steps
+(21 learner updates) with each variant of `dueling_dqn.make_agent`."""
+
+import functools
+
+import jax
+
+from fper_jax import loop
+from fper_jax.agents import dueling_dqn
+from fper_jax.config import TracedConfig, TrainConfig
+from fper_jax.envs.cartpole import make_cartpole
+
+STEPS = 25
+UPDATES = 21  # learning starts after 5 steps, one update per step from the 5th
+
+
+def trained_agents(monkeypatch, variants, specs, torso, batch_size, run_width=0):
+    """[the runs' DQN states after `STEPS` steps of `loop.make_sweep`] for each dict of
+    ``make_agent`` keyword arguments in ``variants``, the sweep of ``specs`` (`loop.RunSpec`)
+    at run width ``run_width``."""
+    config = TrainConfig(
+        env="cartpole",
+        hidden=torso,
+        batch_size=batch_size,
+        capacity=64,
+        learning_starts=5,
+        total_steps=STEPS,
+        eval_every=STEPS,
+        eval_episodes=1,
+        run_width=run_width,
+    )
+    env = make_cartpole()
+    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
+    make_agent = dueling_dqn.make_agent
+    states = []
+    for kwargs in variants:
+        monkeypatch.setattr(loop.dueling_dqn, "make_agent", functools.partial(make_agent, **kwargs))
+        init, run = loop.make_sweep(config, env=env, eval_env=env)
+        final, _ = run(init(keys, hps), hps, STEPS)
+        states.append(jax.device_get(final.agent))
+    return states
