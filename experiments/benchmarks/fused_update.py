@@ -8,8 +8,9 @@ fixed batch per run, the DQN state carried (donated, so updated in place):
 
 * ``xla``: ``dueling_dqn.make_agent(fused_update=False)``, what the library compiles today;
 * ``fused SPEC``: ``fused_update=True`` with the `fused_dqn.Kernel` of each SPEC of
-  ``--kernels`` (`roofline.parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select]``), compiled for the
-  GPU (in Pallas' interpreter on a CPU, which times nothing useful and only checks the script).
+  ``--kernels`` (`roofline.parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``),
+  compiled for the GPU (in Pallas' interpreter on a CPU, which times nothing useful and only
+  checks the script).
 
 ``--double`` makes every run Double DQN (one more online forward). Each call runs ``--steps``
 updates in a ``fori_loop``; best of ``--repeats``. The minimal traffic of a run's update: the
@@ -109,8 +110,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--double", action="store_true", help="every run Double DQN")
     p.add_argument(
         "--kernels",
-        default="c64/w4,c64/w8,c32/w4,c64/w4/s2,c64/w4/select",
-        help="comma list of fused kernels, cN/wW[/sS][/fresh][/select]",
+        default="c32/w4,c32/w4/split1,c32/w4/split4,c32/w4/split16,c64/w4/split8",
+        help="comma list of fused kernels, cN/wW[/sS][/fresh][/select][/splitP]",
     )
     args = p.parse_args(argv)
     paths = {"xla": (False, DEFAULT_KERNEL)}

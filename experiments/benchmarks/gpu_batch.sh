@@ -97,7 +97,7 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
               --cartpole-runs ${FUSED_RUNS:-1,64,1024} --no-env-only \
               --replay-kernels ${TVAR_KERNELS:-pallas} --fused-rmsprop ${F%%:*} --fused-tile ${F#*:}
           done ;;
-  tupd) for U in ${UPD_SET:-off c64/w4 c64/w8 c64/w4/s2}; do  # the whole update as one kernel
+  tupd) for U in ${UPD_SET:-off auto c32/w4 c64/w4}; do  # the whole update as one kernel
           step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
             --cartpole-runs ${UPD_RUNS:-1,64,1024} --no-env-only \
             --replay-kernels ${TVAR_KERNELS:-pallas} --fused-update $U

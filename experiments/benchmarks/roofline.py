@@ -164,17 +164,21 @@ def parse_kernel(spec: str) -> dense_rmsprop.Kernel:
 def parse_update_kernel(spec: str) -> fused_dqn.Kernel:
     """`fused_dqn.Kernel` of ``cN/wW`` (chunk N, W warps) and optional parts, in this order:
     ``sS`` (S pipelining stages), ``fresh`` (not in place), ``select`` (no branch for Double
-    DQN's forward), e.g. ``c64/w8/s2``."""
-    match = re.fullmatch(r"c(\d+)/w(\d+)((?:/s\d+)?)((?:/fresh)?)((?:/select)?)", spec)
+    DQN's forward), ``splitP`` (three kernels, P forward programs a run), e.g. ``c64/w8/s2``
+    or ``c32/w4/split4``."""
+    pattern = r"c(\d+)/w(\d+)((?:/s\d+)?)((?:/fresh)?)((?:/select)?)((?:/split\d+)?)"
+    match = re.fullmatch(pattern, spec)
     if match is None:
-        raise ValueError(f"a fused update kernel {spec!r}: cN/wW[/sS][/fresh][/select]")
-    chunk, warps, stages, fresh, select = match.groups()
+        raise ValueError(f"a fused update kernel {spec!r}: cN/wW[/sS][/fresh][/select][/splitP]")
+    chunk, warps, stages, fresh, select, split = match.groups()
     return fused_dqn.Kernel(
         chunk=int(chunk),
         num_warps=int(warps),
         num_stages=int(stages[2:]) if stages else 1,
         in_place=not fresh,
         branch=not select,
+        split=bool(split),
+        forward_programs=int(split[6:]) if split else 1,
     )
 
 
@@ -212,12 +216,14 @@ def use_dqn_paths(
     ``RxC/wW[/...]``, and a last part ``/unordered``: the kernel not ordered after the
     backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False). ``fused_update``: ``auto``
     (the library's `dueling_dqn.FUSED_UPDATE_ON_GPU`), ``off``, or a `fused_dqn.Kernel` as
-    `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select]``: the whole update as one kernel
-    per run on a GPU (`agents.fused_dqn`), before ``fused_rmsprop``; ``flat_optimizer`` turns
+    `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``: the whole update as one
+    kernel per run on a GPU (`agents.fused_dqn`) at any width (``auto`` keeps the library's
+    `dueling_dqn.FUSED_UPDATE_MIN_RUNS`), before ``fused_rmsprop``; ``flat_optimizer`` turns
     it off.
     """
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
+    dueling_dqn.FUSED_UPDATE_MIN_RUNS = FUSED_UPDATE_MIN_RUNS_DEFAULT if on == "auto" else 1
     dueling_dqn.FUSED_UPDATE_KERNEL = (
         parse_update_kernel(on) if on not in ("auto", "off") else fused_dqn.DEFAULT_KERNEL
     )
@@ -270,6 +276,7 @@ JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
 FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
 INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
 FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
+FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str]:
@@ -359,8 +366,9 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "--fused-update",
         default="auto",
         help="DQN whole update as one Pallas kernel per run (agents.fused_dqn) on a GPU: auto "
-        "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select] (chunk N of "
-        "the first layer, W warps, S pipelining stages, fresh: not in place, select: no branch)",
+        "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select][/splitP] "
+        "(chunk N of the first layer, W warps, S pipelining stages, fresh: not in place, "
+        "select: no branch, splitP: three kernels with P forward programs a run)",
     )
 
 

@@ -84,8 +84,13 @@ FUSED_RMSPROP_INPUT_GRAD = False
 """`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
 SPLIT_MAX_WIDTH = 128
 """The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
-FUSED_UPDATE_ON_GPU = False
-"""`make_agent`'s ``fused_update`` default on a GPU: off until measured there."""
+FUSED_UPDATE_ON_GPU = True
+"""`make_agent`'s ``fused_update`` default on a GPU, for a vmap of at least
+`FUSED_UPDATE_MIN_RUNS` runs."""
+FUSED_UPDATE_MIN_RUNS = 256
+"""The narrowest vmap of runs (per device) that ``fused_update`` defaults to on a GPU: a run's
+update is one program on one SM, so it pays only where many runs fill the card (measured in
+experiments/benchmarks/RESULTS.md: a gain at 256 and 1,024 runs, a loss at 1 and 64)."""
 FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The `fused_dqn.Kernel` of ``fused_update``."""
 
@@ -146,7 +151,8 @@ def make_agent(
         where `fused_dqn.supports` the network and batch; it takes precedence over
         ``fused_rmsprop``. Needs ``optimizer="rmsprop"``; True with a network it does not take
         raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where
-        supported. The results differ from optax's by float rounding only.
+        supported and ``learn`` runs under the named vmap ``axis_name`` of at least
+        `FUSED_UPDATE_MIN_RUNS` runs. The results differ from optax's by float rounding only.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -204,7 +210,8 @@ def make_agent(
         )
         if fused_update is None:
             on_gpu = optimizer == "rmsprop" and jax.default_backend() == "gpu"
-            return FUSED_UPDATE_ON_GPU and on_gpu and supported
+            wide = axis_name is not None and jax.lax.axis_size(axis_name) >= FUSED_UPDATE_MIN_RUNS
+            return FUSED_UPDATE_ON_GPU and on_gpu and supported and wide
         if fused_update and not supported:
             raise ValueError(
                 f"fused_update takes {fused_dqn.requirements(FUSED_UPDATE_KERNEL)}; got torso "

@@ -22,6 +22,11 @@ target's once, ν once, and writes the weights and ν once; the small first laye
 are read again where used (from cache). The backward loads every old weight and ν of a chunk
 before a barrier and stores the new ones after it, so the in-place writes never race a read.
 
+``Kernel(split=True)`` makes it three kernels a run, for more programs where runs are few:
+the forwards over S programs (each summing over H1 / S units), the heads, δ and loss (one
+program, which writes dL/dz2 [B, H2]), and step 3's torso part over H1 / C programs, one per
+chunk (a chunk's backward and RMSprop need only its own rows, given dL/dz2).
+
 The products round apart from XLA's (Triton's dot may use TF32, as XLA's may; sums go in
 another order), so results equal optax's within float rounding. In Pallas' interpreter (the
 CPU) the products are XLA's.
@@ -40,8 +45,9 @@ from jax.experimental.pallas import triton as pltriton
 
 from fper_jax.agents.dense_rmsprop import DECAY, EPS, power_of_two, rmsprop_update
 
-CHUNK = 64
-"""Units of the first torso layer per step of the torso's loop."""
+CHUNK = 32
+"""Units of the first torso layer per step of the torso's loop (32 was the fastest of 16, 32
+and 64 for the paper's network at 1,024 runs on an H200: experiments/benchmarks/RESULTS.md)."""
 MAX_OBS = 32
 """The widest flattened observation: the first layer is D products per unit, unrolled."""
 MAX_ACTIONS = 16
@@ -63,6 +69,11 @@ class Kernel:
         must keep the old ones).
       branch: Double DQN's forward on s_t in a branch that only Double DQN runs take; False:
         computed for every run and picked by a select (no control flow in the kernel).
+      split: three kernels instead of one: the forwards (``forward_programs`` programs a
+        run, each summing over H1 / S units), the heads, δ and loss (one program a run; it
+        writes dL/dz2 [B, H2]), and the torso's backward and RMSprop (H1 / C programs a run,
+        one per chunk). More programs for few runs; dL/dz2 and the sums go to memory.
+      forward_programs: S, with ``split`` (a power of two dividing H1 / C).
     """
 
     chunk: int = CHUNK
@@ -70,6 +81,8 @@ class Kernel:
     num_stages: int = 1
     in_place: bool = True
     branch: bool = True
+    split: bool = False
+    forward_programs: int = 1
 
     def __post_init__(self):
         if not power_of_two(self.chunk):
@@ -78,6 +91,12 @@ class Kernel:
             raise ValueError(
                 f"Kernel.num_warps and num_stages must be >= 1; got {self.num_warps}, "
                 f"{self.num_stages}"
+            )
+        programs = self.forward_programs
+        if programs < 1 or programs & (programs - 1) or (programs > 1 and not self.split):
+            raise ValueError(
+                "Kernel.forward_programs must be a power of two, and 1 without split; got "
+                f"{programs} (split {self.split})"
             )
 
 
@@ -130,7 +149,8 @@ def variables(lay: Layers) -> dict:
 def requirements(kernel: Kernel = DEFAULT_KERNEL) -> str:
     """What `supports` asks of the network and batch, for error messages."""
     return (
-        f"two torso layers (H1 a multiple of {kernel.chunk}, H2 a power of two >= 16), a "
+        f"two torso layers (H1 a multiple of {kernel.chunk * kernel.forward_programs}, H2 a "
+        "power of two >= 16), a "
         f"power-of-two batch >= 16, observations of at most {MAX_OBS} values, 2 to "
         f"{MAX_ACTIONS} actions and H2 x max(chunk, batch) <= {MAX_TILE}"
     )
@@ -156,6 +176,7 @@ def supports(
         and 1 <= obs_dim <= MAX_OBS
         and 2 <= num_actions <= MAX_ACTIONS
         and max(kernel.chunk, batch) * h2 <= MAX_TILE
+        and (h1 // kernel.chunk) % kernel.forward_programs == 0
     )
 
 
@@ -163,56 +184,36 @@ def _dot(a, b, contract):
     return jax.lax.dot_general(a, b, (contract, ((), ())))
 
 
-def _kernel(
-    obs_ref,
-    next_obs_ref,
-    action_ref,
-    reward_ref,
-    discount_ref,
-    weight_ref,
-    hp_ref,
-    *refs,
-    huber_delta,
-    kernel,
-    num_actions,
-    interpret,
-):
-    """One run: obs_ref, next_obs_ref [B, D]; action_ref [B] int32; reward_ref, discount_ref,
-    weight_ref [B]; hp_ref [2] (lr, double as 0 / 1); then the online `Layers`, the target's,
-    ν's, the new online and new ν (aliased where ``kernel.in_place``), and the outputs δ,
-    Q(s_{t-1}, a_{t-1}) [B] and the loss [1]."""
-    online, target, nu = Layers(*refs[0:8]), Layers(*refs[8:16]), Layers(*refs[16:24])
-    new, new_nu = Layers(*refs[24:32]), Layers(*refs[32:40])
-    td_out, q_out, loss_out = refs[40:43]
-    batch, obs_dim = obs_ref.shape
-    hidden = online.w1.shape[1]
-    chunk = kernel.chunk
-    lr = hp_ref[0]
+def _first_rows(p: Layers, k, chunk: int, obs_dim: int):
+    """(W1's rows [C] each, b1 [C]) of units [kC, (k+1)C)."""
+    cols = pl.ds(k * chunk, chunk)
+    return [p.w1[i, cols] for i in range(obs_dim)], p.b1[cols]
 
-    def first_rows(p, k):  # (W1's rows [C] each, b1 [C]) of units [kC, (k+1)C)
-        cols = pl.ds(k * chunk, chunk)
-        return [p.w1[i, cols] for i in range(obs_dim)], p.b1[cols]
 
-    def first_layer(x_ref, rows):  # z1 [B, C] of a chunk's (W1 rows, b1)
-        w1, b1 = rows
-        z = x_ref[:, 0][:, None] * w1[0][None, :]
-        for i in range(1, obs_dim):
-            z = z + x_ref[:, i][:, None] * w1[i][None, :]
-        return z + b1[None, :]
+def _first_layer(x_ref, rows):
+    """z1 [B, C] of a chunk's (W1 rows, b1): D products per unit."""
+    w1, b1 = rows
+    z = x_ref[:, 0][:, None] * w1[0][None, :]
+    for i in range(1, len(w1)):
+        z = z + x_ref[:, i][:, None] * w1[i][None, :]
+    return z + b1[None, :]
 
-    double = hp_ref[1] > 0
-    w2_cols = online.w2.shape[1]
 
-    def forward(k, acc):  # chunk k of every forward's second layer, one read of W2's rows
+def _forward_sums(obs_ref, next_obs_ref, online, target, double, lower, upper, kernel):
+    """Σ over chunks [lower, upper) of h1 W2, [B, H2] each: the online net's on s_{t-1}, the
+    target's on s_t, and (Double DQN runs; zeros for the others with ``kernel.branch``) the
+    online net's on s_t. One read of a chunk of the online W2 serves both its forwards."""
+    chunk, obs_dim = kernel.chunk, obs_ref.shape[1]
+
+    def layer(x_ref, first, w):
+        return _dot(jnp.maximum(_first_layer(x_ref, first), 0.0), w, ((1,), (0,)))
+
+    def forward(k, acc):
         rows = pl.ds(k * chunk, chunk)
         w2 = online.w2[rows, :]
         on_tm1, tgt_t, on_t = acc
-
-        online_rows, target_rows = first_rows(online, k), first_rows(target, k)
-
-        def layer(x_ref, first, w):
-            return _dot(jnp.maximum(first_layer(x_ref, first), 0.0), w, ((1,), (0,)))
-
+        online_rows = _first_rows(online, k, chunk, obs_dim)
+        target_rows = _first_rows(target, k, chunk, obs_dim)
         if kernel.branch:
             on_t = jax.lax.cond(
                 double, lambda: on_t + layer(next_obs_ref, online_rows, w2), lambda: on_t
@@ -225,8 +226,26 @@ def _kernel(
             on_t,
         )
 
-    zeros = jnp.zeros((batch, w2_cols), jnp.float32)
-    on_tm1, tgt_t, on_t = jax.lax.fori_loop(0, hidden // chunk, forward, (zeros,) * 3)
+    zeros = jnp.zeros((obs_ref.shape[0], online.w2.shape[1]), jnp.float32)
+    return jax.lax.fori_loop(lower, upper, forward, (zeros,) * 3)
+
+
+class _Loss(NamedTuple):
+    """What the backward needs of the heads and the loss (one run)."""
+
+    h2: jax.Array  # [B, H2] ReLU(z2) on s_{t-1}
+    d_q: jax.Array  # [B] dL/dV
+    d_adv: list  # [B] dL/dA_a for each action a
+    d_z2: jax.Array  # [B, H2]
+
+
+def _td_and_loss(sums, online, target, double, batch_refs, outs, kernel, huber_delta, num_actions):
+    """From the forwards' sums (x W2 without b2): δ of Eq. (8), Q(s_{t-1}, a_{t-1}) and the
+    IS-weighted loss written to ``outs``; the gradient through Eq. (4) and the heads."""
+    on_tm1, tgt_t, on_t = sums
+    action_ref, reward_ref, discount_ref, weight_ref = batch_refs
+    td_out, q_out, loss_out = outs
+    batch = action_ref.shape[0]
 
     def heads(acc, p):  # (z2, h2 [B, H2], [Q(·, a) [B] for each a]) from x W2's sum
         z2 = acc + p.b2[...][None, :]
@@ -272,46 +291,172 @@ def _kernel(
     d_h2 = d_q[:, None] * online.wv[:, 0][None, :]
     for a in range(num_actions):
         d_h2 = d_h2 + d_adv[a][:, None] * online.wa[:, a][None, :]
-    d_z2 = jnp.where(z2 > 0, d_h2, 0.0)  # [B, H2]
+    return _Loss(h2, d_q, d_adv, jnp.where(z2 > 0, d_h2, 0.0))
 
-    def loaded(name, grad, index):
-        """(name, g, old weights, old ν, index): the loads of a step, before the barrier."""
-        return name, grad, getattr(online, name)[index], getattr(nu, name)[index], index
 
-    def store(steps):  # RMSprop of each loaded step, after the barrier
-        if not interpret:
-            pltriton.debug_barrier()  # every thread's loads of the old values are done
-        for name, grad, old, moment, index in steps:
-            weight, moment = rmsprop_update(grad, old, moment, lr, DECAY, EPS)
-            getattr(new, name)[index] = weight
-            getattr(new_nu, name)[index] = moment
+def _loaded(online, nu, name, grad, index):
+    """(name, g, old weights, old ν, index): the loads of a step, before the barrier."""
+    return name, grad, getattr(online, name)[index], getattr(nu, name)[index], index
 
-    def body(k, carry):  # chunk k of H1: the old W1, b1, W2 and their ν loaded once
-        cols = pl.ds(k * chunk, chunk)
-        w2 = online.w2[cols, :]
-        first = first_rows(online, k)
-        z1 = first_layer(obs_ref, first)
-        d_h1 = _dot(d_z2, w2, ((1,), (1,)))  # dz2 W2ᵀ [B, C], the old W2
-        g2 = _dot(jnp.maximum(z1, 0.0), d_z2, ((0,), (0,)))  # h1ᵀ dz2 [C, H2]
-        d_z1 = jnp.where(z1 > 0, d_h1, 0.0)
-        steps = [("w2", g2, w2, nu.w2[cols, :], (cols, slice(None)))]
-        for i in range(obs_dim):
-            g1 = jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0)
-            steps.append(("w1", g1, first[0][i], nu.w1[i, cols], (i, cols)))
-        steps.append(("b1", jnp.sum(d_z1, axis=0), first[1], nu.b1[cols], (cols,)))
-        store(steps)
-        return carry
 
-    jax.lax.fori_loop(0, hidden // chunk, body, 0)
+def _store(steps, new, new_nu, lr, interpret):
+    """RMSprop of each loaded step, after the barrier."""
+    if not interpret:
+        pltriton.debug_barrier()  # every thread's loads of the old values are done
+    for name, grad, old, moment, index in steps:
+        weight, moment = rmsprop_update(grad, old, moment, lr, DECAY, EPS)
+        getattr(new, name)[index] = weight
+        getattr(new_nu, name)[index] = moment
+
+
+def _torso_step(k, obs_ref, d_z2, online, nu, new, new_nu, lr, chunk, interpret):
+    """Chunk k of H1's backward and RMSprop: the old W1, b1, W2 and their ν loaded once."""
+    obs_dim = obs_ref.shape[1]
+    cols = pl.ds(k * chunk, chunk)
+    w2 = online.w2[cols, :]
+    first = _first_rows(online, k, chunk, obs_dim)
+    z1 = _first_layer(obs_ref, first)
+    d_h1 = _dot(d_z2, w2, ((1,), (1,)))  # dz2 W2ᵀ [B, C], the old W2
+    g2 = _dot(jnp.maximum(z1, 0.0), d_z2, ((0,), (0,)))  # h1ᵀ dz2 [C, H2]
+    d_z1 = jnp.where(z1 > 0, d_h1, 0.0)
+    steps = [("w2", g2, w2, nu.w2[cols, :], (cols, slice(None)))]
+    for i in range(obs_dim):
+        g1 = jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0)
+        steps.append(("w1", g1, first[0][i], nu.w1[i, cols], (i, cols)))
+    steps.append(("b1", jnp.sum(d_z1, axis=0), first[1], nu.b1[cols], (cols,)))
+    _store(steps, new, new_nu, lr, interpret)
+
+
+def _head_steps(online, nu, loss: _Loss, num_actions):
+    """The loaded steps of b2 and the value and advantage heads."""
+    h2, d_q, d_adv = loss.h2, loss.d_q, loss.d_adv
     steps = [
-        loaded("b2", jnp.sum(d_z2, axis=0), (slice(None),)),
-        loaded("wv", jnp.sum(h2 * d_q[:, None], axis=0), (slice(None), 0)),
-        loaded("bv", jnp.sum(d_q), (0,)),
+        _loaded(online, nu, "b2", jnp.sum(loss.d_z2, axis=0), (slice(None),)),
+        _loaded(online, nu, "wv", jnp.sum(h2 * d_q[:, None], axis=0), (slice(None), 0)),
+        _loaded(online, nu, "bv", jnp.sum(d_q), (0,)),
     ]
     for a in range(num_actions):
-        steps.append(loaded("wa", jnp.sum(h2 * d_adv[a][:, None], axis=0), (slice(None), a)))
-        steps.append(loaded("ba", jnp.sum(d_adv[a]), (a,)))
-    store(steps)
+        grad = jnp.sum(h2 * d_adv[a][:, None], axis=0)
+        steps.append(_loaded(online, nu, "wa", grad, (slice(None), a)))
+        steps.append(_loaded(online, nu, "ba", jnp.sum(d_adv[a]), (a,)))
+    return steps
+
+
+def _kernel(
+    obs_ref,
+    next_obs_ref,
+    action_ref,
+    reward_ref,
+    discount_ref,
+    weight_ref,
+    hp_ref,
+    *refs,
+    huber_delta,
+    kernel,
+    num_actions,
+    interpret,
+):
+    """One run: obs_ref, next_obs_ref [B, D]; action_ref [B] int32; reward_ref, discount_ref,
+    weight_ref [B]; hp_ref [2] (lr, double as 0 / 1); then the online `Layers`, the target's,
+    ν's, the new online and new ν (aliased where ``kernel.in_place``), and the outputs δ,
+    Q(s_{t-1}, a_{t-1}) [B] and the loss [1]."""
+    online, target, nu = Layers(*refs[0:8]), Layers(*refs[8:16]), Layers(*refs[16:24])
+    new, new_nu = Layers(*refs[24:32]), Layers(*refs[32:40])
+    chunk, lr, double = kernel.chunk, hp_ref[0], hp_ref[1] > 0
+    steps = online.w1.shape[1] // chunk
+    sums = _forward_sums(obs_ref, next_obs_ref, online, target, double, 0, steps, kernel)
+    batch_refs = (action_ref, reward_ref, discount_ref, weight_ref)
+    loss = _td_and_loss(
+        sums, online, target, double, batch_refs, refs[40:43], kernel, huber_delta, num_actions
+    )
+
+    def body(k, carry):
+        _torso_step(k, obs_ref, loss.d_z2, online, nu, new, new_nu, lr, chunk, interpret)
+        return carry
+
+    jax.lax.fori_loop(0, steps, body, 0)
+    _store(_head_steps(online, nu, loss, num_actions), new, new_nu, lr, interpret)
+
+
+def _forward_kernel(obs_ref, next_obs_ref, hp_ref, *refs, kernel):
+    """``kernel.split``'s first kernel, program s of a run's ``forward_programs``: the
+    forwards' sums over its H1 / S units (the online `Layers`, the target's), to the blocks
+    [1, B, H2] of the three outputs [S, B, H2]."""
+    online, target = Layers(*refs[0:8]), Layers(*refs[8:16])
+    per = online.w1.shape[1] // kernel.chunk // kernel.forward_programs
+    s = pl.program_id(0)
+    sums = _forward_sums(
+        obs_ref, next_obs_ref, online, target, hp_ref[1] > 0, s * per, (s + 1) * per, kernel
+    )
+    for out, value in zip(refs[16:19], sums, strict=True):
+        out[0] = value
+
+
+def _heads_kernel(
+    action_ref,
+    reward_ref,
+    discount_ref,
+    weight_ref,
+    hp_ref,
+    on_tm1_ref,
+    tgt_t_ref,
+    on_t_ref,
+    *refs,
+    huber_delta,
+    kernel,
+    num_actions,
+    interpret,
+):
+    """``kernel.split``'s second kernel, one program a run: the sums [S, B, H2] added; then
+    the heads (b2, wv, bv, wa, ba of the online net, the target's, ν's), δ, the loss, the
+    heads' and b2's RMSprop steps (new heads and ν, aliased where ``kernel.in_place``), and
+    the outputs δ, Q(s_{t-1}, a_{t-1}) [B], the loss [1] and dL/dz2 [B, H2]."""
+
+    def heads(part):
+        return Layers(None, None, None, *part)
+
+    online, target, nu = heads(refs[0:5]), heads(refs[5:10]), heads(refs[10:15])
+    new, new_nu = heads(refs[15:20]), heads(refs[20:25])
+    td_out, q_out, loss_out, d_z2_out = refs[25:29]
+
+    def total(ref):
+        acc = ref[0]
+        for s in range(1, kernel.forward_programs):
+            acc = acc + ref[s]
+        return acc
+
+    sums = (total(on_tm1_ref), total(tgt_t_ref), total(on_t_ref))
+    batch_refs = (action_ref, reward_ref, discount_ref, weight_ref)
+    double = hp_ref[1] > 0
+    outs = (td_out, q_out, loss_out)
+    loss = _td_and_loss(
+        sums, online, target, double, batch_refs, outs, kernel, huber_delta, num_actions
+    )
+    d_z2_out[...] = loss.d_z2
+    _store(_head_steps(online, nu, loss, num_actions), new, new_nu, hp_ref[0], interpret)
+
+
+def _torso_kernel(obs_ref, d_z2_ref, hp_ref, *refs, kernel, interpret):
+    """``kernel.split``'s third kernel, program k of a run's H1 / C: chunk k's backward and
+    RMSprop (W1, b1, W2 of the online net, ν's; the new ones, aliased where
+    ``kernel.in_place``). The chunks' programs touch disjoint rows."""
+
+    def torso(part):
+        return Layers(*part, None, None, None, None, None)
+
+    online, nu, new, new_nu = (torso(refs[i : i + 3]) for i in range(0, 12, 3))
+    _torso_step(
+        pl.program_id(0),
+        obs_ref,
+        d_z2_ref[...],
+        online,
+        nu,
+        new,
+        new_nu,
+        hp_ref[0],
+        kernel.chunk,
+        interpret,
+    )
 
 
 class Update(NamedTuple):
@@ -383,7 +528,12 @@ def update(
         *target,
         *moments,
     )
-    call = functools.partial(_call, huber_delta=huber_delta, kernel=kernel, num_actions=num_actions)
+    call = functools.partial(
+        _split_call if kernel.split else _call,
+        huber_delta=huber_delta,
+        kernel=kernel,
+        num_actions=num_actions,
+    )
     if interpret is not None:
         outputs = call(*operands, interpret=interpret)
     else:
@@ -424,3 +574,70 @@ def _call(*operands, huber_delta, kernel, num_actions, interpret):
             num_warps=kernel.num_warps, num_stages=kernel.num_stages
         ),
     )(*operands)
+
+
+def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
+    """`update`'s three ``pallas_call``s with ``kernel.split`` (`_call`'s operands and
+    outputs): the forwards over a grid of S programs, the heads, the torso over H1 / C."""
+    obs, next_obs, action, reward, discount, weight, hp = operands[:7]
+    online, target, nu = (Layers(*operands[i : i + 8]) for i in (7, 15, 23))
+    batch, h2 = obs.shape[0], online.w2.shape[1]
+    params = pltriton.CompilerParams(num_warps=kernel.num_warps, num_stages=kernel.num_stages)
+    programs = kernel.forward_programs
+    sum_shape = jax.ShapeDtypeStruct((programs, batch, h2), jnp.float32)
+    sums = pl.pallas_call(
+        functools.partial(_forward_kernel, kernel=kernel),
+        out_shape=[sum_shape] * 3,
+        grid=(programs,),
+        out_specs=[pl.BlockSpec((1, batch, h2), lambda s: (s, 0, 0))] * 3,
+        interpret=interpret,
+        compiler_params=params,
+    )(obs, next_obs, hp, *online, *target)
+
+    head_arrays = [*online[3:], *target[3:], *nu[3:]]  # b2, wv, bv, wa, ba of each
+    head_shapes = [jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (*online[3:], *nu[3:])]
+    offset = 5 + 3  # the batch's four columns and hp, then the three sums
+    heads = pl.pallas_call(
+        functools.partial(
+            _heads_kernel,
+            huber_delta=huber_delta,
+            kernel=kernel,
+            num_actions=num_actions,
+            interpret=interpret,
+        ),
+        out_shape=[
+            *head_shapes,
+            jax.ShapeDtypeStruct((batch,), jnp.float32),
+            jax.ShapeDtypeStruct((batch,), jnp.float32),
+            jax.ShapeDtypeStruct((1,), jnp.float32),
+            jax.ShapeDtypeStruct((batch, h2), jnp.float32),
+        ],
+        input_output_aliases=(
+            {offset + i: i for i in range(5)} | {offset + 10 + i: 5 + i for i in range(5)}
+            if kernel.in_place
+            else {}
+        ),
+        interpret=interpret,
+        compiler_params=params,
+    )(action, reward, discount, weight, hp, *sums, *head_arrays)
+    new_heads, new_nu_heads = heads[0:5], heads[5:10]
+    td, q_taken, loss, d_z2 = heads[10:14]
+
+    torso_arrays = [*online[:3], *nu[:3]]  # w1, b1, w2, then their ν
+    torso = pl.pallas_call(
+        functools.partial(_torso_kernel, kernel=kernel, interpret=interpret),
+        out_shape=[jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in torso_arrays],
+        grid=(online.w1.shape[1] // kernel.chunk,),
+        input_output_aliases={3 + i: i for i in range(6)} if kernel.in_place else {},
+        interpret=interpret,
+        compiler_params=params,
+    )(obs, d_z2, hp, *torso_arrays)
+    return (
+        *torso[0:3],
+        *new_heads,
+        *torso[3:6],
+        *new_nu_heads,
+        td,
+        q_taken,
+        loss,
+    )

@@ -18,15 +18,33 @@ from tests.agents.sweeps import UPDATES, trained_agents
 from tests.agents.transitions import random_transitions
 
 BATCH = 16
-TORSO = (64, 32)  # two chunks of 32 with Kernel(chunk=32); one of 64 by default
+TORSO = (64, 32)  # two chunks of 32 by default; one with Kernel(chunk=64)
 AXIS = "runs"
-# Compiled for a GPU both XLA's products and Triton's may use TF32 (10 mantissa bits).
-RTOL = 1e-5 if jax.default_backend() == "cpu" else 3e-3
+# On a GPU the tests run at float32 products (``highest``: cuBLAS's and Triton's IEEE dots),
+# except the one at the default precision, where both may use TF32 (10 mantissa bits).
+GPU = jax.default_backend() != "cpu"
+RTOL = 1e-4 if GPU else 1e-5
+RTOL_TF32 = 3e-3
+
+
+@pytest.fixture(autouse=True)
+def float32_products():
+    with jax.default_matmul_precision("highest"):
+        yield
+
+
+def assert_close(actual, desired, rtol=RTOL, atol=1e-7):
+    """allclose, with an absolute tolerance of at least rtol x the array's largest value: a
+    sum's rounding error scales with its terms, so an element near 0 (δ = y - q) is off by
+    rtol x |q|, not rtol x |δ|."""
+    desired = np.asarray(desired)
+    scale = float(np.max(np.abs(desired))) if desired.size else 0.0
+    np.testing.assert_allclose(actual, desired, rtol=rtol, atol=max(atol, rtol * scale))
 
 
 def assert_trees_close(a, b, rtol=RTOL, atol=1e-7):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
+        assert_close(x, y, rtol=rtol, atol=atol)
 
 
 def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=None):
@@ -67,21 +85,26 @@ def batches(step, obs_shape, num_actions):
 
 
 @pytest.mark.parametrize(
-    "obs_shape, num_actions, huber_delta, chunk, branch",
+    "obs_shape, num_actions, huber_delta, chunk, branch, split",
     [
-        ((4,), 2, None, 64, True),
-        ((4,), 2, 0.5, 32, True),
-        ((2, 3), 3, None, 32, True),
-        ((4,), 2, None, 32, False),
+        ((4,), 2, None, 64, True, 0),
+        ((4,), 2, 0.5, 32, True, 0),
+        ((2, 3), 3, None, 32, True, 0),
+        ((4,), 2, None, 32, False, 0),
+        ((4,), 2, None, 16, True, 2),  # three kernels: 2 forward programs, 4 torso programs
+        ((2, 3), 3, 0.5, 32, False, 1),
     ],
 )
 def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
-    monkeypatch, obs_shape, num_actions, huber_delta, chunk, branch
+    monkeypatch, obs_shape, num_actions, huber_delta, chunk, branch, split
 ):
     """δ, the metrics, the parameters, the target net, RMSprop's ν and the step count after
-    each of three updates match optax's, with Double DQN's forward in a branch or a select;
-    the Double DQN run's δ differs from the DQN run's on the same data."""
-    kernel = fused_dqn.Kernel(chunk=chunk, branch=branch)
+    each of three updates match optax's, with Double DQN's forward in a branch or a select, in
+    one kernel or split in three (``split`` forward programs); the Double DQN run's δ differs
+    from the DQN run's on the same data."""
+    kernel = fused_dqn.Kernel(
+        chunk=chunk, branch=branch, split=split > 0, forward_programs=max(split, 1)
+    )
     optax_agent, fused_agent, start, hps = two_runs(
         obs_shape, num_actions, huber_delta, kernel, monkeypatch
     )
@@ -93,9 +116,9 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
         (states[0], td_a, info_a), (states[1], td_b, info_b) = (
             f(s, batch, weights, hps) for f, s in zip(learn, states, strict=True)
         )
-        np.testing.assert_allclose(td_b, td_a, rtol=RTOL, atol=1e-6)
+        assert_close(td_b, td_a, atol=1e-6)
         for name in info_a:
-            np.testing.assert_allclose(info_b[name], info_a[name], rtol=RTOL, atol=1e-7)
+            assert_close(info_b[name], info_a[name])
         assert_trees_close(states[1].params, states[0].params)
         assert_trees_close(states[1].target_params, states[0].target_params)
         assert_trees_close(states[1].opt_state, states[0].opt_state, atol=1e-12)
@@ -139,21 +162,25 @@ def start_state(key, obs_shape=(4,), num_actions=2, torso=TORSO, hp=None):
     )
 
 
-def assert_updates_close(reference, fused):
+def assert_updates_close(reference, fused, rtol=RTOL):
     (state_a, td_a, info_a), (state_b, td_b, info_b) = reference, fused
-    np.testing.assert_allclose(td_b, td_a, rtol=RTOL, atol=1e-6)
+    assert_close(td_b, td_a, rtol=rtol, atol=1e-6)
     for name in info_a:
-        np.testing.assert_allclose(info_b[name], info_a[name], rtol=RTOL, atol=1e-7)
-    assert_trees_close(state_b.params, state_a.params)
-    assert_trees_close(state_b.opt_state, state_a.opt_state, atol=1e-12)
+        assert_close(info_b[name], info_a[name], rtol=rtol)
+    assert_trees_close(state_b.params, state_a.params, rtol=rtol)
+    assert_trees_close(state_b.opt_state, state_a.opt_state, rtol=rtol, atol=1e-12)
 
 
-def test_the_paper_s_network_at_batch_32_one_unbatched_run():
-    """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (eight chunks of 64), no vmap."""
+@pytest.mark.parametrize("precision", ["highest", "default"])
+def test_the_paper_s_network_at_batch_32_one_unbatched_run(precision):
+    """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (eight chunks of 64), no vmap; at float32
+    products and at the default precision (TF32 on a GPU, for XLA's products and Triton's)."""
     state = start_state(jax.random.key(3), torso=(512, 128))
     batch = random_transitions(jax.random.key(4), 32, (4,), num_actions=2, terminated_p=0.2)
     hp = AgentHParams.create()
-    assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)))
+    rtol = RTOL_TF32 if GPU and precision == "default" else RTOL
+    with jax.default_matmul_precision(precision):
+        assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)), rtol=rtol)
 
 
 def test_double_dqn_argmax_ties_take_the_first_action():
@@ -222,10 +249,16 @@ def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
     return learn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
 
 
-def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_and_no_xla_product():
+def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_and_no_xla_product(monkeypatch):
     text = lowered_learn()
     assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
     assert not re.search(r"stablehlo\.dot_general", text)
+    split = lowered_learn(fused_dqn.Kernel(split=True, forward_programs=4), monkeypatch)
+    assert re.findall(r"custom_call @(\S+?)\(", split) == ["__gpu$xla.gpu.triton"] * 3
+    assert not re.search(r"stablehlo\.dot_general", split)
+    # the heads' kernel aliases b2, wv, bv, wa, ba and their ν; the torso's W1, b1, W2 and ν
+    aliases = re.findall(r"operand_index = (\d+)", split)
+    assert aliases == [str(i) for i in (*range(8, 13), *range(18, 23), *range(3, 9))]
 
 
 def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch):
@@ -287,6 +320,71 @@ def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
     jax.clear_caches()
 
 
+def test_split_kernels_read_every_old_value_before_its_write(monkeypatch):
+    """As the test above, for ``Kernel(split=True)``'s heads and torso kernels (the torso's
+    programs, one per chunk, each read and write their own rows only)."""
+    heads_kernel, torso_kernel = fused_dqn._heads_kernel, fused_dqn._torso_kernel
+
+    def heads_through_outputs(*refs, **statics):
+        refs = list(refs)
+        refs[8:13] = refs[23:28]  # online b2, wv, bv, wa, ba -> their new buffers
+        refs[18:23] = refs[28:33]  # their ν -> the new ν's buffers
+        return heads_kernel(*refs, **statics)
+
+    def torso_through_outputs(*refs, **statics):
+        refs = list(refs)
+        refs[3:9] = refs[9:15]  # W1, b1, W2 and their ν -> the new ones' buffers
+        return torso_kernel(*refs, **statics)
+
+    state = start_state(jax.random.key(11), num_actions=3)
+    batch = random_transitions(jax.random.key(12), BATCH, (4,), num_actions=3)
+    args = (
+        state.params,
+        state.target_params,
+        fused_layers.rmsprop_nu(state.opt_state),
+        batch.obs,
+        batch.next_obs,
+        batch.action,
+        batch.reward,
+        jnp.full(BATCH, 0.99),
+        jnp.ones(BATCH),
+        1e-2,
+        True,
+    )
+
+    def run(in_place):
+        jax.clear_caches()
+        settings = fused_dqn.Kernel(chunk=16, in_place=in_place, split=True, forward_programs=2)
+        return jax.tree.leaves(fused_dqn.update(*args, kernel=settings, interpret=True))
+
+    fresh = run(False)
+    monkeypatch.setattr(fused_dqn, "_heads_kernel", heads_through_outputs)
+    monkeypatch.setattr(fused_dqn, "_torso_kernel", torso_through_outputs)
+    for a, b in zip(fresh, run(True), strict=True):
+        np.testing.assert_array_equal(a, b)
+    unaliased = run(False)
+    assert not all(np.array_equal(a, b) for a, b in zip(fresh, unaliased, strict=True))
+    jax.clear_caches()
+
+
+def test_split_kernels_equal_the_one_kernel_within_rounding(monkeypatch):
+    """``Kernel(split=True)`` with one or two forward programs: the one kernel's operations,
+    with the sums and dL/dz2 through memory (and with two programs the sums added in another
+    order), so the same update within float rounding (XLA fuses the interpreter's operations
+    around three calls apart from those around one)."""
+    results = []
+    for split, programs in ((False, 1), (True, 1), (True, 2)):
+        kernel = fused_dqn.Kernel(chunk=16, split=split, forward_programs=programs)
+        _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel, monkeypatch=monkeypatch)
+        learn = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))
+        result = learn(start, batches(0, (4,), 2), jnp.ones((2, BATCH)), hps)
+        results.append(jax.tree.leaves(result))
+    one, split_one, split_two = results
+    for a, b, c in zip(one, split_one, split_two, strict=True):
+        assert_close(b, a)
+        assert_close(c, a)
+
+
 def test_double_dqn_by_select_is_the_branch_s_update_bit_for_bit(monkeypatch):
     """``Kernel(branch=False)`` computes the online forward on s_t for every run and selects:
     the same operations where it is used, so the same floats."""
@@ -301,29 +399,40 @@ def test_double_dqn_by_select_is_the_branch_s_update_bit_for_bit(monkeypatch):
         np.testing.assert_array_equal(a, b)
 
 
-def uses_the_kernel(agent, obs_shape=(4,)) -> bool:
+def uses_the_kernel(agent, obs_shape=(4,), runs=None) -> bool:
+    """Whether the agent's ``learn`` (unbatched, or vmapped over ``runs`` runs) calls Pallas."""
     hp = AgentHParams.create()
     state = agent.init(jax.random.key(0), jnp.zeros(obs_shape), hp)
     batch = random_transitions(jax.random.key(1), BATCH, obs_shape, num_actions=2)
-    jaxpr = jax.make_jaxpr(agent.learn)(state, batch, jnp.ones(BATCH), hp)
-    return "pallas_call" in str(jaxpr)
+    args = (state, batch, jnp.ones(BATCH), hp)
+    learn = agent.learn
+    if runs is not None:
+        args = jax.tree.map(lambda x: jnp.stack([x] * runs), args)
+        learn = jax.vmap(learn, axis_name=AXIS)
+    return "pallas_call" in str(jax.make_jaxpr(learn)(*args))
 
 
 @pytest.mark.parametrize(
-    "backend, on_gpu, optimizer, torso, expected",
+    "backend, on_gpu, optimizer, torso, runs, expected",
     [
-        ("cpu", True, "rmsprop", TORSO, False),
-        ("gpu", True, "rmsprop", TORSO, True),
-        ("gpu", True, "adam", TORSO, False),
-        ("gpu", False, "rmsprop", TORSO, False),
-        ("gpu", True, "rmsprop", (64, 32, 32), False),  # three torso layers: optax
+        ("cpu", True, "rmsprop", TORSO, 4, False),
+        ("gpu", True, "rmsprop", TORSO, 4, True),
+        ("gpu", True, "rmsprop", TORSO, 3, False),  # narrower than FUSED_UPDATE_MIN_RUNS
+        ("gpu", True, "rmsprop", TORSO, None, False),  # one run, no vmap
+        ("gpu", True, "adam", TORSO, 4, False),
+        ("gpu", False, "rmsprop", TORSO, 4, False),
+        ("gpu", True, "rmsprop", (64, 32, 32), 4, False),  # three torso layers: optax
     ],
 )
-def test_default_follows_the_gpu_switch(monkeypatch, backend, on_gpu, optimizer, torso, expected):
+def test_default_follows_the_gpu_switch_and_the_width(
+    monkeypatch, backend, on_gpu, optimizer, torso, runs, expected
+):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", on_gpu)
-    agent = dueling_dqn.make_agent((4,), 2, torso=torso, optimizer=optimizer)
-    assert uses_the_kernel(agent) == expected
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_MIN_RUNS", 4)
+    axis_name = None if runs is None else AXIS
+    agent = dueling_dqn.make_agent((4,), 2, torso=torso, optimizer=optimizer, axis_name=axis_name)
+    assert uses_the_kernel(agent, runs=runs) == expected
 
 
 def test_fused_update_needs_rmsprop_and_a_network_it_takes():
@@ -333,7 +442,7 @@ def test_fused_update_needs_rmsprop_and_a_network_it_takes():
         dueling_dqn.make_agent((4,), 2, optimizer="adam", fused_update=True)
     agent = dueling_dqn.make_agent((4,), 2, torso=(48, 32), fused_update=True)
     message = (
-        "fused_update takes two torso layers (H1 a multiple of 64, H2 a power of two >= 16), "
+        "fused_update takes two torso layers (H1 a multiple of 32, H2 a power of two >= 16), "
         "a power-of-two batch >= 16, observations of at most 32 values, 2 to 16 actions and "
         "H2 x max(chunk, batch) <= 8192; got torso (48, 32), batch 16, observation (4,), 2 actions"
     )
@@ -346,11 +455,29 @@ def test_fused_update_needs_rmsprop_and_a_network_it_takes():
     [
         ({"chunk": 48}, "Kernel.chunk must be a power of two >= 16; got 48"),
         ({"num_warps": 0}, "Kernel.num_warps and num_stages must be >= 1; got 0, 1"),
+        (
+            {"forward_programs": 2},
+            "Kernel.forward_programs must be a power of two, and 1 without split; got 2 "
+            "(split False)",
+        ),
+        (
+            {"forward_programs": 3, "split": True},
+            "Kernel.forward_programs must be a power of two, and 1 without split; got 3 "
+            "(split True)",
+        ),
     ],
 )
 def test_kernel_refuses_bad_settings(settings, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         fused_dqn.Kernel(**settings)
+
+
+def test_split_needs_the_forward_programs_to_divide_the_chunks():
+    two = fused_dqn.Kernel(chunk=32, split=True, forward_programs=2)
+    four = fused_dqn.Kernel(chunk=32, split=True, forward_programs=4)
+    assert fused_dqn.supports(4, (64, 32), 2, 16, two)
+    assert not fused_dqn.supports(4, (64, 32), 2, 16, four)  # two chunks of 32, four programs
+    assert fused_dqn.requirements(four).startswith("two torso layers (H1 a multiple of 128,")
 
 
 def test_update_refuses_a_batch_it_does_not_take():
@@ -359,7 +486,7 @@ def test_update_refuses_a_batch_it_does_not_take():
     nu = fused_layers.rmsprop_nu(state.opt_state)
     obs, column = jnp.zeros((12, 4)), jnp.zeros(12)
     message = (
-        "fused_dqn.update takes two torso layers (H1 a multiple of 64, H2 a power of two >= "
+        "fused_dqn.update takes two torso layers (H1 a multiple of 32, H2 a power of two >= "
         "16), a power-of-two batch >= 16, observations of at most 32 values, 2 to 16 actions and "
         "H2 x max(chunk, batch) <= 8192; got obs [12, 4], W1 (4, 64), torso (64, 32), 2 actions"
     )
