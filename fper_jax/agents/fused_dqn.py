@@ -199,16 +199,18 @@ def _first_layer(x_ref, rows):
     return z + b1[None, :]
 
 
-def _forward_sums(obs_ref, next_obs_ref, online, target, double, lower, upper, kernel):
-    """Σ over chunks [lower, upper) of h1 W2, [B, H2] each: the online net's on s_{t-1}, the
-    target's on s_t, and (Double DQN runs; zeros for the others with ``kernel.branch``) the
-    online net's on s_t. One read of a chunk of the online W2 serves both its forwards."""
+def _forward_sums(obs_ref, next_obs_ref, online, target, double, count, kernel, first=None):
+    """Σ over ``count`` chunks from ``first`` (a traced chunk index; None: from 0) of h1 W2,
+    [B, H2] each: the online net's on s_{t-1}, the target's on s_t, and (Double DQN runs;
+    zeros for the others with ``kernel.branch``) the online net's on s_t. One read of a chunk
+    of the online W2 serves both its forwards. The loop's trip count is static."""
     chunk, obs_dim = kernel.chunk, obs_ref.shape[1]
 
     def layer(x_ref, first, w):
         return _dot(jnp.maximum(_first_layer(x_ref, first), 0.0), w, ((1,), (0,)))
 
-    def forward(k, acc):
+    def forward(j, acc):
+        k = j if first is None else first + j
         rows = pl.ds(k * chunk, chunk)
         w2 = online.w2[rows, :]
         on_tm1, tgt_t, on_t = acc
@@ -227,7 +229,7 @@ def _forward_sums(obs_ref, next_obs_ref, online, target, double, lower, upper, k
         )
 
     zeros = jnp.zeros((obs_ref.shape[0], online.w2.shape[1]), jnp.float32)
-    return jax.lax.fori_loop(lower, upper, forward, (zeros,) * 3)
+    return jax.lax.fori_loop(0, count, forward, (zeros,) * 3)
 
 
 class _Loss(NamedTuple):
@@ -364,7 +366,7 @@ def _kernel(
     new, new_nu = Layers(*refs[24:32]), Layers(*refs[32:40])
     chunk, lr, double = kernel.chunk, hp_ref[0], hp_ref[1] > 0
     steps = online.w1.shape[1] // chunk
-    sums = _forward_sums(obs_ref, next_obs_ref, online, target, double, 0, steps, kernel)
+    sums = _forward_sums(obs_ref, next_obs_ref, online, target, double, steps, kernel)
     batch_refs = (action_ref, reward_ref, discount_ref, weight_ref)
     loss = _td_and_loss(
         sums, online, target, double, batch_refs, refs[40:43], kernel, huber_delta, num_actions
@@ -384,10 +386,8 @@ def _forward_kernel(obs_ref, next_obs_ref, hp_ref, *refs, kernel):
     [1, B, H2] of the three outputs [S, B, H2]."""
     online, target = Layers(*refs[0:8]), Layers(*refs[8:16])
     per = online.w1.shape[1] // kernel.chunk // kernel.forward_programs
-    s = pl.program_id(0)
-    sums = _forward_sums(
-        obs_ref, next_obs_ref, online, target, hp_ref[1] > 0, s * per, (s + 1) * per, kernel
-    )
+    double, first = hp_ref[1] > 0, pl.program_id(0) * per
+    sums = _forward_sums(obs_ref, next_obs_ref, online, target, double, per, kernel, first)
     for out, value in zip(refs[16:19], sums, strict=True):
         out[0] = value
 
