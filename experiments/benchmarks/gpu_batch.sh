@@ -12,8 +12,9 @@
 # FUSED_SET, --fused-rmsprop MODE --fused-tile TILE, on TVAR_KERNELS) hfused (each HFUSED_SET
 # MODE:TILE's HLO at 1,024 runs and its kernels of >= 100 MB, copies included) tupd (CartPole
 # at UPD_RUNS runs with each --fused-update of UPD_SET) ufused (fused_update.py at UF_RUNS runs,
-# extra flags UF_ARGS, limit UF_LIM s) utest (the fused update's tests, compiled) pcli (the CLI
-# on both replay paths, and the write of 1,000 entries on the Pallas path) cmdbuf;
+# extra flags UF_ARGS, limit UF_LIM s) utest (the fused update's tests, compiled; UK: their
+# -k) pcli (the CLI on both replay paths, and the write of 1,000 entries on the Pallas path)
+# cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
 # end past BUDGET seconds is skipped. Output: $OUT/bench.log (OUT defaults to ./gpu_out), the
@@ -103,8 +104,8 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
             --replay-kernels ${TVAR_KERNELS:-pallas} --fused-update $U
         done ;;
   ufused) step ${UF_LIM:-150} python $B/fused_update.py --runs ${UF_RUNS:-1,64,1024} ${UF_ARGS:-} ;;
-  utest) step ${PLIM:-200} python -m pytest -p no:cacheprovider -q -rf --tb=short \
-           tests/agents/test_fused_dqn.py ;;
+  utest) step ${PLIM:-300} python -m pytest -p no:cacheprovider -q -rf --tb=short \
+           tests/agents/test_fused_dqn.py ${UK:+-k "$UK"} ;;
   hfused) for F in ${HFUSED_SET:-on:64x64/w4 on:64x64/w4/unordered}; do  # the step's big kernels
             d="$OUT/hlo_fused_${F//[:\/]/_}"
             step 150 python $B/roofline.py --widths 1024 --replay-kernels pallas \

@@ -1,8 +1,10 @@
 """DQN with ``fused_update``: the whole update as one kernel (`fused_dqn`, Pallas' interpreter
 on a CPU) equals optax's update within float rounding, per run under a named vmap, for Double
 DQN and DQN, squared and Huber losses, odd observation and action counts; the loop trains alike;
-lowered for a GPU the update is one Triton kernel and no XLA product; the switch's checks."""
+lowered for a GPU the update is one Triton kernel (three with ``Kernel(split=True)``) and no
+XLA product; the switch's checks."""
 
+import dataclasses
 import functools
 import re
 
@@ -92,6 +94,7 @@ def batches(step, obs_shape, num_actions):
         ((2, 3), 3, None, 32, True, 0),
         ((4,), 2, None, 32, False, 0),
         ((4,), 2, None, 16, True, 2),  # three kernels: 2 forward programs, 4 torso programs
+        ((4,), 2, 0.5, 16, True, 4),  # one chunk per forward program
         ((2, 3), 3, 0.5, 32, False, 1),
     ],
 )
@@ -249,7 +252,9 @@ def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
     return learn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
 
 
-def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_and_no_xla_product(monkeypatch):
+def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_product(
+    monkeypatch,
+):
     text = lowered_learn()
     assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
     assert not re.search(r"stablehlo\.dot_general", text)
@@ -261,15 +266,21 @@ def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_and_no_xla_product(mo
     assert aliases == [str(i) for i in (*range(8, 13), *range(18, 23), *range(3, 9))]
 
 
-def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch):
+@pytest.mark.parametrize("split", [False, True])
+def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch, split):
+    """The update in place equals the fresh one (no aliases) bit for bit, compiled: on a GPU
+    Triton's in-place kernels, and with ``split`` the torso's programs writing their rows."""
+    kernel = fused_dqn.Kernel(chunk=16, split=True, forward_programs=2) if split else None
+    fresh_kernel = dataclasses.replace(kernel or fused_dqn.DEFAULT_KERNEL, in_place=False)
     aliases = lambda text: re.findall(r"operand_index = (\d+)", text)  # noqa: E731
-    assert aliases(lowered_learn()) == [str(i) for i in (*range(7, 15), *range(23, 31))]
-    assert aliases(lowered_learn(fused_dqn.Kernel(in_place=False), monkeypatch)) == []
-    optax_agent, fused_agent, start, hps = two_runs((4,), 2)
+    if not split:
+        assert aliases(lowered_learn()) == [str(i) for i in (*range(7, 15), *range(23, 31))]
+    assert aliases(lowered_learn(fresh_kernel, monkeypatch)) == []
+    _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel, monkeypatch=monkeypatch)
     batch = batches(0, (4,), 2)
     weights = jnp.ones((2, BATCH))
     in_place = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", fused_dqn.Kernel(in_place=False))
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", fresh_kernel)
     fresh_agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
     fresh = jax.jit(jax.vmap(fresh_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
     for a, b in zip(jax.tree.leaves(in_place), jax.tree.leaves(fresh), strict=True):
@@ -321,8 +332,9 @@ def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
 
 
 def test_split_kernels_read_every_old_value_before_its_write(monkeypatch):
-    """As the test above, for ``Kernel(split=True)``'s heads and torso kernels (the torso's
-    programs, one per chunk, each read and write their own rows only)."""
+    """As the test above, for ``Kernel(split=True)``'s heads and torso kernels. (The
+    interpreter runs the torso's programs in order, so this does not show that a program
+    reads only its own rows; the comparisons with optax and the one kernel do.)"""
     heads_kernel, torso_kernel = fused_dqn._heads_kernel, fused_dqn._torso_kernel
 
     def heads_through_outputs(*refs, **statics):
@@ -461,6 +473,11 @@ def test_fused_update_needs_rmsprop_and_a_network_it_takes():
             "(split False)",
         ),
         (
+            {"forward_programs": 0, "split": True},
+            "Kernel.forward_programs must be a power of two, and 1 without split; got 0 "
+            "(split True)",
+        ),
+        (
             {"forward_programs": 3, "split": True},
             "Kernel.forward_programs must be a power of two, and 1 without split; got 3 "
             "(split True)",
@@ -478,6 +495,14 @@ def test_split_needs_the_forward_programs_to_divide_the_chunks():
     assert fused_dqn.supports(4, (64, 32), 2, 16, two)
     assert not fused_dqn.supports(4, (64, 32), 2, 16, four)  # two chunks of 32, four programs
     assert fused_dqn.requirements(four).startswith("two torso layers (H1 a multiple of 128,")
+    state = start_state(jax.random.key(0))
+    batch = random_transitions(jax.random.key(1), BATCH, (4,), num_actions=2)
+    nu = fused_layers.rmsprop_nu(state.opt_state)
+    column = jnp.ones(BATCH)
+    args = (state.params, state.target_params, nu, batch.obs, batch.next_obs, batch.action)
+    message = f"fused_dqn.update takes {fused_dqn.requirements(four)}; got obs [16, 4], W1 (4, 64)"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        fused_dqn.update(*args, column, column, column, 1e-3, False, kernel=four)
 
 
 def test_update_refuses_a_batch_it_does_not_take():
