@@ -1,7 +1,8 @@
 """Sharding the flat runs axis of a sweep over devices (and hosts) with ``jax.sharding``.
 
 Runs are independent, so the runs axis is split over a one-dimensional ``Mesh`` named
-``"runs"`` and XLA partitions the vmapped program without any communication per step. The
+``"runs"`` and each device runs its own runs (``shard_map``), without any communication per
+step. The
 sweep is padded to a multiple of the device count (padding repeats the last run) and the
 padding is dropped from the results.
 
@@ -164,11 +165,16 @@ def jit_runs(
     """``jax.jit`` of ``f(*runs_args, *static)``, whose runs arguments and outputs all carry a
     leading runs axis, at run width W.
 
-    W = 0: ``f`` as given (its own ``vmap``), with the runs axis sharded over ``mesh`` by
-    ``jit``'s shardings. W >= 1: ``f`` sees one device's runs (``jax.shard_map`` over ``mesh``),
-    so the groups of W are formed on each device.
+    On a mesh of several devices ``f`` sees one device's runs (``jax.shard_map`` over
+    ``mesh``): at W >= 1 the groups of W are formed on each device; at W = 0 ``f``'s own
+    ``vmap`` spans that device's runs only, so a collective over its axis (e.g.
+    `agents.base.computed_where_any`) stays on the device, a width rule (e.g.
+    `agents.dueling_dqn.FUSED_UPDATE_MIN_RUNS`) sees the runs per device, and a custom call
+    (a Pallas kernel) is not gathered onto every device by XLA's partitioner, which cannot
+    split it. Without a mesh, or at W = 0 on one device, ``f`` is jitted as given (with the
+    runs sharded over a one-device ``mesh`` by ``jit``'s shardings).
     """
-    if width == 0 or mesh is None:
+    if mesh is None or (width == 0 and mesh.size == 1):
         shardings = {}
         if mesh is not None:
             runs = runs_sharding(mesh)

@@ -2,7 +2,9 @@
 
 Prints JSON: for each case (a sweep of some runs at a run width on some devices), every run's
 metric rows and a hash of its final agent parameters, plus how the runs axis was sharded.
-Usage: ``python tests/sharded_sweep.py [width ...]`` ("null": the platform's default).
+Usage: ``python tests/sharded_sweep.py [width ...]`` ("null": the platform's default), or
+``python tests/sharded_sweep.py width0``: what run width 0 on 4 devices gives `width0`'s probe
+and sweeps.
 """
 
 import dataclasses
@@ -14,6 +16,7 @@ import jax
 import numpy as np
 
 from fper_jax import loop, presets, sharding
+from fper_jax.agents.base import any_run
 
 BASE = dataclasses.replace(
     presets.CARTPOLE.config,
@@ -99,6 +102,31 @@ def main(widths: list[int | None]) -> dict:
     return out
 
 
+def width0() -> dict:
+    """Run width 0 on 4 devices: what a run's vmap sees (its axis size, and "some run of the
+    batch" where only run 0 of 8 has the predicate), and the 8-run sweep at widths 0 and 2
+    (both a vmap of the 2 runs of each device)."""
+    mesh = sharding.runs_mesh(4)
+
+    def probe(pred):
+        def one(p):
+            return jax.lax.axis_size(sharding.BATCH_AXIS), any_run(p, sharding.BATCH_AXIS)
+
+        return sharding.map_runs(one, 0, pred, axis_name=sharding.BATCH_AXIS)
+
+    pred = sharding.put_runs(np.arange(8) == 0, mesh)
+    sizes, some = jax.device_get(sharding.jit_runs(probe, 0, mesh)(pred))
+    specs = loop.sweep_specs(["per", "fper"], [0.9], range(4))
+    sweeps = {
+        str(width): run_sweep(dataclasses.replace(BASE, run_width=width), specs, 4)
+        for width in (0, 2)
+    }
+    return {"axis_size": np.asarray(sizes).tolist(), "any": np.asarray(some).tolist(), **sweeps}
+
+
 if __name__ == "__main__":
     args = sys.argv[1:] or ["null"]
-    json.dump(main([None if a == "null" else int(a) for a in args]), sys.stdout)
+    if args == ["width0"]:
+        json.dump(width0(), sys.stdout)
+    else:
+        json.dump(main([None if a == "null" else int(a) for a in args]), sys.stdout)

@@ -3,9 +3,9 @@
 What users compare: per-run eval_return, train_return and loss rows and a hash of every leaf of
 the final agent state, for a 6-run sweep on 1 vs 4 (forced CPU) devices, in reverse order, each
 run alone (``seed=k seeds=1``) and two runs on their own, at the default run width (1 on CPU)
-and at 3 (groups of 3 with padding, runs in every slot of a group). The subprocess is needed
-because the device count is fixed when jax starts; XLA_FLAGS is replaced, so the forced count is
-ours.
+and at 3 (groups of 3 with padding, runs in every slot of a group); at run width 0 a device's
+vmap spans its own runs only. The subprocess is needed because the device count is fixed when
+jax starts; XLA_FLAGS is replaced, so the forced count is ours.
 """
 
 import json
@@ -20,15 +20,15 @@ import pytest
 FIELDS = ("eval_return", "train_return", "loss", "params")
 
 
-@pytest.fixture(scope="module")
-def sweeps():
+def on_four_devices(*args: str) -> dict:
+    """tests/sharded_sweep.py's JSON, run with 4 forced CPU devices."""
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
     )
     script = pathlib.Path(__file__).with_name("sharded_sweep.py")
     root = pathlib.Path(__file__).parents[1]
     done = subprocess.run(
-        [sys.executable, str(script), "null", "3"],
+        [sys.executable, str(script), *args],
         env=env,
         cwd=root,
         capture_output=True,
@@ -37,9 +37,28 @@ def sweeps():
         check=False,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    out = json.loads(done.stdout)
+    return json.loads(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    out = on_four_devices("null", "3")
     assert out["n_devices"] == 4
     return out["widths"]
+
+
+def test_run_width_0_vmaps_each_device_s_runs_on_that_device():
+    """At W = 0 on 4 devices, 8 runs: a run's vmap spans its device's 2 runs (not all 8), a
+    collective over it stays on the device (only run 0 has the predicate: only its device's
+    runs see "some run"), and the sweep equals W = 2's (the same vmap of 2 a device) bit for
+    bit, sharded 2 runs a device."""
+    out = on_four_devices("width0")
+    assert out["axis_size"] == [2] * 8
+    assert out["any"] == [True, True] + [False] * 6
+    width0, width2 = out["0"], out["2"]
+    assert width0["shard_rows"] == [2, 2, 2, 2]
+    assert sorted(width0["runs"]) == sorted(width2["runs"])
+    assert_same_runs(width2["runs"], width0["runs"])
 
 
 def assert_same_runs(reference: dict, got: dict) -> None:
