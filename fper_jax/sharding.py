@@ -2,9 +2,8 @@
 
 Runs are independent, so the runs axis is split over a one-dimensional ``Mesh`` named
 ``"runs"`` and each device runs its own runs (``shard_map``), without any communication per
-step. The
-sweep is padded to a multiple of the device count (padding repeats the last run) and the
-padding is dropped from the results.
+step. The sweep is padded to a multiple of the device count (padding repeats the last run)
+and the padding is dropped from the results.
 
 Run width: XLA compiles a batched kernel for the batch it sees, and its float rounding can
 depend on that width (on XLA:CPU, e.g., the minibatch sum of a bias gradient at widths 1 vs 2,

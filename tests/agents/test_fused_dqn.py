@@ -287,70 +287,11 @@ def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monk
         np.testing.assert_array_equal(a, b)
 
 
-def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
-    """The interpreter keeps inputs and outputs apart; here the kernel reads the online weights
-    and ν through the aliased outputs, as a GPU's in-place kernel does: the update is bit-equal
-    to the fresh one, so each old value is read before it is overwritten. Without the aliases
-    the same reads see uninitialised outputs and differ (the check can fail)."""
-    kernel = fused_dqn._kernel
-
-    def through_outputs(*refs, **statics):
-        refs = list(refs)
-        refs[7:15] = refs[31:39]  # online weights -> the new weights' buffers
-        refs[23:31] = refs[39:47]  # ν -> the new ν's buffers
-        return kernel(*refs, **statics)
-
-    state = start_state(jax.random.key(9), num_actions=3)
-    batch = random_transitions(jax.random.key(10), BATCH, (4,), num_actions=3)
-    nu = fused_layers.rmsprop_nu(state.opt_state)
-    args = (
-        state.params,
-        state.target_params,
-        nu,
-        batch.obs,
-        batch.next_obs,
-        batch.action,
-        batch.reward,
-        jnp.full(BATCH, 0.99),
-        jnp.ones(BATCH),
-        1e-2,
-        True,
-    )
-
-    def run(in_place):
-        jax.clear_caches()
-        kernel_settings = fused_dqn.Kernel(chunk=32, in_place=in_place)
-        return jax.tree.leaves(fused_dqn.update(*args, kernel=kernel_settings, interpret=True))
-
-    fresh = run(False)
-    monkeypatch.setattr(fused_dqn, "_kernel", through_outputs)
-    for a, b in zip(fresh, run(True), strict=True):
-        np.testing.assert_array_equal(a, b)
-    unaliased = run(False)
-    assert not all(np.array_equal(a, b) for a, b in zip(fresh, unaliased, strict=True))
-    jax.clear_caches()
-
-
-def test_split_kernels_read_every_old_value_before_its_write(monkeypatch):
-    """As the test above, for ``Kernel(split=True)``'s heads and torso kernels. (The
-    interpreter runs the torso's programs in order, so this does not show that a program
-    reads only its own rows; the comparisons with optax and the one kernel do.)"""
-    heads_kernel, torso_kernel = fused_dqn._heads_kernel, fused_dqn._torso_kernel
-
-    def heads_through_outputs(*refs, **statics):
-        refs = list(refs)
-        refs[8:13] = refs[23:28]  # online b2, wv, bv, wa, ba -> their new buffers
-        refs[18:23] = refs[28:33]  # their ν -> the new ν's buffers
-        return heads_kernel(*refs, **statics)
-
-    def torso_through_outputs(*refs, **statics):
-        refs = list(refs)
-        refs[3:9] = refs[9:15]  # W1, b1, W2 and their ν -> the new ones' buffers
-        return torso_kernel(*refs, **statics)
-
-    state = start_state(jax.random.key(11), num_actions=3)
-    batch = random_transitions(jax.random.key(12), BATCH, (4,), num_actions=3)
-    args = (
+def update_args(seed: int, num_actions: int = 3) -> tuple:
+    """`fused_dqn.update`'s positional arguments for one run: a `start_state` and a batch."""
+    state = start_state(jax.random.key(seed), num_actions=num_actions)
+    batch = random_transitions(jax.random.key(seed + 1), BATCH, (4,), num_actions=num_actions)
+    return (
         state.params,
         state.target_params,
         fused_layers.rmsprop_nu(state.opt_state),
@@ -364,19 +305,57 @@ def test_split_kernels_read_every_old_value_before_its_write(monkeypatch):
         True,
     )
 
+
+def assert_reads_before_writes(monkeypatch, settings: dict, moves: dict, seed: int) -> None:
+    """The interpreter keeps inputs and outputs apart; here each kernel of ``moves`` (its name
+    in `fused_dqn` -> [(inputs' slice, outputs' slice)]) reads its weights and ν through the
+    aliased outputs, as a GPU's in-place kernel does: the in-place update must be bit-equal to
+    the fresh one, so each old value is read before it is overwritten. Without the aliases the
+    same reads see uninitialised outputs and differ (the check can fail)."""
+    args = update_args(seed)
+
     def run(in_place):
         jax.clear_caches()
-        settings = fused_dqn.Kernel(chunk=16, in_place=in_place, split=True, forward_programs=2)
-        return jax.tree.leaves(fused_dqn.update(*args, kernel=settings, interpret=True))
+        kernel = fused_dqn.Kernel(in_place=in_place, **settings)
+        return jax.tree.leaves(fused_dqn.update(*args, kernel=kernel, interpret=True))
+
+    def through_outputs(kernel, pairs):
+        def wrapped(*refs, **statics):
+            refs = list(refs)
+            for inputs, outputs in pairs:
+                refs[inputs] = refs[outputs]
+            return kernel(*refs, **statics)
+
+        return wrapped
 
     fresh = run(False)
-    monkeypatch.setattr(fused_dqn, "_heads_kernel", heads_through_outputs)
-    monkeypatch.setattr(fused_dqn, "_torso_kernel", torso_through_outputs)
+    for name, pairs in moves.items():
+        monkeypatch.setattr(fused_dqn, name, through_outputs(getattr(fused_dqn, name), pairs))
     for a, b in zip(fresh, run(True), strict=True):
         np.testing.assert_array_equal(a, b)
     unaliased = run(False)
     assert not all(np.array_equal(a, b) for a, b in zip(fresh, unaliased, strict=True))
     jax.clear_caches()
+
+
+def test_in_place_every_old_value_is_read_before_its_write(monkeypatch):
+    """`assert_reads_before_writes` for the one kernel: the online weights and ν read through
+    the new weights' and new ν's buffers."""
+    moves = {"_kernel": [(slice(7, 15), slice(31, 39)), (slice(23, 31), slice(39, 47))]}
+    assert_reads_before_writes(monkeypatch, {"chunk": 32}, moves, seed=9)
+
+
+def test_split_kernels_read_every_old_value_before_its_write(monkeypatch):
+    """As the test above, for ``Kernel(split=True)``'s heads kernel (online b2, wv, bv, wa, ba
+    and their ν) and torso kernel (W1, b1, W2 and their ν). (The interpreter runs the torso's
+    programs in order, so this does not show that a program reads only its own rows; the
+    comparisons with optax and the one kernel do.)"""
+    moves = {
+        "_heads_kernel": [(slice(8, 13), slice(23, 28)), (slice(18, 23), slice(28, 33))],
+        "_torso_kernel": [(slice(3, 9), slice(9, 15))],
+    }
+    settings = {"chunk": 16, "split": True, "forward_programs": 2}
+    assert_reads_before_writes(monkeypatch, settings, moves, seed=11)
 
 
 def test_split_kernels_equal_the_one_kernel_within_rounding(monkeypatch):
@@ -495,14 +474,9 @@ def test_split_needs_the_forward_programs_to_divide_the_chunks():
     assert fused_dqn.supports(4, (64, 32), 2, 16, two)
     assert not fused_dqn.supports(4, (64, 32), 2, 16, four)  # two chunks of 32, four programs
     assert fused_dqn.requirements(four).startswith("two torso layers (H1 a multiple of 128,")
-    state = start_state(jax.random.key(0))
-    batch = random_transitions(jax.random.key(1), BATCH, (4,), num_actions=2)
-    nu = fused_layers.rmsprop_nu(state.opt_state)
-    column = jnp.ones(BATCH)
-    args = (state.params, state.target_params, nu, batch.obs, batch.next_obs, batch.action)
     message = f"fused_dqn.update takes {fused_dqn.requirements(four)}; got obs [16, 4], W1 (4, 64)"
     with pytest.raises(ValueError, match=re.escape(message)):
-        fused_dqn.update(*args, column, column, column, 1e-3, False, kernel=four)
+        fused_dqn.update(*update_args(0, num_actions=2), kernel=four)
 
 
 def test_update_refuses_a_batch_it_does_not_take():
