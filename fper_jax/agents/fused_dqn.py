@@ -551,13 +551,26 @@ def update(
     )
 
 
+def _float32_like(arrays) -> list:
+    """A float32 output of each array's shape (the new weights or ν)."""
+    return [jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in arrays]
+
+
+def _td_q_loss_shapes(batch: int) -> list:
+    """The outputs δ and Q(s_{t-1}, a_{t-1}) [B], and the loss [1]."""
+    column = jax.ShapeDtypeStruct((batch,), jnp.float32)
+    return [column, column, jax.ShapeDtypeStruct((1,), jnp.float32)]
+
+
+def _compiler_params(kernel: Kernel) -> pltriton.CompilerParams:
+    """Triton's warps and pipelining stages of each of the update's kernels."""
+    return pltriton.CompilerParams(num_warps=kernel.num_warps, num_stages=kernel.num_stages)
+
+
 def _call(*operands, huber_delta, kernel, num_actions, interpret):
     """The ``pallas_call`` of `update`: one program, whole arrays."""
-    batch = operands[0].shape[0]
     weights_and_nu = operands[7:15] + operands[23:31]  # online, then ν: the new ones' shapes
-    out_shape = [jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in weights_and_nu]
-    out_shape += [jax.ShapeDtypeStruct((batch,), jnp.float32)] * 2
-    out_shape += [jax.ShapeDtypeStruct((1,), jnp.float32)]
+    out_shape = _float32_like(weights_and_nu) + _td_q_loss_shapes(operands[0].shape[0])
     aliases = {7 + i: i for i in range(8)} | {23 + i: 8 + i for i in range(8)}
     return pl.pallas_call(
         functools.partial(
@@ -570,9 +583,7 @@ def _call(*operands, huber_delta, kernel, num_actions, interpret):
         out_shape=out_shape,
         input_output_aliases=aliases if kernel.in_place else {},
         interpret=interpret,
-        compiler_params=pltriton.CompilerParams(
-            num_warps=kernel.num_warps, num_stages=kernel.num_stages
-        ),
+        compiler_params=_compiler_params(kernel),
     )(*operands)
 
 
@@ -582,7 +593,7 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
     obs, next_obs, action, reward, discount, weight, hp = operands[:7]
     online, target, nu = (Layers(*operands[i : i + 8]) for i in (7, 15, 23))
     batch, h2 = obs.shape[0], online.w2.shape[1]
-    params = pltriton.CompilerParams(num_warps=kernel.num_warps, num_stages=kernel.num_stages)
+    params = _compiler_params(kernel)
     programs = kernel.forward_programs
     sum_shape = jax.ShapeDtypeStruct((programs, batch, h2), jnp.float32)
     sums = pl.pallas_call(
@@ -595,7 +606,6 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
     )(obs, next_obs, hp, *online, *target)
 
     head_arrays = [*online[3:], *target[3:], *nu[3:]]  # b2, wv, bv, wa, ba of each
-    head_shapes = [jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (*online[3:], *nu[3:])]
     offset = 5 + 3  # the batch's four columns and hp, then the three sums
     heads = pl.pallas_call(
         functools.partial(
@@ -606,10 +616,8 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
             interpret=interpret,
         ),
         out_shape=[
-            *head_shapes,
-            jax.ShapeDtypeStruct((batch,), jnp.float32),
-            jax.ShapeDtypeStruct((batch,), jnp.float32),
-            jax.ShapeDtypeStruct((1,), jnp.float32),
+            *_float32_like((*online[3:], *nu[3:])),
+            *_td_q_loss_shapes(batch),
             jax.ShapeDtypeStruct((batch, h2), jnp.float32),
         ],
         input_output_aliases=(
@@ -626,7 +634,7 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
     torso_arrays = [*online[:3], *nu[:3]]  # w1, b1, w2, then their ν
     torso = pl.pallas_call(
         functools.partial(_torso_kernel, kernel=kernel, interpret=interpret),
-        out_shape=[jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in torso_arrays],
+        out_shape=_float32_like(torso_arrays),
         grid=(online.w1.shape[1] // kernel.chunk,),
         input_output_aliases={3 + i: i for i in range(6)} if kernel.in_place else {},
         interpret=interpret,

@@ -176,7 +176,7 @@ def assert_updates_close(reference, fused, rtol=RTOL):
 
 @pytest.mark.parametrize("precision", ["highest", "default"])
 def test_the_paper_s_network_at_batch_32_one_unbatched_run(precision):
-    """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (eight chunks of 64), no vmap; at float32
+    """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (sixteen chunks of 32), no vmap; at float32
     products and at the default precision (TF32 on a GPU, for XLA's products and Triton's)."""
     state = start_state(jax.random.key(3), torso=(512, 128))
     batch = random_transitions(jax.random.key(4), 32, (4,), num_actions=2, terminated_p=0.2)
