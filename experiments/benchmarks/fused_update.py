@@ -1,5 +1,5 @@
 """The paper's Dueling DQN update (CartPole: obs 4, torso 512 -> 128, 2 actions, batch 32) at
-R runs: XLA's program (optax) against `fper_jax.agents.fused_dqn`'s one kernel per run.
+R runs: XLA's program (optax) against `fper_jax.agents.fused_dqn`'s kernels (one or three a run).
 
 What is measured
 ----------------

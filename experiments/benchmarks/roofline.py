@@ -216,16 +216,16 @@ def use_dqn_paths(
     ``RxC/wW[/...]``, and a last part ``/unordered``: the kernel not ordered after the
     backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False). ``fused_update``: ``auto``
     (the library's `dueling_dqn.FUSED_UPDATE_ON_GPU`), ``off``, or a `fused_dqn.Kernel` as
-    `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``: the whole update as one
-    kernel per run on a GPU (`agents.fused_dqn`) at any width (``auto`` keeps the library's
-    `dueling_dqn.FUSED_UPDATE_MIN_RUNS`), before ``fused_rmsprop``; ``flat_optimizer`` turns
-    it off.
+    `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``: the whole update in
+    that kernel (one or three a run) on a GPU (`agents.fused_dqn`) at any width (``auto`` keeps
+    the library's kernel and `dueling_dqn.FUSED_UPDATE_MIN_RUNS`), before ``fused_rmsprop``;
+    ``flat_optimizer`` turns it off.
     """
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
     dueling_dqn.FUSED_UPDATE_MIN_RUNS = FUSED_UPDATE_MIN_RUNS_DEFAULT if on == "auto" else 1
     dueling_dqn.FUSED_UPDATE_KERNEL = (
-        parse_update_kernel(on) if on not in ("auto", "off") else fused_dqn.DEFAULT_KERNEL
+        parse_update_kernel(on) if on not in ("auto", "off") else FUSED_UPDATE_KERNEL_DEFAULT
     )
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
@@ -277,6 +277,7 @@ FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
 INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
 FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
 FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
+FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str]:
@@ -365,7 +366,7 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fused-update",
         default="auto",
-        help="DQN whole update as one Pallas kernel per run (agents.fused_dqn) on a GPU: auto "
+        help="DQN whole update in Pallas kernels (agents.fused_dqn) on a GPU: auto "
         "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select][/splitP] "
         "(chunk N of the first layer, W warps, S pipelining stages, fresh: not in place, "
         "select: no branch, splitP: three kernels with P forward programs a run)",

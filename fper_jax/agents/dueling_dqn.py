@@ -87,10 +87,10 @@ SPLIT_MAX_WIDTH = 128
 FUSED_UPDATE_ON_GPU = True
 """`make_agent`'s ``fused_update`` default on a GPU, for a vmap of at least
 `FUSED_UPDATE_MIN_RUNS` runs."""
-FUSED_UPDATE_MIN_RUNS = 256
+FUSED_UPDATE_MIN_RUNS = 16
 """The narrowest vmap of runs (per device) that ``fused_update`` defaults to on a GPU: a run's
-update is one program on one SM, so it pays only where many runs fill the card (measured in
-experiments/benchmarks/RESULTS.md: a gain at 256 and 1,024 runs, a loss at 1 and 64)."""
+update is a few programs, so it pays only where runs fill the card (measured in
+experiments/benchmarks/RESULTS.md: a gain from 16 to 1,024 runs, a loss at 1, 4 and 8)."""
 FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The `fused_dqn.Kernel` of ``fused_update``."""
 
@@ -146,8 +146,8 @@ def make_agent(
         the kernel also computes the gradient for the layer below, dx = dz Wᵀ, from the W
         it reads anyway (`fused_layers.split_value_and_grad`), one more read of W fewer.
         None (default): `FUSED_RMSPROP_INPUT_GRAD`.
-      fused_update: the whole update (forwards, δ, loss, backward, RMSprop) as one kernel per
-        run (`fused_dqn.update` with `FUSED_UPDATE_KERNEL`; the Pallas interpreter on a CPU)
+      fused_update: the whole update (forwards, δ, loss, backward, RMSprop) in Pallas kernels
+        (`fused_dqn.update` with `FUSED_UPDATE_KERNEL`; the Pallas interpreter on a CPU)
         where `fused_dqn.supports` the network and batch; it takes precedence over
         ``fused_rmsprop``. Needs ``optimizer="rmsprop"``; True with a network it does not take
         raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where

@@ -1,5 +1,6 @@
-"""The Dueling DQN's whole update in one Pallas kernel (issue 22: at one run the update is ~40
-small XLA kernels, each a launch; at many runs it reads the weights several times over).
+"""The Dueling DQN's whole update in one Pallas kernel, or three (issue 22: at one run the
+update is ~40 small XLA kernels, each a launch; at many runs it reads the weights several times
+over).
 
 One program per run does what `dueling_dqn`'s ``learn`` does with optax, for the network
 obs [B, D] -> ReLU Dense(H1) -> ReLU Dense(H2) -> value Dense(1) and advantage Dense(A),
@@ -22,7 +23,7 @@ target's once, ν once, and writes the weights and ν once; the small first laye
 are read again where used (from cache). The backward loads every old weight and ν of a chunk
 before a barrier and stores the new ones after it, so the in-place writes never race a read.
 
-``Kernel(split=True)`` makes it three kernels a run, for more programs where runs are few:
+``Kernel(split=True)`` (`DEFAULT_KERNEL`) makes it three kernels a run, with more programs:
 the forwards over S programs (each summing over H1 / S units), the heads, δ and loss (one
 program, which writes dL/dz2 [B, H2]), and step 3's torso part over H1 / C programs, one per
 chunk (a chunk's backward and RMSprop need only its own rows, given dL/dz2).
@@ -100,7 +101,9 @@ class Kernel:
             )
 
 
-DEFAULT_KERNEL = Kernel()
+DEFAULT_KERNEL = Kernel(split=True)
+"""`update`'s kernel: split in three, one forward program a run. It ran faster than the one
+kernel (``Kernel()``) at 1, 16 and 1,024 runs (experiments/benchmarks/RESULTS.md)."""
 
 
 class Layers(NamedTuple):

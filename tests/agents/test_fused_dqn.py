@@ -1,8 +1,8 @@
-"""DQN with ``fused_update``: the whole update as one kernel (`fused_dqn`, Pallas' interpreter
-on a CPU) equals optax's update within float rounding, per run under a named vmap, for Double
-DQN and DQN, squared and Huber losses, odd observation and action counts; the loop trains alike;
-lowered for a GPU the update is one Triton kernel (three with ``Kernel(split=True)``) and no
-XLA product; the switch's checks."""
+"""DQN with ``fused_update``: the whole update in Pallas kernels (`fused_dqn`, Pallas'
+interpreter on a CPU) equals optax's update within float rounding, per run under a named vmap,
+for Double DQN and DQN, squared and Huber losses, odd observation and action counts, as one
+kernel (``Kernel()``) and split in three (the default); the loop trains alike; lowered for a GPU
+the update is one Triton kernel or three and no XLA product; the switch's checks."""
 
 import dataclasses
 import functools
@@ -27,6 +27,9 @@ AXIS = "runs"
 GPU = jax.default_backend() != "cpu"
 RTOL = 1e-4 if GPU else 1e-5
 RTOL_TF32 = 3e-3
+ONE_OR_SPLIT = pytest.mark.parametrize(
+    "kernel", [fused_dqn.Kernel(), fused_dqn.DEFAULT_KERNEL], ids=["one", "split"]
+)
 
 
 @pytest.fixture(autouse=True)
@@ -174,10 +177,12 @@ def assert_updates_close(reference, fused, rtol=RTOL):
     assert_trees_close(state_b.opt_state, state_a.opt_state, rtol=rtol, atol=1e-12)
 
 
+@ONE_OR_SPLIT
 @pytest.mark.parametrize("precision", ["highest", "default"])
-def test_the_paper_s_network_at_batch_32_one_unbatched_run(precision):
+def test_the_paper_s_network_at_batch_32_one_unbatched_run(monkeypatch, precision, kernel):
     """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (sixteen chunks of 32), no vmap; at float32
     products and at the default precision (TF32 on a GPU, for XLA's products and Triton's)."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(3), torso=(512, 128))
     batch = random_transitions(jax.random.key(4), 32, (4,), num_actions=2, terminated_p=0.2)
     hp = AgentHParams.create()
@@ -186,10 +191,12 @@ def test_the_paper_s_network_at_batch_32_one_unbatched_run(precision):
         assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)), rtol=rtol)
 
 
-def test_double_dqn_argmax_ties_take_the_first_action():
+@ONE_OR_SPLIT
+def test_double_dqn_argmax_ties_take_the_first_action(monkeypatch, kernel):
     """The online advantage head's columns are equal, so Double DQN's argmax over Q(s_t, ·) is
     a tie on every transition: the first action's target value, as jnp.argmax; the target
     net's values differ across actions, so another pick would change δ."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(5), num_actions=3)
     heads = state.params["params"]["advantage"]
     tied = {
@@ -206,10 +213,12 @@ def test_double_dqn_argmax_ties_take_the_first_action():
     assert float(jnp.max(jnp.abs(one_update(state, batch, last_pick)[1][1] - fused[1]))) > 1e-3
 
 
-def test_relu_at_exactly_zero_passes_no_gradient():
+@ONE_OR_SPLIT
+def test_relu_at_exactly_zero_passes_no_gradient(monkeypatch, kernel):
     """Half the batch's observations are zeros and b1 is 0 or negative, so those rows' z1 is
     exactly b1 (0 at half the units) and z2 exactly b2 (0 at half the units): the backward's
     masks must be z > 0, as jax.nn.relu's gradient, for b1, b2 and W2 to equal optax's."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(7))
     torso = state.params["params"]["MLP_0"]
     units = jnp.arange(TORSO[0])
@@ -238,9 +247,10 @@ def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
     assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=rtol, atol=1e-10)
 
 
-def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
-    """The paper's network's vmapped learn (3 runs, batch 32) lowered for a GPU."""
-    if monkeypatch is not None:
+def lowered_learn(kernel=None, monkeypatch=None) -> str:
+    """The paper's network's vmapped learn (3 runs, batch 32) lowered for a GPU, with
+    ``kernel`` (set through ``monkeypatch``) or the agent's default."""
+    if kernel is not None:
         monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     agent = dueling_dqn.make_agent((4,), 2, fused_update=True, axis_name=AXIS)
     hp = AgentHParams.create()
@@ -255,7 +265,12 @@ def lowered_learn(kernel=fused_dqn.DEFAULT_KERNEL, monkeypatch=None) -> str:
 def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_product(
     monkeypatch,
 ):
-    text = lowered_learn()
+    """One kernel (``Kernel()``), the agent's default (split, one forward program) and split
+    with four forward programs."""
+    default = lowered_learn()
+    assert re.findall(r"custom_call @(\S+?)\(", default) == ["__gpu$xla.gpu.triton"] * 3
+    assert not re.search(r"stablehlo\.dot_general", default)
+    text = lowered_learn(fused_dqn.Kernel(), monkeypatch)
     assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
     assert not re.search(r"stablehlo\.dot_general", text)
     split = lowered_learn(fused_dqn.Kernel(split=True, forward_programs=4), monkeypatch)
@@ -270,11 +285,14 @@ def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_p
 def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch, split):
     """The update in place equals the fresh one (no aliases) bit for bit, compiled: on a GPU
     Triton's in-place kernels, and with ``split`` the torso's programs writing their rows."""
-    kernel = fused_dqn.Kernel(chunk=16, split=True, forward_programs=2) if split else None
-    fresh_kernel = dataclasses.replace(kernel or fused_dqn.DEFAULT_KERNEL, in_place=False)
+    one, three = fused_dqn.Kernel(), fused_dqn.Kernel(chunk=16, split=True, forward_programs=2)
+    kernel = three if split else one
+    fresh_kernel = dataclasses.replace(kernel, in_place=False)
     aliases = lambda text: re.findall(r"operand_index = (\d+)", text)  # noqa: E731
     if not split:
-        assert aliases(lowered_learn()) == [str(i) for i in (*range(7, 15), *range(23, 31))]
+        assert aliases(lowered_learn(one, monkeypatch)) == [
+            str(i) for i in (*range(7, 15), *range(23, 31))
+        ]
     assert aliases(lowered_learn(fresh_kernel, monkeypatch)) == []
     _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel, monkeypatch=monkeypatch)
     batch = batches(0, (4,), 2)
