@@ -103,7 +103,7 @@ class Kernel:
 
 DEFAULT_KERNEL = Kernel(split=True)
 """`update`'s kernel: split in three, one forward program a run. It ran faster than the one
-kernel (``Kernel()``) at 1, 16 and 1,024 runs (experiments/benchmarks/RESULTS.md)."""
+kernel (``Kernel()``) at 1 and 1,024 runs (experiments/benchmarks/RESULTS.md)."""
 
 
 class Layers(NamedTuple):
