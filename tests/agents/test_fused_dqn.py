@@ -27,15 +27,18 @@ AXIS = "runs"
 GPU = jax.default_backend() != "cpu"
 RTOL = 1e-4 if GPU else 1e-5
 RTOL_TF32 = 3e-3
-ONE_OR_SPLIT = pytest.mark.parametrize(
-    "kernel", [fused_dqn.Kernel(), fused_dqn.DEFAULT_KERNEL], ids=["one", "split"]
-)
 
 
 @pytest.fixture(autouse=True)
 def float32_products():
     with jax.default_matmul_precision("highest"):
         yield
+
+
+@pytest.fixture(params=[fused_dqn.Kernel(), fused_dqn.Kernel(split=True)], ids=["one", "split"])
+def one_or_split(request, monkeypatch):
+    """The agent's ``fused_update`` as one kernel, then split in three (one forward program)."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", request.param)
 
 
 def assert_close(actual, desired, rtol=RTOL, atol=1e-7):
@@ -177,12 +180,10 @@ def assert_updates_close(reference, fused, rtol=RTOL):
     assert_trees_close(state_b.opt_state, state_a.opt_state, rtol=rtol, atol=1e-12)
 
 
-@ONE_OR_SPLIT
 @pytest.mark.parametrize("precision", ["highest", "default"])
-def test_the_paper_s_network_at_batch_32_one_unbatched_run(monkeypatch, precision, kernel):
+def test_the_paper_s_network_at_batch_32_one_unbatched_run(one_or_split, precision):
     """obs 4 -> 512 -> 128 -> 2 actions, batch 32 (sixteen chunks of 32), no vmap; at float32
     products and at the default precision (TF32 on a GPU, for XLA's products and Triton's)."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(3), torso=(512, 128))
     batch = random_transitions(jax.random.key(4), 32, (4,), num_actions=2, terminated_p=0.2)
     hp = AgentHParams.create()
@@ -191,12 +192,10 @@ def test_the_paper_s_network_at_batch_32_one_unbatched_run(monkeypatch, precisio
         assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)), rtol=rtol)
 
 
-@ONE_OR_SPLIT
-def test_double_dqn_argmax_ties_take_the_first_action(monkeypatch, kernel):
+def test_double_dqn_argmax_ties_take_the_first_action(one_or_split):
     """The online advantage head's columns are equal, so Double DQN's argmax over Q(s_t, ·) is
     a tie on every transition: the first action's target value, as jnp.argmax; the target
     net's values differ across actions, so another pick would change δ."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(5), num_actions=3)
     heads = state.params["params"]["advantage"]
     tied = {
@@ -213,12 +212,10 @@ def test_double_dqn_argmax_ties_take_the_first_action(monkeypatch, kernel):
     assert float(jnp.max(jnp.abs(one_update(state, batch, last_pick)[1][1] - fused[1]))) > 1e-3
 
 
-@ONE_OR_SPLIT
-def test_relu_at_exactly_zero_passes_no_gradient(monkeypatch, kernel):
+def test_relu_at_exactly_zero_passes_no_gradient(one_or_split):
     """Half the batch's observations are zeros and b1 is 0 or negative, so those rows' z1 is
     exactly b1 (0 at half the units) and z2 exactly b2 (0 at half the units): the backward's
     masks must be z > 0, as jax.nn.relu's gradient, for b1, b2 and W2 to equal optax's."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
     state = start_state(jax.random.key(7))
     torso = state.params["params"]["MLP_0"]
     units = jnp.arange(TORSO[0])
