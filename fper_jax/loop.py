@@ -196,19 +196,42 @@ def make_train_parts(
             episode_return=jnp.zeros((), jnp.float32),
         )
 
-    def learn_or_skip(learning, agent_state, batch, hp):
-        def skip(agent_state, batch, weights, hp):
-            metrics = jax.eval_shape(agent.learn, agent_state, batch, weights, hp)[2]
-            zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
-            return agent_state, jnp.zeros_like(weights), zeros
+    def no_learn(agent_state, batch, weights, hp):
+        """``agent.learn``'s outputs where no update runs: the state, zero δ and metrics."""
+        metrics = jax.eval_shape(agent.learn, agent_state, batch, weights, hp)[2]
+        zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), metrics)
+        return agent_state, jnp.zeros_like(weights), zeros
 
+    def learn_or_skip(learning, agent_state, batch, hp):
         return jax.lax.cond(
-            learning, agent.learn, skip, agent_state, batch.items, batch.weights, hp
+            learning, agent.learn, no_learn, agent_state, batch.items, batch.weights, hp
         )
 
-    def train_step(ts: TrainState, hp: HParams, clock: jax.Array):
+    def learn_ahead_or_skip(learning, agent_state, batch, hp, next_obs):
+        """`learn_or_skip` with the agent's `Lookahead`: also Q(next_obs, ·) of the state
+        returned (the update's, or where none ran a forward)."""
+        lookahead = agent.lookahead
+
+        def skip(agent_state, batch, weights, hp, next_obs):
+            state, td, metrics = no_learn(agent_state, batch, weights, hp)
+            return state, td, metrics, lookahead.values(agent_state, next_obs)
+
+        args = (agent_state, batch.items, batch.weights, hp, next_obs)
+        return jax.lax.cond(learning, lookahead.learn, skip, *args)
+
+    def uses_lookahead() -> bool:
+        """Whether the steps carry the agent's values of the next observation (traced where
+        ``learn`` is: inside the vmap over runs)."""
+        return agent.lookahead is not None and agent.lookahead.used(config.batch_size)
+
+    def train_step(ts: TrainState, hp: HParams, clock: jax.Array, values=None):
+        """One step; ``values``: None, or with `uses_lookahead` the agent's values of
+        ``ts.obs`` (returned for the next step's, as the third output)."""
         key, k_act, k_env, k_sample = jax.random.split(ts.key, 4)
-        action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
+        if values is None:
+            action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
+        else:
+            action = agent.lookahead.act(values, k_act, ts.step, hp.agent, explore=True)
         if not spec.is_discrete:
             action = jnp.where(jnp.isfinite(action), action, 0.0)  # a diverged run's NaNs
         if env.step_no_reset is None:
@@ -223,7 +246,12 @@ def make_train_parts(
             ts.replay, transition, k_sample, config.batch_size, hp.replay, beta
         )
         learning = clock + 1 >= config.learning_starts
-        agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
+        if values is None:
+            agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
+        else:
+            agent_state, td, info, values = learn_ahead_or_skip(
+                learning, ts.agent, batch, hp.agent, timestep.obs
+            )
         buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
         # read from the updated state: reading the pre-update one would copy the buffer
         sampled_age, sampled_count = replay.sampled_freshness(buffer, batch.indices)
@@ -239,7 +267,8 @@ def make_train_parts(
             episode_return=jnp.where(done, 0.0, episode_return),
         )
         ended_return = jnp.where(done, episode_return, 0.0)
-        return ts, (done, ended_return, learning, info["loss/critic"], sampled_age, sampled_count)
+        outputs = (done, ended_return, learning, info["loss/critic"], sampled_age, sampled_count)
+        return ts, outputs, values
 
     def evaluate(agent_state, hp: HParams, key: jax.Array, step: jax.Array) -> jax.Array:
         """Mean return of ``eval_episodes`` greedy episodes, each up to the env's limit."""
@@ -282,11 +311,13 @@ def make_train_parts(
         """``n_steps`` training steps: ((ts, clock), per-step outputs, each [n_steps])."""
 
         def step(carry, _):
-            ts, clock = carry
-            ts, out = train_step(ts, hp, clock)
-            return (ts, clock + 1), out
+            ts, clock, values = carry
+            ts, out, values = train_step(ts, hp, clock, values)
+            return (ts, clock + 1, values), out
 
-        return jax.lax.scan(step, (ts, clock), None, length=n_steps)
+        values = agent.lookahead.values(ts.agent, ts.obs) if uses_lookahead() else None
+        (ts, clock, _), outputs = jax.lax.scan(step, (ts, clock, values), None, length=n_steps)
+        return (ts, clock), outputs
 
     def train_block(ts: TrainState, hp: HParams, clock: jax.Array):
         """``eval_every`` training steps and the metrics row without its evaluation."""

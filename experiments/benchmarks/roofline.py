@@ -191,6 +191,7 @@ def use_dqn_paths(
     fused_rmsprop: str = "auto",
     fused_tile: str = "64x64/w4",
     fused_update: str = "auto",
+    act_ahead: str = "auto",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -219,8 +220,11 @@ def use_dqn_paths(
     `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``: the whole update in
     that kernel (one or three a run) on a GPU (`agents.fused_dqn`) at any width (``auto`` keeps
     the library's kernel and `dueling_dqn.FUSED_UPDATE_MIN_RUNS`), before ``fused_rmsprop``;
-    ``flat_optimizer`` turns it off.
+    ``flat_optimizer`` turns it off. ``act_ahead``: ``auto`` (the library's
+    `dueling_dqn.ACT_AHEAD`), ``off`` or ``on``: where the update is fused, the next step's
+    act from its torso kernel's sums (`agents.base.Lookahead`) instead of a forward.
     """
+    dueling_dqn.ACT_AHEAD = ACT_AHEAD_DEFAULT if act_ahead == "auto" else act_ahead == "on"
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
     dueling_dqn.FUSED_UPDATE_MIN_RUNS = FUSED_UPDATE_MIN_RUNS_DEFAULT if on == "auto" else 1
@@ -278,9 +282,10 @@ INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
 FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
 FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
 FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
+ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
 
 
-def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str]:
+def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str, str]:
     """`use_dqn_paths`' arguments from `add_dqn_path_args`' parsed flags."""
     return (
         args.target_copy,
@@ -291,6 +296,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, st
         args.fused_rmsprop,
         args.fused_tile,
         args.fused_update,
+        args.act_ahead,
     )
 
 
@@ -300,7 +306,7 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"DQN target copy {args.target_copy}, online forward on s_t {args.online_forward}, "
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
-        f"update {args.fused_update}"
+        f"update {args.fused_update}, act ahead {args.act_ahead}"
     )
 
 
@@ -315,8 +321,8 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather``,
-    ``--joint-forward`` and ``--fused-rmsprop`` (see `use_dqn_paths`; `dqn_paths_of` reads
-    them)."""
+    ``--joint-forward``, ``--fused-rmsprop``, ``--fused-update`` and ``--act-ahead`` (see
+    `use_dqn_paths`; `dqn_paths_of` reads them)."""
     parser.add_argument(
         "--target-copy",
         choices=("branch", "select"),
@@ -370,6 +376,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select][/splitP] "
         "(chunk N of the first layer, W warps, S pipelining stages, fresh: not in place, "
         "select: no branch, splitP: three kernels with P forward programs a run)",
+    )
+    parser.add_argument(
+        "--act-ahead",
+        choices=("auto", "off", "on"),
+        default="auto",
+        help="DQN act from the fused update's sums on the next observation (no forward): the "
+        "library's default, never, or wherever the update is fused",
     )
 
 

@@ -95,11 +95,35 @@ class Agent:
       (what the buffer's ``update`` takes), and ``metrics`` a dict of float32 scalars:
       ``loss/critic``, ``q/mean`` (mean Q(s, a) of the batch), ``td/abs_mean``, and for DDPG /
       TD3 ``loss/actor``.
+    - ``lookahead``: None, or a `Lookahead` (DQN's fused update).
     """
 
     init: Callable[..., Any]
     act: Callable[..., jax.Array]
     learn: Callable[..., tuple[Any, jax.Array, dict[str, jax.Array]]]
+    lookahead: Lookahead | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Lookahead:
+    """An agent's option to value the next step's observation inside ``learn``, from the new
+    parameters it has just written, so that the next ``act`` needs no forward pass (the
+    training loop carries the values from one step to the next).
+
+    - ``used(batch_size) -> bool``: whether the loop should, for a batch of that size, where
+      ``learn`` is traced (inside the vmap over runs): where it saves a read of the weights.
+    - ``values(agent_state, obs) -> values``: the values of ``obs`` [*obs_shape] (a forward),
+      where no update ran.
+    - ``learn(agent_state, batch, weights, hp, next_obs) -> (agent_state, td_error, metrics,
+      values)``: ``Agent.learn`` and the new state's values of ``next_obs`` [*obs_shape].
+    - ``act(values, key, step, hp, explore) -> action``: ``Agent.act`` from the values of its
+      observation.
+    """
+
+    used: Callable[[int], bool]
+    values: Callable[..., Any]
+    learn: Callable[..., tuple[Any, jax.Array, dict[str, jax.Array], Any]]
+    act: Callable[..., jax.Array]
 
 
 def select_tree(pred: jax.Array, on_true: Any, on_false: Any) -> Any:

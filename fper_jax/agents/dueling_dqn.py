@@ -20,6 +20,7 @@ from fper_jax.agents import dense_rmsprop, fused_dqn, fused_layers
 from fper_jax.agents.base import (
     Agent,
     AgentHParams,
+    Lookahead,
     Transition,
     batch_shape_of,
     check_huber_delta,
@@ -93,6 +94,8 @@ update is a few programs, so it pays only where runs fill the card (measured in
 experiments/benchmarks/RESULTS.md: a gain from 16 to 1,024 runs, a loss at 1, 4 and 8)."""
 FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The `fused_dqn.Kernel` of ``fused_update``."""
+ACT_AHEAD = False
+"""`make_agent`'s ``act_ahead`` default: off until measured on a GPU."""
 
 
 def make_agent(
@@ -108,6 +111,7 @@ def make_agent(
     fused_rmsprop: bool | None = None,
     fused_input_grad: bool | None = None,
     fused_update: bool | None = None,
+    act_ahead: bool | None = None,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -153,6 +157,11 @@ def make_agent(
         raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where
         supported and ``learn`` runs under the named vmap ``axis_name`` of at least
         `FUSED_UPDATE_MIN_RUNS` runs. The results differ from optax's by float rounding only.
+      act_ahead: where ``learn`` is the fused update, the agent's `Lookahead` tells the loop
+        to use it: the torso's kernel also sums the next step's forward on s_t from the new
+        weights it holds (`fused_dqn.update`'s ``act_obs``), so the next ``act`` reads no
+        weights but the heads'. None (default): `ACT_AHEAD`. The greedy actions differ only
+        where Q(s_t, ·)'s rounding breaks a near tie.
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -219,8 +228,14 @@ def make_agent(
             )
         return fused_update
 
-    def fused_step(state: DQNState, batch: Transition, weights: jax.Array, hp: AgentHParams):
-        """(params, opt_state, loss, δ, Q(s, a)) of `fused_dqn.update`."""
+    def fused_step(
+        state: DQNState,
+        batch: Transition,
+        weights: jax.Array,
+        hp: AgentHParams,
+        act_obs: jax.Array | None = None,
+    ):
+        """(params, opt_state, loss, δ, Q(s, a), act_sums) of `fused_dqn.update`."""
         out = fused_dqn.update(
             state.params,
             state.target_params,
@@ -235,9 +250,10 @@ def make_agent(
             hp.double,
             huber_delta=huber_delta,
             kernel=FUSED_UPDATE_KERNEL,
+            act_obs=act_obs,
         )
         opt_state = fused_layers.stepped_state(state.opt_state, hp.lr, out.nu)
-        return out.params, opt_state, out.loss, out.td_error, out.q_taken
+        return out.params, opt_state, out.loss, out.td_error, out.q_taken, out.act_sums
 
     def init(key: jax.Array, obs_example: jax.Array, hp: AgentHParams) -> DQNState:
         batch_shape_of(obs_example, obs_shape)
@@ -258,8 +274,15 @@ def make_agent(
         hp: AgentHParams,
         explore: bool,
     ) -> jax.Array:
-        batch_shape = batch_shape_of(obs, obs_shape)
-        greedy = jnp.argmax(network.apply(state.params, obs), axis=-1).astype(jnp.int32)
+        batch_shape_of(obs, obs_shape)
+        return act_on_values(network.apply(state.params, obs), key, step, hp, explore)
+
+    def act_on_values(
+        q: jax.Array, key: jax.Array, step: jax.Array, hp: AgentHParams, explore: bool
+    ) -> jax.Array:
+        """``act`` from Q(s, ·) [*batch, A]: the greedy action, or ε-greedy's."""
+        batch_shape = q.shape[:-1]
+        greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
         if not explore:
             return greedy
         k_coin, k_random = jax.random.split(key)
@@ -364,7 +387,7 @@ def make_agent(
     ) -> tuple[DQNState, jax.Array, dict[str, jax.Array]]:
         chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
         if use_fused_update(batch.action.shape[0]):
-            params, opt_state, loss, td_error, q_taken = fused_step(state, batch, weights, hp)
+            params, opt_state, loss, td_error, q_taken, _ = fused_step(state, batch, weights, hp)
             return finish(state, params, opt_state, loss, td_error, q_taken)
         tx = make_optimizer(optimizer, hp.lr)
         # The bootstrap side of Eq. (8) carries no gradient: computed outside the loss, and the
@@ -411,4 +434,36 @@ def make_agent(
         }
         return new_state, td_error, metrics
 
-    return Agent(init=init, act=act, learn=learn)
+    def uses_lookahead(batch_size: int) -> bool:
+        """``act_ahead`` (or its default) where ``learn`` is the fused update."""
+        on = ACT_AHEAD if act_ahead is None else act_ahead
+        return on and use_fused_update(batch_size)
+
+    def values(state: DQNState, obs: jax.Array) -> jax.Array:
+        """Q(s, ·) [*batch, A] of the online net."""
+        batch_shape_of(obs, obs_shape)
+        return network.apply(state.params, obs)
+
+    def learn_ahead(
+        state: DQNState,
+        batch: Transition,
+        weights: jax.Array,
+        hp: AgentHParams,
+        next_obs: jax.Array,
+    ) -> tuple[DQNState, jax.Array, dict[str, jax.Array], jax.Array]:
+        """``learn`` and the new online net's Q(s, ·) [A] of ``next_obs`` [*obs_shape]: from
+        the fused update's sums where ``learn`` is that update, else a forward."""
+        chex.assert_rank([batch.action, batch.reward, batch.terminated, weights], 1)
+        batch_shape_of(next_obs, obs_shape)
+        if not use_fused_update(batch.action.shape[0]):
+            new_state, td_error, metrics = learn(state, batch, weights, hp)
+            return new_state, td_error, metrics, values(new_state, next_obs)
+        act_obs = flatten_obs(next_obs, len(obs_shape))
+        params, opt_state, loss, td_error, q_taken, act_sums = fused_step(
+            state, batch, weights, hp, act_obs
+        )
+        new_state, td_error, metrics = finish(state, params, opt_state, loss, td_error, q_taken)
+        return new_state, td_error, metrics, fused_dqn.q_values(params, act_sums)
+
+    lookahead = Lookahead(used=uses_lookahead, values=values, learn=learn_ahead, act=act_on_values)
+    return Agent(init=init, act=act, learn=learn, lookahead=lookahead)

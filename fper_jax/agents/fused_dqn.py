@@ -45,6 +45,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
 from fper_jax.agents.dense_rmsprop import DECAY, EPS, power_of_two, rmsprop_update
+from fper_jax.agents.networks import dueling_aggregation
 
 CHUNK = 32
 """Units of the first torso layer per step of the torso's loop (32 was the fastest of 16, 32
@@ -304,18 +305,23 @@ def _loaded(online, nu, name, grad, index):
     return name, grad, getattr(online, name)[index], getattr(nu, name)[index], index
 
 
-def _store(steps, new, new_nu, lr, interpret):
-    """RMSprop of each loaded step, after the barrier."""
+def _store(steps, new, new_nu, lr, interpret) -> list:
+    """RMSprop of each loaded step, after the barrier; returns the new weights, in order."""
     if not interpret:
         pltriton.debug_barrier()  # every thread's loads of the old values are done
+    stored = []
     for name, grad, old, moment, index in steps:
         weight, moment = rmsprop_update(grad, old, moment, lr, DECAY, EPS)
         getattr(new, name)[index] = weight
         getattr(new_nu, name)[index] = moment
+        stored.append(weight)
+    return stored
 
 
-def _torso_step(k, obs_ref, d_z2, online, nu, new, new_nu, lr, chunk, interpret):
-    """Chunk k of H1's backward and RMSprop: the old W1, b1, W2 and their ν loaded once."""
+def _torso_step(k, obs_ref, d_z2, online, nu, new, new_nu, lr, chunk, interpret, act_ref=None):
+    """Chunk k of H1's backward and RMSprop: the old W1, b1, W2 and their ν loaded once.
+    With ``act_ref`` (the next step's observation s [D]): returns the chunk's share of the
+    forward on s with its new weights, Σ_units ReLU(s W1 + b1) W2 [H2] (else None)."""
     obs_dim = obs_ref.shape[1]
     cols = pl.ds(k * chunk, chunk)
     w2 = online.w2[cols, :]
@@ -329,7 +335,14 @@ def _torso_step(k, obs_ref, d_z2, online, nu, new, new_nu, lr, chunk, interpret)
         g1 = jnp.sum(obs_ref[:, i][:, None] * d_z1, axis=0)
         steps.append(("w1", g1, first[0][i], nu.w1[i, cols], (i, cols)))
     steps.append(("b1", jnp.sum(d_z1, axis=0), first[1], nu.b1[cols], (cols,)))
-    _store(steps, new, new_nu, lr, interpret)
+    stored = _store(steps, new, new_nu, lr, interpret)
+    if act_ref is None:
+        return None
+    w2_new, *w1_new, b1_new = stored
+    z1_act = b1_new
+    for i in range(obs_dim):
+        z1_act = z1_act + act_ref[i] * w1_new[i]
+    return jnp.sum(jnp.maximum(z1_act, 0.0)[:, None] * w2_new, axis=0)
 
 
 def _head_steps(online, nu, loss: _Loss, num_actions):
@@ -360,26 +373,33 @@ def _kernel(
     kernel,
     num_actions,
     interpret,
+    ahead,
 ):
     """One run: obs_ref, next_obs_ref [B, D]; action_ref [B] int32; reward_ref, discount_ref,
     weight_ref [B]; hp_ref [2] (lr, double as 0 / 1); then the online `Layers`, the target's,
-    ν's, the new online and new ν (aliased where ``kernel.in_place``), and the outputs δ,
-    Q(s_{t-1}, a_{t-1}) [B] and the loss [1]."""
+    ν's, with ``ahead`` the next step's observation [D]; the new online and new ν (aliased where
+    ``kernel.in_place``), the outputs δ, Q(s_{t-1}, a_{t-1}) [B] and the loss [1], and with
+    ``ahead`` the new online net's h1 W2 [H2] on that observation."""
     online, target, nu = Layers(*refs[0:8]), Layers(*refs[8:16]), Layers(*refs[16:24])
-    new, new_nu = Layers(*refs[24:32]), Layers(*refs[32:40])
+    act_ref, outputs = (refs[24], refs[25:]) if ahead else (None, refs[24:])
+    new, new_nu = Layers(*outputs[0:8]), Layers(*outputs[8:16])
     chunk, lr, double = kernel.chunk, hp_ref[0], hp_ref[1] > 0
     steps = online.w1.shape[1] // chunk
     sums = _forward_sums(obs_ref, next_obs_ref, online, target, double, steps, kernel)
     batch_refs = (action_ref, reward_ref, discount_ref, weight_ref)
     loss = _td_and_loss(
-        sums, online, target, double, batch_refs, refs[40:43], kernel, huber_delta, num_actions
+        sums, online, target, double, batch_refs, outputs[16:19], kernel, huber_delta, num_actions
     )
 
-    def body(k, carry):
-        _torso_step(k, obs_ref, loss.d_z2, online, nu, new, new_nu, lr, chunk, interpret)
-        return carry
+    def body(k, act_sum):
+        share = _torso_step(
+            k, obs_ref, loss.d_z2, online, nu, new, new_nu, lr, chunk, interpret, act_ref
+        )
+        return act_sum if share is None else act_sum + share
 
-    jax.lax.fori_loop(0, steps, body, 0)
+    act_sum = jax.lax.fori_loop(0, steps, body, jnp.zeros(online.w2.shape[1], jnp.float32))
+    if ahead:
+        outputs[19][...] = act_sum
     _store(_head_steps(online, nu, loss, num_actions), new, new_nu, lr, interpret)
 
 
@@ -439,17 +459,22 @@ def _heads_kernel(
     _store(_head_steps(online, nu, loss, num_actions), new, new_nu, hp_ref[0], interpret)
 
 
-def _torso_kernel(obs_ref, d_z2_ref, hp_ref, *refs, kernel, interpret):
+def _torso_kernel(obs_ref, d_z2_ref, hp_ref, *refs, kernel, interpret, ahead):
     """``kernel.split``'s third kernel, program k of a run's H1 / C: chunk k's backward and
-    RMSprop (W1, b1, W2 of the online net, ν's; the new ones, aliased where
-    ``kernel.in_place``). The chunks' programs touch disjoint rows."""
+    RMSprop (W1, b1, W2 of the online net, ν's, with ``ahead`` the next step's observation
+    [D]; the new ones, aliased where ``kernel.in_place``, and with ``ahead`` the chunk's h1 W2
+    [H2] on that observation, at [k H2, (k + 1) H2) of an output [H1 / C * H2]). The chunks'
+    programs touch disjoint rows."""
 
     def torso(part):
         return Layers(*part, None, None, None, None, None)
 
-    online, nu, new, new_nu = (torso(refs[i : i + 3]) for i in range(0, 12, 3))
-    _torso_step(
-        pl.program_id(0),
+    act_ref, outputs = (refs[6], refs[7:]) if ahead else (None, refs[6:])
+    online, nu = torso(refs[0:3]), torso(refs[3:6])
+    new, new_nu = torso(outputs[0:3]), torso(outputs[3:6])
+    k = pl.program_id(0)
+    share = _torso_step(
+        k,
         obs_ref,
         d_z2_ref[...],
         online,
@@ -459,7 +484,11 @@ def _torso_kernel(obs_ref, d_z2_ref, hp_ref, *refs, kernel, interpret):
         hp_ref[0],
         kernel.chunk,
         interpret,
+        act_ref,
     )
+    if ahead:
+        h2 = share.shape[0]
+        outputs[6][pl.ds(k * h2, h2)] = share
 
 
 class Update(NamedTuple):
@@ -470,6 +499,7 @@ class Update(NamedTuple):
     td_error: jax.Array  # [B] δ
     q_taken: jax.Array  # [B] Q(s_{t-1}, a_{t-1})
     loss: jax.Array  # [] the IS-weighted loss
+    act_sums: jax.Array | None = None  # [P, H2] with ``act_obs``: Σ of `q_values`
 
 
 @functools.partial(jax.jit, static_argnames=("huber_delta", "kernel", "interpret"))
@@ -488,6 +518,7 @@ def update(
     huber_delta: float | None = None,
     kernel: Kernel = DEFAULT_KERNEL,
     interpret: bool | None = None,
+    act_obs: jax.Array | None = None,
 ) -> Update:
     """One learner update of a Dueling DQN run (Eq. 8, Algorithm 1 line 17 with RMSprop) in one
     kernel.
@@ -505,6 +536,10 @@ def update(
       kernel: `Kernel` (static).
       interpret: Pallas' interpreter (True) or Triton (False); None: the interpreter where
         lowered for a CPU.
+      act_obs: None, or [D] float32, the next step's observation s (flattened): the torso's
+        programs then also sum the new online net's h1 W2 on s from the new weights they
+        hold, P partial sums [H2] (P = H1 / C with ``kernel.split``, else 1), so that
+        `q_values` gives Q(s, ·) without reading the weights again.
 
     Returns:
       `Update`.
@@ -530,12 +565,14 @@ def update(
         *online,
         *target,
         *moments,
+        *(() if act_obs is None else (jnp.reshape(act_obs, (obs_dim,)).astype(jnp.float32),)),
     )
     call = functools.partial(
         _split_call if kernel.split else _call,
         huber_delta=huber_delta,
         kernel=kernel,
         num_actions=num_actions,
+        ahead=act_obs is not None,
     )
     if interpret is not None:
         outputs = call(*operands, interpret=interpret)
@@ -551,7 +588,16 @@ def update(
         td_error=outputs[16],
         q_taken=outputs[17],
         loss=outputs[18][0],
+        act_sums=(None if act_obs is None else jnp.reshape(outputs[19], (-1, online.w2.shape[1]))),
     )
+
+
+def q_values(params: Any, act_sums: jax.Array) -> jax.Array:
+    """Q(s, ·) [A] of Eq. (4) from `Update.act_sums` of s: the heads of ``params`` (the new
+    online variables) on ReLU(Σ_p act_sums[p] + b2)."""
+    p = layers(params)
+    h2 = jnp.maximum(jnp.sum(act_sums, axis=0) + p.b2, 0.0)
+    return dueling_aggregation(h2 @ p.wv[:, 0] + p.bv[0], h2 @ p.wa + p.ba)
 
 
 def _float32_like(arrays) -> list:
@@ -570,10 +616,17 @@ def _compiler_params(kernel: Kernel) -> pltriton.CompilerParams:
     return pltriton.CompilerParams(num_warps=kernel.num_warps, num_stages=kernel.num_stages)
 
 
-def _call(*operands, huber_delta, kernel, num_actions, interpret):
+def _act_sums_shape(parts: int, h2: int) -> list:
+    """With ``ahead``: the output of the torso's P partial sums [P * H2]."""
+    return [jax.ShapeDtypeStruct((parts * h2,), jnp.float32)]
+
+
+def _call(*operands, huber_delta, kernel, num_actions, interpret, ahead):
     """The ``pallas_call`` of `update`: one program, whole arrays."""
     weights_and_nu = operands[7:15] + operands[23:31]  # online, then ν: the new ones' shapes
     out_shape = _float32_like(weights_and_nu) + _td_q_loss_shapes(operands[0].shape[0])
+    if ahead:
+        out_shape += _act_sums_shape(1, operands[9].shape[1])
     aliases = {7 + i: i for i in range(8)} | {23 + i: 8 + i for i in range(8)}
     return pl.pallas_call(
         functools.partial(
@@ -582,6 +635,7 @@ def _call(*operands, huber_delta, kernel, num_actions, interpret):
             kernel=kernel,
             num_actions=num_actions,
             interpret=interpret,
+            ahead=ahead,
         ),
         out_shape=out_shape,
         input_output_aliases=aliases if kernel.in_place else {},
@@ -590,7 +644,7 @@ def _call(*operands, huber_delta, kernel, num_actions, interpret):
     )(*operands)
 
 
-def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
+def _split_call(*operands, huber_delta, kernel, num_actions, interpret, ahead):
     """`update`'s three ``pallas_call``s with ``kernel.split`` (`_call`'s operands and
     outputs): the forwards over a grid of S programs, the heads, the torso over H1 / C."""
     obs, next_obs, action, reward, discount, weight, hp = operands[:7]
@@ -635,14 +689,15 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
     td, q_taken, loss, d_z2 = heads[10:14]
 
     torso_arrays = [*online[:3], *nu[:3]]  # w1, b1, w2, then their ν
+    chunks = online.w1.shape[1] // kernel.chunk
     torso = pl.pallas_call(
-        functools.partial(_torso_kernel, kernel=kernel, interpret=interpret),
-        out_shape=_float32_like(torso_arrays),
-        grid=(online.w1.shape[1] // kernel.chunk,),
+        functools.partial(_torso_kernel, kernel=kernel, interpret=interpret, ahead=ahead),
+        out_shape=_float32_like(torso_arrays) + (_act_sums_shape(chunks, h2) if ahead else []),
+        grid=(chunks,),
         input_output_aliases={3 + i: i for i in range(6)} if kernel.in_place else {},
         interpret=interpret,
         compiler_params=params,
-    )(obs, d_z2, hp, *torso_arrays)
+    )(obs, d_z2, hp, *torso_arrays, *operands[31:])
     return (
         *torso[0:3],
         *new_heads,
@@ -651,4 +706,5 @@ def _split_call(*operands, huber_delta, kernel, num_actions, interpret):
         td,
         q_taken,
         loss,
+        *torso[6:],
     )

@@ -14,10 +14,13 @@ STEPS = 25
 UPDATES = 21  # learning starts after 5 steps, one update per step from the 5th
 
 
-def trained_agents(monkeypatch, variants, specs, torso, batch_size, run_width=0):
+def trained_agents(
+    monkeypatch, variants, specs, torso, batch_size, run_width=0, traced=None, whole=False
+):
     """[the runs' DQN states after `STEPS` steps of `loop.make_sweep`] for each dict of
     ``make_agent`` keyword arguments in ``variants``, the sweep of ``specs`` (`loop.RunSpec`)
-    at run width ``run_width``."""
+    at run width ``run_width`` with ``traced`` (default ``TracedConfig(lr=1e-3)``); with
+    ``whole`` the runs' whole `loop.TrainState`s."""
     config = TrainConfig(
         env="cartpole",
         hidden=torso,
@@ -30,12 +33,12 @@ def trained_agents(monkeypatch, variants, specs, torso, batch_size, run_width=0)
         run_width=run_width,
     )
     env = make_cartpole()
-    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3), specs)
+    keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3) if traced is None else traced, specs)
     make_agent = dueling_dqn.make_agent
     states = []
     for kwargs in variants:
         monkeypatch.setattr(loop.dueling_dqn, "make_agent", functools.partial(make_agent, **kwargs))
         init, run = loop.make_sweep(config, env=env, eval_env=env)
         final, _ = run(init(keys, hps), hps, STEPS)
-        states.append(jax.device_get(final.agent))
+        states.append(jax.device_get(final if whole else final.agent))
     return states

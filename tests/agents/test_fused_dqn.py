@@ -16,6 +16,7 @@ import pytest
 from fper_jax import loop
 from fper_jax.agents import dueling_dqn, fused_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
+from fper_jax.config import TracedConfig
 from tests.agents.sweeps import UPDATES, trained_agents
 from tests.agents.transitions import random_transitions
 
@@ -242,6 +243,89 @@ def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
     rtol = max(RTOL, 1e-4)
     assert_trees_close(fused_states.params, optax_states.params, rtol=rtol, atol=1e-6)
     assert_trees_close(fused_states.opt_state, optax_states.opt_state, rtol=rtol, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "kernel",
+    [
+        fused_dqn.Kernel(chunk=16),
+        fused_dqn.Kernel(chunk=16, split=True),
+        fused_dqn.Kernel(chunk=16, split=True, forward_programs=2),
+    ],
+    ids=["one", "split", "split2"],
+)
+def test_the_update_s_sums_on_the_next_observation_are_a_forward_of_the_new_weights(kernel):
+    """With ``act_obs`` the update's other outputs are bit-equal to those without it, and
+    `fused_dqn.q_values` of its sums is the new online net's Q(s, ·), per run under a vmap
+    (the old net's Q(s, ·) is far from it: the check can fail)."""
+    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    args = stack([update_args(seed) for seed in (3, 5)])
+    act_obs = jax.random.normal(jax.random.key(7), (2, 4))
+    update = functools.partial(fused_dqn.update, kernel=kernel)
+    with_sums = jax.jit(jax.vmap(update))(*args, act_obs=act_obs)
+    without = jax.jit(jax.vmap(update))(*args)
+    assert with_sums.act_sums.shape == (2, 1 if not kernel.split else TORSO[0] // 16, TORSO[1])
+    for a, b in zip(jax.tree.leaves(with_sums[:5]), jax.tree.leaves(without[:5]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    network = dueling_dqn.DuelingQNetwork(torso=TORSO, num_actions=3, obs_ndim=1)
+    q = jax.vmap(fused_dqn.q_values)(with_sums.params, with_sums.act_sums)
+    assert q.shape == (2, 3)
+    assert_close(q, jax.vmap(network.apply)(with_sums.params, act_obs))
+    stale = jax.vmap(network.apply)(args[0], act_obs)
+    assert float(jnp.max(jnp.abs(q - stale))) > 1e-3
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_lookahead_learn_is_learn_and_the_new_net_s_values_of_the_next_observation(fused):
+    """`Lookahead.learn` returns ``learn``'s state, δ and metrics (bit-equal) and the new
+    online net's Q(next_obs, ·), with the fused update (its sums) and without it (a forward);
+    its ``act`` on those values is ``act``'s."""
+    agent = dueling_dqn.make_agent((2, 3), 3, torso=TORSO, fused_update=fused, act_ahead=True)
+    hps = jax.tree.map(lambda x: jnp.stack([x, x]), AgentHParams.create())
+    hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
+    start = jax.vmap(lambda hp: start_state(jax.random.key(2), (2, 3), 3, hp=hp))(hps)
+    batch = batches(0, (2, 3), 3)
+    weights = jnp.ones((2, BATCH))
+    next_obs = jax.random.normal(jax.random.key(4), (2, 2, 3))
+    ahead = jax.jit(jax.vmap(agent.lookahead.learn, axis_name=AXIS))
+    state, td, info, q = ahead(start, batch, weights, hps, next_obs)
+    reference = jax.jit(jax.vmap(agent.learn, axis_name=AXIS))(start, batch, weights, hps)
+    for a, b in zip(jax.tree.leaves((state, td, info)), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert_close(q, jax.vmap(agent.lookahead.values)(state, next_obs))
+    keys = jax.random.split(jax.random.key(6), 2)
+    for explore in (True, False):
+        on_values = functools.partial(agent.lookahead.act, step=0, explore=explore)
+        on_obs = functools.partial(agent.act, step=0, explore=explore)
+        np.testing.assert_array_equal(
+            jax.vmap(lambda q, k, hp: on_values(q, k, hp=hp))(q, keys, hps),  # noqa: B023
+            jax.vmap(lambda s, o, k, hp: on_obs(s, o, k, hp=hp))(state, next_obs, keys, hps),  # noqa: B023
+        )
+
+
+def test_the_loop_acting_on_the_update_s_values_takes_the_same_steps(monkeypatch, one_or_split):
+    """With ``act_ahead`` the loop acts on Q(s_t, ·) from the fused update's sums (a forward
+    before learning starts) instead of a forward: greedy (ε = 0), after 25 steps every run's
+    state (the replay's actions included) is bit-equal to acting on a forward."""
+    specs = [loop.RunSpec("per", 1.0, 0), loop.RunSpec("fper", 0.9, 1)]
+    variants = [{"fused_update": True, "act_ahead": a} for a in (False, True)]
+    calls = []
+    q_values = fused_dqn.q_values
+    monkeypatch.setattr(fused_dqn, "q_values", lambda *a: calls.append(1) or q_values(*a))
+    greedy = TracedConfig(lr=3e-2, eps_start=0.0, eps_end=0.0)
+    on_forward, on_sums = trained_agents(
+        monkeypatch, variants, specs, TORSO, BATCH, traced=greedy, whole=True
+    )
+    assert calls  # the second sweep acted on the update's sums
+    np.testing.assert_array_equal(on_sums.agent.update_count, UPDATES)
+    leaves = [jax.tree.leaves(jax.tree.map(key_data, s)) for s in (on_sums, on_forward)]
+    for a, b in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def key_data(x):
+    """A PRNG key array's raw data (other arrays as they are), for array comparisons."""
+    return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
 
 
 def lowered_learn(kernel=None, monkeypatch=None) -> str:
