@@ -34,7 +34,7 @@ import roofline
 
 from fper_jax.agents import dueling_dqn
 from fper_jax.agents.base import AgentHParams
-from fper_jax.agents.fused_dqn import DEFAULT_KERNEL
+from fper_jax.agents.fused_dqn import DEFAULT_KERNEL, NARROW_KERNEL
 
 OBS, TORSO, ACTIONS, BATCH = 4, (512, 128), 2, 32
 AXIS = "runs"
@@ -69,7 +69,7 @@ def program(agent, steps: int):
 def measure(runs, name, fused, kernel, inputs, first, args) -> str:
     """One row: ``name``'s agent timed on ``inputs`` (batch, weights, hps); its δ and W2
     after one update kept in ``first`` (compared with the ``xla`` row's)."""
-    dueling_dqn.FUSED_UPDATE_KERNEL = kernel
+    dueling_dqn.FUSED_UPDATE_KERNEL, dueling_dqn.FUSED_UPDATE_NARROW_KERNEL = kernel, None
     agent = dueling_dqn.make_agent((OBS,), ACTIONS, torso=TORSO, fused_update=fused, axis_name=AXIS)
     hps = inputs[2]
     init = jax.vmap(lambda k, hp: agent.init(k, jnp.zeros(OBS), hp))
@@ -90,6 +90,7 @@ def measure(runs, name, fused, kernel, inputs, first, args) -> str:
         return f"| {runs} | {name} | failed: {type(error).__name__} {lines[0][:120]} | | |"
     finally:
         dueling_dqn.FUSED_UPDATE_KERNEL = DEFAULT_KERNEL
+        dueling_dqn.FUSED_UPDATE_NARROW_KERNEL = NARROW_KERNEL
     us = 1e6 / timing.rate
     gbs = traffic(runs) / (us * 1e-6) / 1e9
     diffs = ["–", "–"]

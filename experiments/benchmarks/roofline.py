@@ -218,8 +218,9 @@ def use_dqn_paths(
     backward (`dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD` False). ``fused_update``: ``auto``
     (the library's `dueling_dqn.FUSED_UPDATE_ON_GPU`), ``off``, or a `fused_dqn.Kernel` as
     `parse_update_kernel`'s ``cN/wW[/sS][/fresh][/select][/splitP]``: the whole update in
-    that kernel (one or three a run) on a GPU (`agents.fused_dqn`) at any width (``auto`` keeps
-    the library's kernel and `dueling_dqn.FUSED_UPDATE_MIN_RUNS`), before ``fused_rmsprop``;
+    that kernel (one or three a run) on a GPU (`agents.fused_dqn`) at every width (``auto``
+    keeps the library's kernels, narrow and wide, and `dueling_dqn.FUSED_UPDATE_MIN_RUNS`),
+    before ``fused_rmsprop``;
     ``flat_optimizer`` turns it off. ``act_ahead``: ``auto`` (the library's
     `dueling_dqn.ACT_AHEAD`), ``off`` or ``on``: where the update is fused, the next step's
     act from its torso kernel's sums (`agents.base.Lookahead`) instead of a forward.
@@ -228,9 +229,11 @@ def use_dqn_paths(
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
     dueling_dqn.FUSED_UPDATE_MIN_RUNS = FUSED_UPDATE_MIN_RUNS_DEFAULT if on == "auto" else 1
+    explicit = on not in ("auto", "off")
     dueling_dqn.FUSED_UPDATE_KERNEL = (
-        parse_update_kernel(on) if on not in ("auto", "off") else FUSED_UPDATE_KERNEL_DEFAULT
+        parse_update_kernel(on) if explicit else FUSED_UPDATE_KERNEL_DEFAULT
     )
+    dueling_dqn.FUSED_UPDATE_NARROW_KERNEL = None if explicit else FUSED_UPDATE_NARROW_DEFAULT
     dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
         "auto": JOINT_FORWARD_DEFAULT,
         "off": 0,
@@ -282,6 +285,7 @@ INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
 FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
 FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
 FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
+FUSED_UPDATE_NARROW_DEFAULT = dueling_dqn.FUSED_UPDATE_NARROW_KERNEL
 ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
 
 

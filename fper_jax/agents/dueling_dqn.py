@@ -8,7 +8,7 @@ online params every ``target_period`` learner updates (the paper says "from time
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import chex
@@ -88,14 +88,29 @@ SPLIT_MAX_WIDTH = 128
 FUSED_UPDATE_ON_GPU = True
 """`make_agent`'s ``fused_update`` default on a GPU, for a vmap of at least
 `FUSED_UPDATE_MIN_RUNS` runs."""
-FUSED_UPDATE_MIN_RUNS = 16
-"""The narrowest vmap of runs (per device) that ``fused_update`` defaults to on a GPU: a run's
-update is a few programs, so it pays only where runs fill the card (measured in
-experiments/benchmarks/RESULTS.md: a gain from 16 to 1,024 runs, a loss at 1, 4 and 8)."""
+FUSED_UPDATE_MIN_RUNS = 1
+"""The narrowest vmap of runs (per device; 1 without a vmap) that ``fused_update`` defaults to
+on a GPU (measured in experiments/benchmarks/RESULTS.md: a gain from 1 to 1,024 runs)."""
 FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
-"""The `fused_dqn.Kernel` of ``fused_update``."""
-ACT_AHEAD = False
-"""`make_agent`'s ``act_ahead`` default: off until measured on a GPU."""
+"""The `fused_dqn.Kernel` of ``fused_update``, wider than `FUSED_UPDATE_NARROW_RUNS`."""
+FUSED_UPDATE_NARROW_KERNEL = fused_dqn.NARROW_KERNEL
+"""The kernel at up to `FUSED_UPDATE_NARROW_RUNS` runs where it takes the network (else
+`FUSED_UPDATE_KERNEL`); None: `FUSED_UPDATE_KERNEL` at every width."""
+FUSED_UPDATE_NARROW_RUNS = 8
+"""The widest vmap (per device) of `FUSED_UPDATE_NARROW_KERNEL` (faster at 1, 4 and 8 runs;
+9 to 15 not measured)."""
+ACT_AHEAD = True
+"""`make_agent`'s ``act_ahead`` default (a gain at 1 to 1,024 runs on an H200, RESULTS.md)."""
+
+
+def fused_update_kernel(runs: int, supports: Callable[[fused_dqn.Kernel], bool]):
+    """The `fused_dqn.Kernel` of ``fused_update`` for a vmap of ``runs`` runs: the narrow
+    kernel up to `FUSED_UPDATE_NARROW_RUNS` where ``supports(kernel)``, else
+    `FUSED_UPDATE_KERNEL`."""
+    narrow = FUSED_UPDATE_NARROW_KERNEL
+    if narrow is not None and runs <= FUSED_UPDATE_NARROW_RUNS and supports(narrow):
+        return narrow
+    return FUSED_UPDATE_KERNEL
 
 
 def make_agent(
@@ -151,12 +166,13 @@ def make_agent(
         it reads anyway (`fused_layers.split_value_and_grad`), one more read of W fewer.
         None (default): `FUSED_RMSPROP_INPUT_GRAD`.
       fused_update: the whole update (forwards, δ, loss, backward, RMSprop) in Pallas kernels
-        (`fused_dqn.update` with `FUSED_UPDATE_KERNEL`; the Pallas interpreter on a CPU)
+        (`fused_dqn.update` with `fused_update_kernel`'s; the Pallas interpreter on a CPU)
         where `fused_dqn.supports` the network and batch; it takes precedence over
         ``fused_rmsprop``. Needs ``optimizer="rmsprop"``; True with a network it does not take
         raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where
-        supported and ``learn`` runs under the named vmap ``axis_name`` of at least
-        `FUSED_UPDATE_MIN_RUNS` runs. The results differ from optax's by float rounding only.
+        supported and ``learn`` runs on at least `FUSED_UPDATE_MIN_RUNS` runs (the named
+        vmap ``axis_name``'s width, or 1). The results differ from optax's by float rounding
+        only.
       act_ahead: where ``learn`` is the fused update, the agent's `Lookahead` tells the loop
         to use it: the torso's kernel also sums the next step's forward on s_t from the new
         weights it holds (`fused_dqn.update`'s ``act_obs``), so the next ``act`` reads no
@@ -212,18 +228,28 @@ def make_agent(
             if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_KERNEL)
         }
 
+    def runs() -> int:
+        """The width of the vmap over runs ``learn`` is traced in (1 without one)."""
+        return 1 if axis_name is None else jax.lax.axis_size(axis_name)
+
+    def update_kernel(batch_size: int) -> fused_dqn.Kernel:
+        """``fused_update``'s kernel at this width (`fused_update_kernel`)."""
+        obs_dim = math.prod(obs_shape)
+        return fused_update_kernel(
+            runs(), lambda k: fused_dqn.supports(obs_dim, torso, num_actions, batch_size, k)
+        )
+
     def use_fused_update(batch_size: int) -> bool:
         """Whether ``learn`` is `fused_dqn.update` (``fused_update`` or its default)."""
-        supported = fused_dqn.supports(
-            math.prod(obs_shape), torso, num_actions, batch_size, FUSED_UPDATE_KERNEL
-        )
+        kernel = update_kernel(batch_size)
+        supported = fused_dqn.supports(math.prod(obs_shape), torso, num_actions, batch_size, kernel)
         if fused_update is None:
             on_gpu = optimizer == "rmsprop" and jax.default_backend() == "gpu"
-            wide = axis_name is not None and jax.lax.axis_size(axis_name) >= FUSED_UPDATE_MIN_RUNS
+            wide = runs() >= FUSED_UPDATE_MIN_RUNS
             return FUSED_UPDATE_ON_GPU and on_gpu and supported and wide
         if fused_update and not supported:
             raise ValueError(
-                f"fused_update takes {fused_dqn.requirements(FUSED_UPDATE_KERNEL)}; got torso "
+                f"fused_update takes {fused_dqn.requirements(kernel)}; got torso "
                 f"{torso}, batch {batch_size}, observation {obs_shape}, {num_actions} actions"
             )
         return fused_update
@@ -249,7 +275,7 @@ def make_agent(
             hp.lr,
             hp.double,
             huber_delta=huber_delta,
-            kernel=FUSED_UPDATE_KERNEL,
+            kernel=update_kernel(batch.action.shape[0]),
             act_obs=act_obs,
         )
         opt_state = fused_layers.stepped_state(state.opt_state, hp.lr, out.nu)

@@ -23,10 +23,10 @@ target's once, ν once, and writes the weights and ν once; the small first laye
 are read again where used (from cache). The backward loads every old weight and ν of a chunk
 before a barrier and stores the new ones after it, so the in-place writes never race a read.
 
-``Kernel(split=True)`` (`DEFAULT_KERNEL`) makes it three kernels a run, with more programs:
-the forwards over S programs (each summing over H1 / S units), the heads, δ and loss (one
-program, which writes dL/dz2 [B, H2]), and step 3's torso part over H1 / C programs, one per
-chunk (a chunk's backward and RMSprop need only its own rows, given dL/dz2).
+``Kernel(split=True)`` (`DEFAULT_KERNEL`, `NARROW_KERNEL`) makes it three kernels a run, with
+more programs: the forwards over S programs (each summing over H1 / S units), the heads, δ
+and loss (one program, which writes dL/dz2 [B, H2]), and step 3's torso part over H1 / C
+programs, one per chunk (a chunk's backward and RMSprop need only its own rows, given dL/dz2).
 
 The products round apart from XLA's (Triton's dot may use TF32, as XLA's may; sums go in
 another order), so results equal optax's within float rounding. In Pallas' interpreter (the
@@ -102,9 +102,13 @@ class Kernel:
             )
 
 
-DEFAULT_KERNEL = Kernel(split=True)
-"""`update`'s kernel: split in three, one forward program a run. It ran faster than the one
-kernel (``Kernel()``) at 1 and 1,024 runs (experiments/benchmarks/RESULTS.md)."""
+DEFAULT_KERNEL = Kernel(split=True, num_stages=3)
+"""`update`'s kernel: split in three, one forward program a run, its loop over the chunks
+pipelined in three stages. Of the kernels measured at 16 and 1,024 runs, the fastest
+(experiments/benchmarks/RESULTS.md)."""
+NARROW_KERNEL = Kernel(split=True, num_stages=3, forward_programs=4)
+"""The kernel for few runs: `DEFAULT_KERNEL` with the forwards over four programs a run, a
+shorter chain where runs do not fill the card (the fastest measured at 1 to 8 runs)."""
 
 
 class Layers(NamedTuple):

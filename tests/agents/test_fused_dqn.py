@@ -36,10 +36,24 @@ def float32_products():
         yield
 
 
-@pytest.fixture(params=[fused_dqn.Kernel(), fused_dqn.Kernel(split=True)], ids=["one", "split"])
+def use_kernel(monkeypatch, kernel):
+    """The agent's ``fused_update`` in ``kernel`` at every width (no narrow kernel)."""
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", None)
+
+
+@pytest.fixture(
+    params=[
+        fused_dqn.Kernel(),
+        fused_dqn.DEFAULT_KERNEL,
+        dataclasses.replace(fused_dqn.NARROW_KERNEL, chunk=16),  # four chunks of TORSO's 64
+    ],
+    ids=["one", "split", "narrow"],
+)
 def one_or_split(request, monkeypatch):
-    """The agent's ``fused_update`` as one kernel, then split in three (one forward program)."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", request.param)
+    """The agent's ``fused_update`` as one kernel, split in three (the default: one forward
+    program), and split with four forward programs (the narrow default's)."""
+    use_kernel(monkeypatch, request.param)
 
 
 def assert_close(actual, desired, rtol=RTOL, atol=1e-7):
@@ -60,7 +74,7 @@ def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=
     """(optax agent, fused agent, their start, the runs' hps): two runs under a named vmap from
     the same `start_state`, the second Double DQN with its own learning rate and discount."""
     if kernel is not None:
-        monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
+        use_kernel(monkeypatch, kernel)
     make = functools.partial(
         dueling_dqn.make_agent,
         obs_shape,
@@ -328,17 +342,17 @@ def key_data(x):
     return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
 
 
-def lowered_learn(kernel=None, monkeypatch=None) -> str:
-    """The paper's network's vmapped learn (3 runs, batch 32) lowered for a GPU, with
+def lowered_learn(kernel=None, monkeypatch=None, runs=3) -> str:
+    """The paper's network's vmapped learn (``runs`` runs, batch 32) lowered for a GPU, with
     ``kernel`` (set through ``monkeypatch``) or the agent's default."""
     if kernel is not None:
-        monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
+        use_kernel(monkeypatch, kernel)
     agent = dueling_dqn.make_agent((4,), 2, fused_update=True, axis_name=AXIS)
     hp = AgentHParams.create()
     state = agent.init(jax.random.key(0), jnp.zeros(4), hp)
-    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
+    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * runs), tree)  # noqa: E731
     batch = random_transitions(jax.random.key(1), 32, (4,), num_actions=2)
-    args = stack(state), stack(batch), jnp.ones((3, 32)), stack(hp)
+    args = stack(state), stack(batch), jnp.ones((runs, 32)), stack(hp)
     learn = jax.jit(jax.vmap(agent.learn, axis_name=AXIS))
     return learn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
 
@@ -362,6 +376,36 @@ def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_p
     assert aliases == [str(i) for i in (*range(8, 13), *range(18, 23), *range(3, 9))]
 
 
+def grids(text: str) -> list[tuple[int, int]]:
+    """(grid_x, grid_y) of each Triton call of a lowered program, and its pipelining stages."""
+    found = re.findall(r"grid_x = (\d+) : i32, grid_y = (\d+)", text)
+    return [(int(x), int(y)) for x, y in found], re.findall(r"num_stages = (\d+)", text)
+
+
+def test_the_default_kernel_is_the_narrow_one_up_to_eight_runs_and_the_wide_one_above():
+    """Lowered for a GPU, the forwards run on four programs a run at 3 and 8 runs (the narrow
+    kernel) and one at 9 and 16 (the wide one); heads one a run, torso sixteen chunks; every
+    call pipelined in three stages."""
+    for runs, forward_programs in ((3, 4), (8, 4), (9, 1), (16, 1)):
+        calls, stages = grids(lowered_learn(runs=runs))
+        assert calls == [(forward_programs, runs), (runs, 1), (512 // 32, runs)], runs
+        assert stages == ["3"] * 3
+
+
+def test_the_narrow_kernel_gives_way_where_it_does_not_take_the_network(monkeypatch):
+    """`dueling_dqn.fused_update_kernel`: the narrow kernel up to `FUSED_UPDATE_NARROW_RUNS`
+    where it takes the network, else the wide one; None turns it off."""
+    pick = dueling_dqn.fused_update_kernel
+    narrow, wide = fused_dqn.NARROW_KERNEL, fused_dqn.DEFAULT_KERNEL
+    assert [pick(r, lambda k: True) for r in (1, 8, 9)] == [narrow, narrow, wide]
+    assert pick(1, lambda k: k != narrow) == wide
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", None)
+    assert pick(1, lambda k: True) == wide
+    # TORSO's two chunks of 32 cannot feed four forward programs: the agent takes the wide one
+    agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
+    assert uses_the_kernel(agent, runs=2)
+
+
 @pytest.mark.parametrize("split", [False, True])
 def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monkeypatch, split):
     """The update in place equals the fresh one (no aliases) bit for bit, compiled: on a GPU
@@ -379,7 +423,7 @@ def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monk
     batch = batches(0, (4,), 2)
     weights = jnp.ones((2, BATCH))
     in_place = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", fresh_kernel)
+    use_kernel(monkeypatch, fresh_kernel)
     fresh_agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
     fresh = jax.jit(jax.vmap(fresh_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
     for a, b in zip(jax.tree.leaves(in_place), jax.tree.leaves(fresh), strict=True):
