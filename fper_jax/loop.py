@@ -308,7 +308,9 @@ def make_train_parts(
         return jnp.mean(returns)
 
     def train_steps(ts: TrainState, hp: HParams, clock: jax.Array, n_steps: int):
-        """``n_steps`` training steps: ((ts, clock), per-step outputs, each [n_steps])."""
+        """``n_steps`` training steps: ((ts, clock), per-step outputs, each [n_steps]). With
+        the agent's `Lookahead` (`uses_lookahead`) each step acts on the values the previous
+        step's ``learn`` gave for its observation (the first on a forward)."""
 
         def step(carry, _):
             ts, clock, values = carry

@@ -118,6 +118,9 @@ class Lookahead:
       values)``: ``Agent.learn`` and the new state's values of ``next_obs`` [*obs_shape].
     - ``act(values, key, step, hp, explore) -> action``: ``Agent.act`` from the values of its
       observation.
+
+    The values are not part of the training state: each call of the loop's steps starts from a
+    forward (``values``), which may round apart from ``learn``'s.
     """
 
     used: Callable[[int], bool]
