@@ -161,6 +161,7 @@ def uses_the_kernel(agent) -> bool:
 def test_default_follows_the_gpu_switch(monkeypatch, backend, on_gpu, optimizer, expected):
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_ON_GPU", on_gpu)
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", False)  # it would take precedence
     agent = dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, optimizer=optimizer)
     assert uses_the_kernel(agent) == expected
 
