@@ -4,10 +4,12 @@ import dataclasses
 import re
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fper_jax import loop, presets, sharding
+from fper_jax.agents.base import Lookahead
 from fper_jax.config import TracedConfig
 from fper_jax.hparams import make_run_hparams
 
@@ -214,3 +216,60 @@ def test_compiler_options_leave_out_an_option_this_xla_does_not_know(monkeypatch
         sharding.compiler_options.cache_clear()
     assert "xla_no_such_option" not in known
     assert known["xla_cpu_copy_insertion_use_region_analysis"] is True
+
+
+def obs_parity(obs, key, step, hp, explore):
+    """A fixed policy of the observation's bits (its int32 words' sum, mod 2; obs [*batch, D]):
+    a different observation gives another action about half the time."""
+    words = jax.lax.bitcast_convert_type(obs, jnp.int32)
+    return (jnp.sum(words, axis=-1) % 2).astype(jnp.int32)
+
+
+def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monkeypatch):
+    """An agent whose `Lookahead` values are the observation ``learn`` is given, acting on
+    their bits, against the same policy on ``ts.obs``: bit-equal runs over steps with episode
+    ends (so the values must be of the reset observation, not the final one) and before
+    learning starts (the forward's branch)."""
+    config = dataclasses.replace(
+        TINY, hidden=(16,), total_steps=80, eval_every=80, learning_starts=20, capacity=100
+    )
+    make_agent = loop.make_agent
+
+    def on_obs(config, spec, axis_name=None):
+        agent = make_agent(config, spec, axis_name)
+        return dataclasses.replace(
+            agent,
+            act=lambda state, obs, key, step, hp, explore: obs_parity(obs, key, step, hp, explore),
+            lookahead=None,
+        )
+
+    def ahead(config, spec, axis_name=None):
+        agent = make_agent(config, spec, axis_name)
+        lookahead = Lookahead(
+            used=lambda batch_size: True,
+            values=lambda state, obs: obs,
+            learn=lambda state, batch, weights, hp, obs: (
+                *agent.learn(state, batch, weights, hp),
+                obs,
+            ),
+            act=obs_parity,
+        )
+        return dataclasses.replace(agent, lookahead=lookahead)
+
+    specs = [loop.RunSpec("fper", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    finals = []
+    for make in (on_obs, ahead):
+        monkeypatch.setattr(loop, "make_agent", make)
+        init, run = loop.make_sweep(config)
+        finals.append(jax.device_get(run(init(keys, hps), hps, config.total_steps)[0]))
+    reference, carried = finals
+    assert int(np.sum(reference.replay.items.terminated)) >= 4  # episode ends in both runs
+    leaves = [jax.tree.leaves(jax.tree.map(key_data, s)) for s in (reference, carried)]
+    for a, b in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def key_data(x):
+    """A PRNG key array's raw data (other arrays as they are)."""
+    return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x

@@ -379,7 +379,8 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         help="DQN whole update in Pallas kernels (agents.fused_dqn) on a GPU: auto "
         "(the library's default), off, or its kernel cN/wW[/sS][/fresh][/select][/splitP] "
         "(chunk N of the first layer, W warps, S pipelining stages, fresh: not in place, "
-        "select: no branch, splitP: three kernels with P forward programs a run)",
+        "select: no branch, splitP: three kernels with P forward programs a run; without /sS "
+        "one stage, where the library's kernels have three)",
     )
     parser.add_argument(
         "--act-ahead",
@@ -727,7 +728,7 @@ SETTINGS = {  # label: (target copy, online forward on s_t)
 def analyse_width(
     runs: int,
     chunk: int,
-    paths: tuple[str, str, bool, str, str, str, str, str],
+    paths: tuple[str, str, bool, str, str, str, str, str, str],
     hlo_dir: str | None = None,
     replay_kernels: str = "jax",
 ) -> dict[str, Any]:

@@ -110,8 +110,9 @@ class Lookahead:
     parameters it has just written, so that the next ``act`` needs no forward pass (the
     training loop carries the values from one step to the next).
 
-    - ``used(batch_size) -> bool``: whether the loop should, for a batch of that size, where
-      ``learn`` is traced (inside the vmap over runs): where it saves a read of the weights.
+    - ``used(batch_size) -> bool``: whether the loop should use the lookahead for batches of
+      that size: where ``learn``'s update can give the values without another read of the
+      weights. Called where ``learn`` is traced (inside the vmap over runs).
     - ``values(agent_state, obs) -> values``: the values of ``obs`` [*obs_shape] (a forward),
       where no update ran.
     - ``learn(agent_state, batch, weights, hp, next_obs) -> (agent_state, td_error, metrics,

@@ -86,8 +86,8 @@ FUSED_RMSPROP_INPUT_GRAD = False
 SPLIT_MAX_WIDTH = 128
 """The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
 FUSED_UPDATE_ON_GPU = True
-"""`make_agent`'s ``fused_update`` default on a GPU, for a vmap of at least
-`FUSED_UPDATE_MIN_RUNS` runs."""
+"""`make_agent`'s ``fused_update`` default on a GPU, for at least `FUSED_UPDATE_MIN_RUNS` runs
+(the named vmap's width; 1 without one)."""
 FUSED_UPDATE_MIN_RUNS = 1
 """The narrowest vmap of runs (per device; 1 without a vmap) that ``fused_update`` defaults to
 on a GPU (measured in experiments/benchmarks/RESULTS.md: a gain from 1 to 1,024 runs)."""
@@ -95,7 +95,8 @@ FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
 """The `fused_dqn.Kernel` of ``fused_update``, wider than `FUSED_UPDATE_NARROW_RUNS`."""
 FUSED_UPDATE_NARROW_KERNEL = fused_dqn.NARROW_KERNEL
 """The kernel at up to `FUSED_UPDATE_NARROW_RUNS` runs where it takes the network (else
-`FUSED_UPDATE_KERNEL`); None: `FUSED_UPDATE_KERNEL` at every width."""
+`FUSED_UPDATE_KERNEL`); None: `FUSED_UPDATE_KERNEL` at every width. A vmap without a name
+counts as one run."""
 FUSED_UPDATE_NARROW_RUNS = 8
 """The widest vmap (per device) of `FUSED_UPDATE_NARROW_KERNEL` (faster at 1, 4 and 8 runs;
 9 to 15 not measured)."""
@@ -103,7 +104,9 @@ ACT_AHEAD = True
 """`make_agent`'s ``act_ahead`` default (a gain at 1 to 1,024 runs on an H200, RESULTS.md)."""
 
 
-def fused_update_kernel(runs: int, supports: Callable[[fused_dqn.Kernel], bool]):
+def fused_update_kernel(
+    runs: int, supports: Callable[[fused_dqn.Kernel], bool]
+) -> fused_dqn.Kernel:
     """The `fused_dqn.Kernel` of ``fused_update`` for a vmap of ``runs`` runs: the narrow
     kernel up to `FUSED_UPDATE_NARROW_RUNS` where ``supports(kernel)``, else
     `FUSED_UPDATE_KERNEL`."""

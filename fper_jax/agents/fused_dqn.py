@@ -401,7 +401,8 @@ def _kernel(
         )
         return act_sum if share is None else act_sum + share
 
-    act_sum = jax.lax.fori_loop(0, steps, body, jnp.zeros(online.w2.shape[1], jnp.float32))
+    start = jnp.zeros(online.w2.shape[1], jnp.float32) if ahead else 0
+    act_sum = jax.lax.fori_loop(0, steps, body, start)
     if ahead:
         outputs[19][...] = act_sum
     _store(_head_steps(online, nu, loss, num_actions), new, new_nu, lr, interpret)
@@ -503,7 +504,7 @@ class Update(NamedTuple):
     td_error: jax.Array  # [B] δ
     q_taken: jax.Array  # [B] Q(s_{t-1}, a_{t-1})
     loss: jax.Array  # [] the IS-weighted loss
-    act_sums: jax.Array | None = None  # [P, H2] with ``act_obs``: Σ of `q_values`
+    act_sums: jax.Array | None = None  # [P, H2] with ``act_obs``: partial sums `q_values` adds
 
 
 @functools.partial(jax.jit, static_argnames=("huber_delta", "kernel", "interpret"))

@@ -291,9 +291,10 @@ def test_the_update_s_sums_on_the_next_observation_are_a_forward_of_the_new_weig
 
 @pytest.mark.parametrize("fused", [True, False])
 def test_lookahead_learn_is_learn_and_the_new_net_s_values_of_the_next_observation(fused):
-    """`Lookahead.learn` returns ``learn``'s state, δ and metrics (bit-equal) and the new
-    online net's Q(next_obs, ·), with the fused update (its sums) and without it (a forward);
-    its ``act`` on those values is ``act``'s."""
+    """`Lookahead.learn` returns ``learn``'s state, δ and metrics (bit-equal), with the fused
+    update and without it; with it, its values are the new online net's Q(next_obs, ·) from
+    the update's sums (without it they are that forward itself); its ``act`` on those values
+    is ``act``'s."""
     agent = dueling_dqn.make_agent((2, 3), 3, torso=TORSO, fused_update=fused, act_ahead=True)
     hps = jax.tree.map(lambda x: jnp.stack([x, x]), AgentHParams.create())
     hps = hps.replace(lr=jnp.asarray([1e-3, 3e-3]), double=jnp.asarray([False, True]))
@@ -342,12 +343,12 @@ def key_data(x):
     return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
 
 
-def lowered_learn(kernel=None, monkeypatch=None, runs=3) -> str:
-    """The paper's network's vmapped learn (``runs`` runs, batch 32) lowered for a GPU, with
-    ``kernel`` (set through ``monkeypatch``) or the agent's default."""
+def lowered_learn(kernel=None, monkeypatch=None, runs=3, torso=(512, 128)) -> str:
+    """The vmapped learn (``runs`` runs, batch 32; the paper's network by default) lowered for
+    a GPU, with ``kernel`` (set through ``monkeypatch``) or the agent's default."""
     if kernel is not None:
         use_kernel(monkeypatch, kernel)
-    agent = dueling_dqn.make_agent((4,), 2, fused_update=True, axis_name=AXIS)
+    agent = dueling_dqn.make_agent((4,), 2, torso=torso, fused_update=True, axis_name=AXIS)
     hp = AgentHParams.create()
     state = agent.init(jax.random.key(0), jnp.zeros(4), hp)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * runs), tree)  # noqa: E731
@@ -376,7 +377,7 @@ def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_p
     assert aliases == [str(i) for i in (*range(8, 13), *range(18, 23), *range(3, 9))]
 
 
-def grids(text: str) -> list[tuple[int, int]]:
+def grids(text: str) -> tuple[list[tuple[int, int]], list[str]]:
     """(grid_x, grid_y) of each Triton call of a lowered program, and its pipelining stages."""
     found = re.findall(r"grid_x = (\d+) : i32, grid_y = (\d+)", text)
     return [(int(x), int(y)) for x, y in found], re.findall(r"num_stages = (\d+)", text)
@@ -402,8 +403,24 @@ def test_the_narrow_kernel_gives_way_where_it_does_not_take_the_network(monkeypa
     monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", None)
     assert pick(1, lambda k: True) == wide
     # TORSO's two chunks of 32 cannot feed four forward programs: the agent takes the wide one
-    agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
-    assert uses_the_kernel(agent, runs=2)
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", narrow)
+    calls, _ = grids(lowered_learn(runs=2, torso=TORSO))
+    assert calls == [(1, 2), (2, 1), (TORSO[0] // 32, 2)]
+
+
+@pytest.mark.parametrize(
+    "fused_update, act_ahead, used",
+    [(None, None, False), (True, None, True), (True, False, False), (False, True, False)],
+)
+def test_the_lookahead_is_used_where_the_update_is_fused_and_act_ahead_is_on(
+    fused_update, act_ahead, used
+):
+    """`Lookahead.used`: on a CPU the update's default is XLA's (not used); a fused update
+    uses it unless ``act_ahead`` is False; an XLA update never (no sums to act on)."""
+    agent = dueling_dqn.make_agent(
+        (4,), 2, torso=TORSO, fused_update=fused_update, act_ahead=act_ahead
+    )
+    assert agent.lookahead.used(BATCH) is used
 
 
 @pytest.mark.parametrize("split", [False, True])
