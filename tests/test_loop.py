@@ -12,6 +12,7 @@ from fper_jax import loop, presets, sharding
 from fper_jax.agents.base import Lookahead
 from fper_jax.config import TracedConfig
 from fper_jax.hparams import make_run_hparams
+from tests.agents.sweeps import assert_states_equal
 
 TINY = dataclasses.replace(
     presets.CARTPOLE.config,
@@ -265,11 +266,4 @@ def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monk
         finals.append(jax.device_get(run(init(keys, hps), hps, config.total_steps)[0]))
     reference, carried = finals
     assert int(np.sum(reference.replay.items.terminated)) >= 4  # episode ends in both runs
-    leaves = [jax.tree.leaves(jax.tree.map(key_data, s)) for s in (reference, carried)]
-    for a, b in zip(*leaves, strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
-def key_data(x):
-    """A PRNG key array's raw data (other arrays as they are)."""
-    return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    assert_states_equal(reference, carried)

@@ -303,8 +303,7 @@ def make_agent(
         hp: AgentHParams,
         explore: bool,
     ) -> jax.Array:
-        batch_shape_of(obs, obs_shape)
-        return act_on_values(network.apply(state.params, obs), key, step, hp, explore)
+        return act_on_values(values(state, obs), key, step, hp, explore)
 
     def act_on_values(
         q: jax.Array, key: jax.Array, step: jax.Array, hp: AgentHParams, explore: bool

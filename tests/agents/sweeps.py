@@ -4,6 +4,8 @@
 import functools
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from fper_jax import loop
 from fper_jax.agents import dueling_dqn
@@ -42,3 +44,14 @@ def trained_agents(
         final, _ = run(init(keys, hps), hps, STEPS)
         states.append(jax.device_get(final if whole else final.agent))
     return states
+
+
+def assert_states_equal(a, b):
+    """Two pytrees (training states) bit for bit; PRNG keys compared by their data."""
+
+    def key_data(x):
+        return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+    leaves = [jax.tree.leaves(jax.tree.map(key_data, tree)) for tree in (a, b)]
+    for x, y in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(x, y)

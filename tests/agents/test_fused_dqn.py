@@ -17,7 +17,7 @@ from fper_jax import loop
 from fper_jax.agents import dueling_dqn, fused_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
 from fper_jax.config import TracedConfig
-from tests.agents.sweeps import UPDATES, trained_agents
+from tests.agents.sweeps import UPDATES, assert_states_equal, trained_agents
 from tests.agents.transitions import random_transitions
 
 BATCH = 16
@@ -333,14 +333,7 @@ def test_the_loop_acting_on_the_update_s_values_takes_the_same_steps(monkeypatch
     )
     assert calls  # the second sweep acted on the update's sums
     np.testing.assert_array_equal(on_sums.agent.update_count, UPDATES)
-    leaves = [jax.tree.leaves(jax.tree.map(key_data, s)) for s in (on_sums, on_forward)]
-    for a, b in zip(*leaves, strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
-def key_data(x):
-    """A PRNG key array's raw data (other arrays as they are), for array comparisons."""
-    return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    assert_states_equal(on_sums, on_forward)
 
 
 def lowered_learn(kernel=None, monkeypatch=None, runs=3, torso=(512, 128)) -> str:
