@@ -7,7 +7,8 @@ small XLA kernels each (the cursor, size and slot; packing the entries; the prob
 weights; the item gathers; the running maxima; the pointer read); at one run on a GPU each is a
 launch of about the cost of its work. Here one program takes the entries (an update's slots and
 TD errors, an add's transition or a sample's random draws, with the buffer's scalars, packed as
-int32 columns: one XLA fusion) and does it all.
+int32 columns: one XLA fusion; `add_and_sample` packs its draws and transition in one array)
+and does it all.
 
 `add_item`: the slot (the cursor, or the pointer once full with the lifetime pointer on), the
 transition's leaves, count 0, the insertion stamp, the running maxima as priority and |delta|,
@@ -234,7 +235,7 @@ def _add_kernel(*refs, **statics):
     outputs: the slot arrays, and cursor, size, newest, added and pointer, [1] int32 each.
     ``statics``: `_add_statics`."""
     arrays = BOOKKEEPING + len(statics["widths"])
-    counters = _add(refs[arrays], refs[arrays + 1 : 2 * arrays + 1], **statics)
+    counters = _add(refs[arrays], slice(None), 0, refs[arrays + 1 : 2 * arrays + 1], **statics)
     _store_scalars(refs[2 * arrays + 1 :], counters)
 
 
@@ -256,10 +257,22 @@ def _add_statics(tree_layout: TreeLayout, widths: tuple[int, ...], interpret: bo
 
 
 def _add(
-    entries_ref, slot_refs, *, offsets, depth, branching, interpret, largest_mass, capacity, widths
+    entries_ref,
+    rows,
+    first,
+    slot_refs,
+    *,
+    offsets,
+    depth,
+    branching,
+    interpret,
+    largest_mass,
+    capacity,
+    widths,
 ):
-    """The add's body, inside a kernel: writes the transition of ``entries_ref`` (`_add_kernel`)
-    into the slot arrays' refs ``slot_refs`` (tree, priority, td_abs, count, inserted, leaves).
+    """The add's body, inside a kernel: writes the transition of ``entries_ref`` (`_add_kernel`'s
+    two rows ``rows`` of its columns from ``first`` on) into the slot arrays' refs ``slot_refs``
+    (tree, priority, td_abs, count, inserted, leaves).
 
     Returns:
       The new cursor, size, newest slot, add count and pointer, [] int32 each.
@@ -267,17 +280,20 @@ def _add(
     tree_ref, *array_refs = slot_refs
 
     def scalar(column):
-        return entries_ref[0, column]
+        return entries_ref[0, first + column]
+
+    def entries(column):  # [2]: the transition, then padding
+        return entries_ref[rows, first + column]
 
     cursor, size, added = scalar(ADD_CURSOR), scalar(ADD_SIZE), scalar(ADD_ADDED)
     at_pointer = (size == capacity) & (scalar(ADD_LIFETIME_POINTER) != 0)
     slot = jnp.where(at_pointer, scalar(ADD_POINTER), cursor)
-    write = entries_ref[:, ADD_WRITE] != 0
+    write = entries(ADD_WRITE) != 0
     index = jnp.broadcast_to(slot, write.shape)  # [2]: the padding row has it too, unwritten
-    priority = _as_float(entries_ref[:, ADD_MAX_PRIORITY])
-    td_abs = _as_float(entries_ref[:, ADD_MAX_TD_ABS])
-    scaled = jnp.clip(priority ** _as_float(entries_ref[:, ADD_ALPHA]), MIN_MASS, largest_mass)
-    key = jnp.where(entries_ref[:, ADD_BY_PRIORITY] != 0, priority, td_abs)
+    priority = _as_float(entries(ADD_MAX_PRIORITY))
+    td_abs = _as_float(entries(ADD_MAX_TD_ABS))
+    scaled = jnp.clip(priority ** _as_float(entries(ADD_ALPHA)), MIN_MASS, largest_mass)
+    key = jnp.where(entries(ADD_BY_PRIORITY) != 0, priority, td_abs)
     columns = [
         [_as_bits(priority)],
         [_as_bits(td_abs)],
@@ -286,7 +302,7 @@ def _add(
     ]
     column = ADD_COLUMNS
     for width in widths:
-        columns.append([entries_ref[:, column + position] for position in range(width)])
+        columns.append([entries(column + position) for position in range(width)])
         column += width
     _, root = write_slots(
         tree_ref,
@@ -311,8 +327,9 @@ def _add(
     )
 
 
-def _add_entries(leaves, rows, settings, counters) -> jax.Array:
-    """`_add_kernel`'s entries [2, ADD_COLUMNS + sum(widths)] int32 (`add_item`'s arguments)."""
+def _add_entries(leaves, rows, settings, counters, padded: int = 2) -> jax.Array:
+    """`_add_kernel`'s entries [padded, ADD_COLUMNS + sum(widths)] int32 (`add_item`'s
+    arguments; row 0 the transition, the rest padding)."""
     lifetime_pointer, max_priority, max_td_abs, alpha, by_priority = settings
     cursor, size, pointer, added = counters
     columns = [
@@ -328,7 +345,7 @@ def _add_entries(leaves, rows, settings, counters) -> jax.Array:
         (by_priority, jnp.bool_),
         *((row, leaf.dtype) for row, leaf in zip(rows, leaves, strict=True)),
     ]
-    return jnp.pad(entry_columns(1, columns), ((0, 1), (0, 0)))
+    return jnp.pad(entry_columns(1, columns), ((0, padded - 1), (0, 0)))
 
 
 def _add_slot_arrays(arrays, leaves) -> tuple[tuple[int, ...], list[jax.Array]]:
@@ -574,18 +591,19 @@ def _sample_results(outputs, leaves, batch: int):
 
 
 def _add_sample_kernel(*refs, leaf_offset, batch, **statics):
-    """refs: `_add_kernel`'s inputs, then the draws [B_padded, DRAW_COLUMNS] int32; then
-    `_add_kernel`'s outputs, then `_sample_kernel`'s (one program: B_padded <= WALK_BLOCK).
-    ``statics``: `_add_statics`."""
+    """refs: `_add_kernel`'s slot arrays, then the draws and entries [B_padded, DRAW_COLUMNS +
+    ADD_COLUMNS + sum(widths)] int32 (the draws' columns, then the add's: its rows 0 and 1 the
+    add's entries); then `_add_kernel`'s outputs, then `_sample_kernel`'s (one program:
+    B_padded <= WALK_BLOCK). ``statics``: `_add_statics`."""
     arrays = BOOKKEEPING + len(statics["widths"])
-    entries_ref, draws_ref = refs[arrays], refs[arrays + 1]
-    slot_refs = refs[arrays + 2 : 2 * arrays + 2]
-    counters = _add(entries_ref, slot_refs, **statics)
-    _store_scalars(refs[2 * arrays + 2 : 2 * arrays + 7], counters)
+    draws_ref = refs[arrays]
+    slot_refs = refs[arrays + 1 : 2 * arrays + 1]
+    counters = _add(draws_ref, pl.ds(0, 2), DRAW_COLUMNS, slot_refs, **statics)
+    _store_scalars(refs[2 * arrays + 1 : 2 * arrays + 6], counters)
     if not statics["interpret"]:
         pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
     _, size, newest, _, _ = counters
-    sample_outputs = refs[2 * arrays + 7 :]
+    sample_outputs = refs[2 * arrays + 6 :]
     _sample(
         slot_refs[0],
         slot_refs[BOOKKEEPING:],
@@ -634,9 +652,14 @@ def add_and_sample(
     if padded > WALK_BLOCK:
         raise ValueError(f"add_and_sample takes at most {WALK_BLOCK} draws, got {batch}")
     prioritized, combined, beta = sample_settings
-    entries = _add_entries(leaves, rows, settings, counters)
-    # newest and size: the add's, inside the kernel
-    draws = _draws(offset, uniform, (prioritized, combined, 0, 0, beta), padded)
+    # newest and size: the add's, inside the kernel; one input, so XLA packs it in one kernel
+    draws = jnp.concatenate(
+        [
+            _draws(offset, uniform, (prioritized, combined, 0, 0, beta), padded),
+            _add_entries(leaves, rows, settings, counters, padded),
+        ],
+        axis=1,
+    )
     widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(
         _add_sample_kernel,
@@ -652,6 +675,6 @@ def add_and_sample(
         input_output_aliases={i: i for i in range(len(slot_arrays))},
         interpret=interpret,
         compiler_params=_TRITON,
-    )(*slot_arrays, entries, draws)
+    )(*slot_arrays, draws)
     n = len(slot_arrays) + 5
     return (*_add_results(outputs[:n], leaves), _sample_results(outputs[n:], leaves, batch))

@@ -402,14 +402,22 @@ def test_the_narrow_kernel_gives_way_where_it_does_not_take_the_network(monkeypa
 
 
 @pytest.mark.parametrize(
-    "fused_update, act_ahead, used",
-    [(None, None, False), (True, None, True), (True, False, False), (False, True, False)],
+    "backend, fused_update, act_ahead, used",
+    [
+        ("cpu", None, None, False),
+        ("gpu", None, None, True),
+        ("cpu", True, None, True),
+        ("cpu", True, False, False),
+        ("gpu", False, True, False),
+    ],
 )
 def test_the_lookahead_is_used_where_the_update_is_fused_and_act_ahead_is_on(
-    fused_update, act_ahead, used
+    monkeypatch, backend, fused_update, act_ahead, used
 ):
-    """`Lookahead.used`: on a CPU the update's default is XLA's (not used); a fused update
-    uses it unless ``act_ahead`` is False; an XLA update never (no sums to act on)."""
+    """`Lookahead.used`: the update's default is XLA's on a CPU (not used) and fused on a GPU
+    (used); a fused update uses it unless ``act_ahead`` is False; an XLA update never (no sums
+    to act on)."""
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
     agent = dueling_dqn.make_agent(
         (4,), 2, torso=TORSO, fused_update=fused_update, act_ahead=act_ahead
     )

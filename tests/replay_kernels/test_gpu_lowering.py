@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import pytest
 from jax.extend import core as jex_core
 
-from fper_jax import loop, presets
+from fper_jax import loop, presets, replay
+from fper_jax.agents import dueling_dqn
 from fper_jax.replay import sum_tree
 from fper_jax.replay_kernels import buffer_kernels, tree_walk
 
@@ -196,8 +197,34 @@ def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
     assert sorted(re.findall(r"grid_[xyz] = (\d+) : i32", text)[:2]) == ["3", "4"]
 
 
+def test_the_add_with_the_sample_and_the_update_each_take_one_packed_array():
+    """Lowered for CUDA, the Triton call of `replay.add_and_sample` takes the slot arrays and
+    one int32 array of the draws and the transition (one XLA kernel packs both), and that of
+    `replay.update` the four slot arrays and one of the entries."""
+    example = dict(obs=jnp.zeros(4), done=jnp.zeros((), bool))
+    hp = replay.make_hparams(mu=0.9, prioritized=True, lifetime_pointer=True)
+    state = replay.init(256, example, 8, "pallas")
+
+    def operands(fn, *args):
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        (names,) = re.findall(r"custom_call @__gpu\$xla\.gpu\.triton\(([^)]*)\)", text)
+        return len(names.split(", "))
+
+    def add_and_sample(state, item, key):
+        return replay.add_and_sample(state, item, key, 32, hp, 0.4)
+
+    def update(state, index, td, learning):
+        return replay.update(state, index, td, hp, apply=learning)
+
+    add_sample = operands(add_and_sample, state, example, jax.random.key(0))
+    assert add_sample == buffer_kernels.BOOKKEEPING + len(example) + 1
+    assert operands(update, state, jnp.zeros(32, jnp.int32), jnp.zeros(32), True) == 4 + 1
+
+
 @pytest.mark.parametrize("run_width", [0, 1])
-def test_a_training_block_lowered_for_cuda_calls_the_kernels(run_width):
+def test_a_training_block_lowered_for_cuda_calls_the_kernels(monkeypatch, run_width):
+    # the DQN update by XLA (on a GPU its default is Triton kernels too): the replay's alone
+    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", False)
     config = dataclasses.replace(
         presets.CARTPOLE.config,
         hidden=(32, 32),
