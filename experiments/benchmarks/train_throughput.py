@@ -308,6 +308,22 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
 
         return jax.lax.scan(body, carry, None, length=steps)[0]
 
+    def replay_ahead_scan(carry):
+        # the same buffer operations, each step's update run with the next step's add and
+        # sample (`replay.update_add_and_sample`: one kernel on the Pallas path)
+        def body(c, _):
+            buffer, key, t, pending = c
+            key, k_sample = jax.random.split(key)
+            obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
+            item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
+            buffer, sample = replay.update_add_and_sample(
+                buffer, *pending, item, k_sample, BATCH, hp.replay, 0.4, apply=t > 0
+            )
+            td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
+            return (buffer, key, t + 1, (sample.indices, td)), None
+
+        return jax.lax.scan(body, carry, None, length=steps)[0]
+
     def act_env_scan(carry):
         def body(c, _):
             env_state, obs, key, t, acc = c
@@ -333,6 +349,19 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             "replay add+sample+update alone, vmapped",
             jax.jit(jax.vmap(replay_scan)),
             stack((buffer, key, jnp.zeros((), jnp.int32))),
+            runs,
+        ),
+        (
+            "replay update+add+sample alone, vmapped (update_add_and_sample)",
+            jax.jit(jax.vmap(replay_ahead_scan)),
+            stack(
+                (
+                    buffer,
+                    key,
+                    jnp.zeros((), jnp.int32),
+                    (jnp.zeros(BATCH, jnp.int32), jnp.zeros(BATCH)),
+                )
+            ),
             runs,
         ),
         ("act + env.step alone, vmapped", jax.jit(jax.vmap(act_env_scan)), stack(act_carry), runs),

@@ -18,6 +18,7 @@ from fper_jax.replay.buffer import (
     sample,
     sampled_freshness,
     update,
+    update_add_and_sample,
 )
 
 __all__ = [
@@ -38,4 +39,5 @@ __all__ = [
     "sample",
     "sum_tree",
     "update",
+    "update_add_and_sample",
 ]

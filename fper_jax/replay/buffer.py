@@ -670,6 +670,78 @@ def _update_in_kernel(
     )
 
 
+def update_add_and_sample(
+    state: ReplayState,
+    indices: jax.Array,
+    td: jax.Array,
+    item: Any,
+    key: jax.Array,
+    batch_size: int,
+    hp: ReplayHParams,
+    beta: ArrayLike,
+    apply: ArrayLike = True,
+) -> tuple[ReplayState, Sample]:
+    """``update(state, indices, td, hp, apply)`` and then ``add_and_sample`` of the new state:
+    one step's update of its batch (Algorithm 1, lines 14-16) with the next step's add and
+    sample (lines 8-11), the same state and batch as the calls one after the other. With
+    ``kernels="pallas"``, at most 128 entries (`replay_kernels.WRITE_BLOCK`) and at most 32
+    draws (`replay_kernels.WALK_BLOCK`) all three run as one kernel
+    (`replay_kernels.update_add_and_sample`); otherwise as the calls.
+
+    Returns:
+      The new state and the ``Sample`` (see ``update`` and ``add_and_sample``).
+    """
+    from fper_jax import replay_kernels
+
+    one_program = (
+        batch_size <= replay_kernels.WALK_BLOCK and indices.shape[0] <= replay_kernels.WRITE_BLOCK
+    )
+    if state.layout.kernels != "pallas" or not one_program:
+        state = update(state, indices, td, hp, apply)
+        return add_and_sample(state, item, key, batch_size, hp, beta)
+    # `sample`'s draws on the state after the add (an update leaves the size as it is)
+    offsets, uniform = _draws(key, batch_size, jnp.minimum(state.size + 1, state.capacity))
+    leaves, tree_def, fused = _kernel_leaves(state.items)
+    rows = jax.tree.leaves(_item_rows(state, item))
+    arrays, fused_leaves, fused_rows, _, _ = _add_operands(state, hp, leaves, rows, fused)
+    by_priority = hp.pointer_rule == POINTER_PRIORITY
+
+    def kernel(arrays, fused_leaves, entries, update_settings, totals, added, drawn, interpret):
+        return replay_kernels.update_add_and_sample(
+            state.layout,
+            arrays,
+            fused_leaves,
+            *entries,
+            update_settings,
+            totals,
+            *added,
+            *drawn,
+            interpret=interpret,
+        )
+
+    arrays, written, totals, counters, (indices, probs, weights, sampled) = sum_tree.run_kernel(
+        kernel,
+        arrays,
+        fused_leaves,
+        (indices, td),
+        (apply, state.size, hp.mu, hp.alpha, hp.eps, by_priority),
+        (state.max_priority, state.max_td_abs, state.nonfinite_td),
+        (
+            fused_rows,
+            (hp.lifetime_pointer, hp.alpha, by_priority),
+            (state.cursor, state.size, state.added),
+        ),
+        (offsets, uniform, (hp.prioritized, hp.combined, jnp.asarray(beta))),
+    )
+    max_priority, max_td_abs, nonfinite_td = totals
+    state = _added(state, leaves, tree_def, fused, rows, arrays, written, counters).replace(
+        max_priority=max_priority, max_td_abs=max_td_abs, nonfinite_td=nonfinite_td
+    )
+    added_leaves = jax.tree.leaves(state.items)
+    items = _merged(tree_def, len(leaves), fused, sampled, lambda i: added_leaves[i][indices])
+    return state, Sample(indices=indices, items=items, probs=probs, weights=weights)
+
+
 def ages(state: ReplayState, indices: jax.Array) -> jax.Array:
     """Adds since slots ``indices`` [B] were written, [B] int32 (0: written by the last add).
 

@@ -8,6 +8,7 @@ from fper_jax.replay_kernels.buffer_kernels import (
     add_and_sample,
     add_item,
     sample_batch,
+    update_add_and_sample,
     update_priorities,
 )
 from fper_jax.replay_kernels.tree_walk import (
@@ -26,6 +27,7 @@ __all__ = [
     "find_prefix_sum",
     "sample_batch",
     "update",
+    "update_add_and_sample",
     "update_priorities",
     "writes_rows",
 ]

@@ -80,20 +80,36 @@ def _as_bits(x: jax.Array) -> jax.Array:
     return jax.lax.bitcast_convert_type(x, jnp.int32)
 
 
-def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, largest_mass):
+def _priorities_kernel(*refs, **statics):
     """refs: the inputs tree [size, 4], priority, td_abs [N, 1] float32 and count [N, 1]
     int32 (aliased to the first four outputs) and the entries [B, COLUMNS] int32; then the
     outputs: those four, and max_priority, max_td_abs [1] float32, nonfinite_td and pointer
-    [1] int32."""
-    entries_ref = refs[4]
-    tree_ref, priority_ref, td_abs_ref, count_ref = refs[5:9]
+    [1] int32. ``statics``: `_update`'s."""
+    totals = _update(refs[4], 0, refs[5:9], **statics)
+    _store_scalars(refs[9:], totals)
+
+
+def _update(
+    entries_ref, first, slot_refs, *, offsets, depth, branching, levels, interpret, largest_mass
+):
+    """The update's body, inside a kernel: the entries of ``entries_ref`` (`_priorities_kernel`'s
+    [B, COLUMNS], its columns from ``first`` on) written into the slot arrays' refs
+    ``slot_refs`` (tree, priority, td_abs, count).
+
+    Returns:
+      The new max_priority, max_td_abs ([] float32), nonfinite_td and pointer ([] int32).
+    """
+    tree_ref, priority_ref, td_abs_ref, count_ref = slot_refs
 
     def scalar(column):
-        return entries_ref[0, column]  # row 0 is a real entry (B >= 1)
+        return entries_ref[0, first + column]  # row 0 is a real entry (B >= 1)
 
-    index = entries_ref[:, INDEX]
-    td_abs = jnp.abs(_as_float(entries_ref[:, TD]))
-    apply = entries_ref[:, APPLY] != 0  # 0 in the padding rows
+    def entries(column):
+        return entries_ref[:, first + column]
+
+    index = entries(INDEX)
+    td_abs = jnp.abs(_as_float(entries(TD)))
+    apply = entries(APPLY) != 0  # 0 in the padding rows
     finite = jnp.isfinite(td_abs)
     in_range = (index >= 0) & (index < scalar(SIZE))
     valid = apply & in_range & finite
@@ -101,10 +117,10 @@ def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, larg
     td_abs = jnp.where(valid, td_abs, 0.0)
     same = (slot[:, None] == slot[None, :]) & valid[None, :]  # [B, B]
     count = count_ref[slot, 0] + jnp.sum(same.astype(jnp.int32), axis=1)
-    mu = _as_float(entries_ref[:, MU])
-    priority = mu ** count.astype(jnp.float32) * td_abs + _as_float(entries_ref[:, EPS])
-    scaled = jnp.clip(priority ** _as_float(entries_ref[:, ALPHA]), MIN_MASS, largest_mass)
-    key = jnp.where(entries_ref[:, BY_PRIORITY] != 0, priority, td_abs)
+    mu = _as_float(entries(MU))
+    priority = mu ** count.astype(jnp.float32) * td_abs + _as_float(entries(EPS))
+    scaled = jnp.clip(priority ** _as_float(entries(ALPHA)), MIN_MASS, largest_mass)
+    key = jnp.where(entries(BY_PRIORITY) != 0, priority, td_abs)
     writer, root = write_slots(
         tree_ref,
         slot,
@@ -130,7 +146,7 @@ def _priorities_kernel(*refs, offsets, depth, branching, levels, interpret, larg
     nonfinite = old_bad + jnp.minimum(bad, _INT32_MAX - old_bad)  # saturating, no select
     # every lane holds the root (all B entries descend to it)
     pointer = jnp.max(root[TD_ARGMIN]).astype(jnp.int32)
-    _store_scalars(refs[9:], (max_priority, max_td_abs, nonfinite, pointer))
+    return max_priority, max_td_abs, nonfinite, pointer
 
 
 @functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))
@@ -167,31 +183,10 @@ def update_priorities(
     if not 1 <= batch <= WRITE_BLOCK:
         raise ValueError(f"a batch of {batch} entries; the kernel takes 1 to {WRITE_BLOCK}")
     tree, priority, td_abs, count = arrays
-    apply, size, mu, alpha, eps, by_priority = settings
-    max_priority, max_td_abs, nonfinite_td = totals
-
-    columns = [
-        (index, jnp.int32),
-        (td, jnp.float32),
-        (apply, jnp.bool_),
-        (size, jnp.int32),
-        (mu, jnp.float32),
-        (alpha, jnp.float32),
-        (eps, jnp.float32),
-        (by_priority, jnp.bool_),
-        (max_priority, jnp.float32),
-        (max_td_abs, jnp.float32),
-        (nonfinite_td, jnp.int32),
-    ]
-    # padding rows: apply 0, so ignored
-    entries = jnp.pad(entry_columns(batch, columns), ((0, _padded(batch) - batch), (0, 0)))
+    entries = _update_entries(index, td, settings, totals, _padded(batch))
     slot_arrays = (tree, priority[:, None], td_abs[:, None], count[:, None])
     kernel = functools.partial(
-        _priorities_kernel,
-        **layout_statics(tree_layout),
-        levels=levels,
-        interpret=interpret,
-        largest_mass=max_mass(tree_layout),
+        _priorities_kernel, **_update_statics(tree_layout, levels, interpret)
     )
     scalar = [jax.ShapeDtypeStruct((1,), dtype) for dtype in (jnp.float32,) * 2 + (jnp.int32,) * 2]
     outputs = pl.pallas_call(
@@ -207,6 +202,38 @@ def update_priorities(
         (max_priority[0], max_td_abs[0], nonfinite_td[0]),
         pointer[0],
     )
+
+
+def _update_statics(tree_layout: TreeLayout, levels: str, interpret: bool) -> dict:
+    """The update's static arguments (`_update`)."""
+    return dict(
+        **layout_statics(tree_layout),
+        levels=levels,
+        interpret=interpret,
+        largest_mass=max_mass(tree_layout),
+    )
+
+
+def _update_entries(index, td, settings, totals, padded: int) -> jax.Array:
+    """`_priorities_kernel`'s entries [padded, COLUMNS] int32 (`update_priorities`'
+    arguments; the padding rows have apply 0, so they are ignored)."""
+    apply, size, mu, alpha, eps, by_priority = settings
+    max_priority, max_td_abs, nonfinite_td = totals
+    columns = [
+        (index, jnp.int32),
+        (td, jnp.float32),
+        (apply, jnp.bool_),
+        (size, jnp.int32),
+        (mu, jnp.float32),
+        (alpha, jnp.float32),
+        (eps, jnp.float32),
+        (by_priority, jnp.bool_),
+        (max_priority, jnp.float32),
+        (max_td_abs, jnp.float32),
+        (nonfinite_td, jnp.int32),
+    ]
+    batch = index.shape[0]
+    return jnp.pad(entry_columns(batch, columns), ((0, padded - batch), (0, 0)))
 
 
 # an add's columns, then the transition's leaves' bits
@@ -269,20 +296,25 @@ def _add(
     largest_mass,
     capacity,
     widths,
+    given=None,
 ):
     """The add's body, inside a kernel: writes the transition of ``entries_ref`` (`_add_kernel`'s
     two rows ``rows`` of its columns from ``first`` on) into the slot arrays' refs ``slot_refs``
-    (tree, priority, td_abs, count, inserted, leaves).
+    (tree, priority, td_abs, count, inserted, leaves). ``given``: {column: [] int32 value}
+    read in place of those columns (the values an update before it in the kernel computed).
 
     Returns:
       The new cursor, size, newest slot, add count and pointer, [] int32 each.
     """
     tree_ref, *array_refs = slot_refs
+    given = given or {}
 
     def scalar(column):
-        return entries_ref[0, first + column]
+        return given[column] if column in given else entries_ref[0, first + column]
 
     def entries(column):  # [2]: the transition, then padding
+        if column in given:
+            return jnp.broadcast_to(given[column], (2,))
         return entries_ref[rows, first + column]
 
     cursor, size, added = scalar(ADD_CURSOR), scalar(ADD_SIZE), scalar(ADD_ADDED)
@@ -678,3 +710,141 @@ def add_and_sample(
     )(*slot_arrays, draws)
     n = len(slot_arrays) + 5
     return (*_add_results(outputs[:n], leaves), _sample_results(outputs[n:], leaves, batch))
+
+
+def _update_add_sample_kernel(*refs, leaf_offset, batch, update_first, levels, **statics):
+    """refs: `_add_kernel`'s slot arrays, then one [P, DRAW_COLUMNS + ADD_COLUMNS + sum(widths)
+    + COLUMNS] int32 array: the draws' columns, the add's (its rows 0 and 1) and from
+    ``update_first`` on the update's entries; then `_add_kernel`'s outputs less its pointer's
+    place: the slot arrays, max_priority, max_td_abs [1] float32, nonfinite_td [1] int32, then
+    the add's five counters and `_sample_kernel`'s outputs (one program). ``statics``:
+    `_add_statics`."""
+    arrays = BOOKKEEPING + len(statics["widths"])
+    packed_ref = refs[arrays]
+    slot_refs = refs[arrays + 1 : 2 * arrays + 1]
+    interpret = statics["interpret"]
+    update_statics = {k: statics[k] for k in ("offsets", "depth", "branching", "largest_mass")}
+    max_priority, max_td_abs, nonfinite, pointer = _update(
+        packed_ref,
+        update_first,
+        slot_refs[:4],
+        levels=levels,
+        interpret=interpret,
+        **update_statics,
+    )
+    _store_scalars(refs[2 * arrays + 1 : 2 * arrays + 4], (max_priority, max_td_abs, nonfinite))
+    if not interpret:
+        pltriton.debug_barrier()  # the update's stores, seen by every thread of the add
+    given = {
+        ADD_POINTER: pointer,
+        ADD_MAX_PRIORITY: _as_bits(max_priority),
+        ADD_MAX_TD_ABS: _as_bits(max_td_abs),
+    }
+    counters = _add(packed_ref, pl.ds(0, 2), DRAW_COLUMNS, slot_refs, given=given, **statics)
+    _store_scalars(refs[2 * arrays + 4 : 2 * arrays + 9], counters)
+    if not interpret:
+        pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
+    _, size, newest, _, _ = counters
+    sample_outputs = refs[2 * arrays + 9 :]
+    _sample(
+        slot_refs[0],
+        slot_refs[BOOKKEEPING:],
+        packed_ref,
+        sample_outputs,
+        jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32),
+        size,
+        newest,
+        offsets=statics["offsets"],
+        depth=statics["depth"],
+        branching=statics["branching"],
+        leaf_offset=leaf_offset,
+        batch=batch,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("tree_layout", "interpret", "levels"))
+def update_add_and_sample(
+    tree_layout: TreeLayout,
+    arrays: tuple[jax.Array, ...],
+    leaves: tuple[jax.Array, ...],
+    index: jax.Array,
+    td: jax.Array,
+    update_settings: tuple[jax.Array, ...],
+    totals: tuple[jax.Array, jax.Array, jax.Array],
+    rows: tuple[jax.Array, ...],
+    settings: tuple[jax.Array, ...],
+    counters: tuple[jax.Array, ...],
+    offset: jax.Array,
+    uniform: jax.Array,
+    sample_settings: tuple[jax.Array, ...],
+    interpret: bool = True,
+    levels: str = "barrier",
+):
+    """`update_priorities`, then `add_item` and `sample_batch` of the new state, in one kernel
+    (one program: at most `tree_walk.WRITE_BLOCK` entries and `tree_walk.WALK_BLOCK` draws);
+    the same values as the three one after the other. A step's update of the last batch with
+    the next step's add and sample: one launch and one packing kernel where there were two.
+
+    Args:
+      tree_layout, arrays, leaves: as `add_item`.
+      index, td: the update's [B_update] entries, as `update_priorities`.
+      update_settings: `update_priorities`' settings (apply, size, mu, alpha, eps,
+        by_priority).
+      totals: [] max_priority, max_td_abs (float32) and nonfinite_td (int32) before the update.
+      rows: the add's rows, as `add_item`.
+      settings: the add's [] scalars lifetime_pointer (bool), alpha (float32) and by_priority
+        (bool); its running maxima are the update's.
+      counters: [] int32 cursor, size and added before the add (its pointer is the update's).
+      offset, uniform, sample_settings: as `add_and_sample`.
+      interpret: the Pallas interpreter (CPU; default) or the compiled kernel (a GPU, Triton).
+      levels: the update's write's ``levels`` (`tree_walk.update`).
+
+    Returns:
+      The new arrays and leaves, the update's (max_priority, max_td_abs, nonfinite_td), the
+      add's (cursor, size, newest, added, pointer) and `sample_batch`'s four outputs.
+    """
+    batch, updates = offset.shape[0], index.shape[0]
+    if _padded(batch) > WALK_BLOCK or not 1 <= updates <= WRITE_BLOCK:
+        raise ValueError(
+            f"update_add_and_sample takes 1 to {WRITE_BLOCK} entries and at most {WALK_BLOCK} "
+            f"draws, got {updates} and {batch}"
+        )
+    rows_packed = max(_padded(batch), _padded(updates))
+    prioritized, combined, beta = sample_settings
+    lifetime_pointer, alpha, by_priority = settings
+    cursor, size, added = counters
+    # the add's running maxima and pointer: the update's, inside the kernel (0 here)
+    add_settings = (lifetime_pointer, 0.0, 0.0, alpha, by_priority)
+    packed = jnp.concatenate(
+        [
+            _draws(offset, uniform, (prioritized, combined, 0, 0, beta), rows_packed),
+            _add_entries(leaves, rows, add_settings, (cursor, size, 0, added), rows_packed),
+            _update_entries(index, td, update_settings, totals, rows_packed),
+        ],
+        axis=1,
+    )
+    widths, slot_arrays = _add_slot_arrays(arrays, leaves)
+    kernel = functools.partial(
+        _update_add_sample_kernel,
+        **_add_statics(tree_layout, widths, interpret),
+        leaf_offset=tree_layout.leaf_offset,
+        batch=batch,
+        update_first=DRAW_COLUMNS + ADD_COLUMNS + sum(widths),
+        levels=levels,
+    )
+    outputs = pl.pallas_call(
+        kernel,
+        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
+        + [jax.ShapeDtypeStruct((1,), jnp.float32)] * 2
+        + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 6
+        + _sample_shapes(slot_arrays[BOOKKEEPING:], _padded(batch)),
+        input_output_aliases={i: i for i in range(len(slot_arrays))},
+        interpret=interpret,
+        compiler_params=_TRITON,
+    )(*slot_arrays, packed)
+    n = len(slot_arrays)
+    totals = tuple(x[0] for x in outputs[n : n + 3])
+    outputs = list(outputs)
+    added_arrays, written, counters = _add_results(outputs[:n] + outputs[n + 3 : n + 8], leaves)
+    sampled = _sample_results(outputs[n + 8 :], leaves, batch)
+    return added_arrays, written, totals, counters, sampled

@@ -15,7 +15,7 @@ from fper_jax.replay import sum_tree
 CAPACITY, BATCH, STEPS, RUNS = 128, 16, 400, 4
 
 
-def run(kernels, capacity, batch_size, steps, fused=False):
+def run(kernels, capacity, batch_size, steps, fused=False, with_update=False):
     # runs: FPER + lifetime pointer evicting by |delta| (the paper) and by priority, CER, and
     # uniform sampling
     hp = replay.make_hparams(
@@ -42,7 +42,8 @@ def run(kernels, capacity, batch_size, steps, fused=False):
     )
 
     def one(key, hp):
-        def body(state, key):
+        def body(carry, key):
+            state, pending, apply = carry
             k_obs, k_sample, k_td = jax.random.split(key, 3)
             obs = jax.random.normal(k_obs, (4,))
             item = dict(
@@ -53,18 +54,30 @@ def run(kernels, capacity, batch_size, steps, fused=False):
                 level=(obs[1] * 10).astype(jnp.int8),
                 image=obs[2],
             )
-            if fused:  # one kernel with kernels="pallas" and B <= 32
+            if with_update:  # the last step's update with this add and sample: one kernel
+                state, batch = replay.update_add_and_sample(
+                    state, *pending, item, k_sample, batch_size, hp, 0.4, apply=apply
+                )
+            elif fused:  # one kernel with kernels="pallas" and B <= 32
                 state, batch = replay.add_and_sample(state, item, k_sample, batch_size, hp, 0.4)
             else:
                 state = replay.add(state, item, hp)
                 batch = replay.sample(state, k_sample, batch_size, hp, 0.4)
             td = jax.random.normal(k_td, (batch_size,))
             td = td.at[0].set(jnp.where(jax.random.uniform(k_td) < 0.05, jnp.nan, td[0]))
-            state = replay.update(state, batch.indices, td, hp)
-            return state, batch
+            if not with_update:
+                state = replay.update(state, batch.indices, td, hp)
+            return (state, (batch.indices, td), True), batch
 
         state = replay.init(capacity, example, 8, kernels)
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+        # the first step's update has no batch: apply False, a no-op
+        nothing = (jnp.zeros(batch_size, jnp.int32), jnp.full(batch_size, jnp.nan))
+        (state, pending, _), batches = jax.lax.scan(
+            body, (state, nothing, jnp.asarray(False)), jax.random.split(key, steps)
+        )
+        if with_update:
+            state = replay.update(state, *pending, hp)
+        return state, batches
 
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), RUNS), hp)
 
@@ -86,6 +99,20 @@ def test_add_and_sample_is_an_add_then_a_sample(batch_size):
     assert_same(
         run("jax", CAPACITY, batch_size, steps),
         run("pallas", CAPACITY, batch_size, steps, fused=True),
+    )
+
+
+@pytest.mark.parametrize("batch_size", [BATCH, replay_kernels.WALK_BLOCK + 1])
+def test_update_add_and_sample_is_an_update_then_an_add_then_a_sample(batch_size):
+    """`replay.update_add_and_sample` on the Pallas path (one kernel for B <= 32: the last
+    step's update, this step's add and sample; the calls above that), each step's update
+    carried to the next and the last one applied after the scan, against the pure-JAX buffer's
+    add, sample and update in each step. The first step's update has apply False and NaN
+    errors: it counts nothing."""
+    steps = 200 if batch_size == BATCH else 40
+    assert_same(
+        run("jax", CAPACITY, batch_size, steps),
+        run("pallas", CAPACITY, batch_size, steps, with_update=True),
     )
 
 

@@ -125,6 +125,24 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
             False,
         )
 
+    def update_add_and_sample(tree, priority, td_abs, count, obs, done, index, td, offset):
+        return buffer_kernels.update_add_and_sample(
+            layout,
+            (tree, priority, td_abs, count, count),
+            (obs, done),
+            index,
+            td,
+            (True, 100, 0.9, 0.6, 1e-6, False),
+            (1.0, 1.0, 0),
+            (jnp.zeros((17,)), jnp.zeros((), bool)),
+            (True, 0.6, False),
+            (3, 100, 100),
+            offset,
+            index,
+            (True, True, 0.4),
+            False,
+        )
+
     four = (tree, slots, draws, draws)
     obs = jax.ShapeDtypeStruct((capacity, 17), jnp.float32)  # a width that is not a power of 2
     count = jax.ShapeDtypeStruct((capacity,), jnp.int32)
@@ -139,6 +157,10 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
         (add_item, (tree, priority, priority, count, obs, done)),
         (sample_batch, (tree, obs, done, draws, slots)),
         (add_and_sample, (tree, priority, priority, count, obs, done, draws, slots)),
+        (
+            update_add_and_sample,
+            (tree, priority, priority, count, obs, done, slots, draws, draws),
+        ),
     ):
         traced = jax.jit(fn).trace(*args)
         assert constant_selects(traced.jaxpr.jaxpr) == [], fn.__name__
@@ -199,7 +221,8 @@ def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
 
 def test_the_add_with_the_sample_and_the_update_each_take_one_packed_array():
     """Lowered for CUDA, the Triton call of `replay.add_and_sample` takes the slot arrays and
-    one int32 array of the draws and the transition (one XLA kernel packs both), and that of
+    one int32 array of the draws and the transition (one XLA kernel packs both), that of
+    `replay.update_add_and_sample` the same (the update's entries in the one array) and that of
     `replay.update` the four slot arrays and one of the entries."""
     example = dict(obs=jnp.zeros(4), done=jnp.zeros((), bool))
     hp = replay.make_hparams(mu=0.9, prioritized=True, lifetime_pointer=True)
@@ -216,8 +239,14 @@ def test_the_add_with_the_sample_and_the_update_each_take_one_packed_array():
     def update(state, index, td, learning):
         return replay.update(state, index, td, hp, apply=learning)
 
+    def update_add_and_sample(state, index, td, item, key):
+        return replay.update_add_and_sample(state, index, td, item, key, 32, hp, 0.4)
+
     add_sample = operands(add_and_sample, state, example, jax.random.key(0))
     assert add_sample == buffer_kernels.BOOKKEEPING + len(example) + 1
+    entries = (jnp.zeros(32, jnp.int32), jnp.zeros(32))
+    all_three = operands(update_add_and_sample, state, *entries, example, jax.random.key(0))
+    assert all_three == add_sample
     assert operands(update, state, jnp.zeros(32, jnp.int32), jnp.zeros(32), True) == 4 + 1
 
 
