@@ -684,7 +684,7 @@ def update_add_and_sample(
     """``update(state, indices, td, hp, apply)`` and then ``add_and_sample`` of the new state:
     one step's update of its batch (Algorithm 1, lines 14-16) with the next step's add and
     sample (lines 8-11), the same state and batch as the calls one after the other. With
-    ``kernels="pallas"``, at most 128 entries (`replay_kernels.WRITE_BLOCK`) and at most 32
+    ``kernels="pallas"``, 1 to 128 entries (`replay_kernels.WRITE_BLOCK`) and at most 32
     draws (`replay_kernels.WALK_BLOCK`) all three run as one kernel
     (`replay_kernels.update_add_and_sample`); otherwise as the calls.
 
@@ -694,7 +694,8 @@ def update_add_and_sample(
     from fper_jax import replay_kernels
 
     one_program = (
-        batch_size <= replay_kernels.WALK_BLOCK and indices.shape[0] <= replay_kernels.WRITE_BLOCK
+        batch_size <= replay_kernels.WALK_BLOCK
+        and 1 <= indices.shape[0] <= replay_kernels.WRITE_BLOCK
     )
     if state.layout.kernels != "pallas" or not one_program:
         state = update(state, indices, td, hp, apply)

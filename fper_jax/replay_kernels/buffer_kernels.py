@@ -34,6 +34,10 @@ other path for more):
 - the running maxima of the written priorities and the valid |delta|, and the root's slot
   of lowest key (the pointer).
 
+`update_add_and_sample`: `update_priorities`, then `add_and_sample` of the new state, in one
+program (the update's entries packed with the draws and the transition; a barrier after the
+update's stores and after the add's): a step's update with the next step's add and sample.
+
 Same float32 operations as the reference: in Pallas' interpreter (the CPU), within a jitted
 program, every field but the tree's sums (and the probabilities divided by the root's sum) is
 bit-equal to the pure-JAX buffer's, and those within rounding (`tree_walk`). (Run op by op,
@@ -715,10 +719,10 @@ def add_and_sample(
 def _update_add_sample_kernel(*refs, leaf_offset, batch, update_first, levels, **statics):
     """refs: `_add_kernel`'s slot arrays, then one [P, DRAW_COLUMNS + ADD_COLUMNS + sum(widths)
     + COLUMNS] int32 array: the draws' columns, the add's (its rows 0 and 1) and from
-    ``update_first`` on the update's entries; then `_add_kernel`'s outputs less its pointer's
-    place: the slot arrays, max_priority, max_td_abs [1] float32, nonfinite_td [1] int32, then
-    the add's five counters and `_sample_kernel`'s outputs (one program). ``statics``:
-    `_add_statics`."""
+    ``update_first`` on the update's entries; then the outputs: the slot arrays (aliased), the
+    update's max_priority, max_td_abs [1] float32 and nonfinite_td [1] int32 (its pointer is
+    the add's input), the add's five counters and `_sample_kernel`'s outputs (one program).
+    ``statics``: `_add_statics`."""
     arrays = BOOKKEEPING + len(statics["widths"])
     packed_ref = refs[arrays]
     slot_refs = refs[arrays + 1 : 2 * arrays + 1]

@@ -116,7 +116,46 @@ def test_update_add_and_sample_is_an_update_then_an_add_then_a_sample(batch_size
     )
 
 
-def assert_same(jax_run, pallas_run):
+@pytest.mark.parametrize(
+    "updates, draws, apply", [(100, 4, True), (3, 17, True), (0, 8, True), (20, 8, False)]
+)
+def test_update_add_and_sample_of_other_sizes_is_the_three_calls(updates, draws, apply):
+    """One `replay.update_add_and_sample` past the fill, its update's batch padded to more rows
+    than the sample's and fewer (one kernel), empty (the calls) or not applied, with an index
+    outside [0, size) and an infinite error: the pure-JAX buffer's update, add and sample."""
+    hp = replay.make_hparams(mu=0.9, prioritized=True, lifetime_pointer=True)
+    example = dict(obs=jnp.zeros(3), done=jnp.zeros((), bool))
+
+    def filled(kernels):
+        def add(state, key):
+            obs = jax.random.normal(key, (3,))
+            item = dict(obs=obs, done=obs[0] > 0)
+            state, batch = replay.add_and_sample(state, item, key, 8, hp, 0.4)
+            td = jax.random.normal(jax.random.fold_in(key, 1), (8,))
+            return replay.update(state, batch.indices, td, hp), None
+
+        state = replay.init(CAPACITY, example, 8, kernels)
+        return jax.lax.scan(add, state, jax.random.split(jax.random.key(1), CAPACITY + 30))[0]
+
+    key = jax.random.key(2)
+    index = jax.random.randint(key, (updates,), 0, CAPACITY).at[:1].set(-3)
+    td = jax.random.normal(jax.random.fold_in(key, 1), (updates,)).at[1:2].set(jnp.inf)
+    item = dict(obs=jnp.arange(3.0), done=jnp.asarray(True))
+
+    def step(kernels):
+        state = filled(kernels)
+        if kernels == "jax":
+            state = replay.update(state, index, td, hp, apply=apply)
+            return replay.add_and_sample(state, item, key, draws, hp, 0.4)
+        return replay.update_add_and_sample(
+            state, index, td, item, key, draws, hp, 0.4, apply=apply
+        )
+
+    run = jax.jit(step, static_argnums=0)
+    assert_same(run("jax"), run("pallas"), nonfinite=apply and updates > 1)
+
+
+def assert_same(jax_run, pallas_run, nonfinite=True):
     (state_jax, batch_jax), (state_pallas, batch_pallas) = jax_run, pallas_run
     # probs divide by the root's sum, within rounding; the rest bit for bit
     np.testing.assert_allclose(batch_pallas.probs, batch_jax.probs, rtol=1e-5)
@@ -147,7 +186,8 @@ def assert_same(jax_run, pallas_run):
         np.testing.assert_array_equal(getattr(state_pallas, name), getattr(state_jax, name), name)
     for name, stored in state_jax.items.items():
         np.testing.assert_array_equal(state_pallas.items[name], stored, name)
-    assert int(np.asarray(state_jax.nonfinite_td).sum()) > 0  # the guard was exercised
+    # the guard was exercised (or, with ``nonfinite`` False, nothing was counted)
+    assert (int(np.asarray(state_jax.nonfinite_td).sum()) > 0) == nonfinite
 
 
 @pytest.mark.parametrize("kernels", ["jax", "pallas"])

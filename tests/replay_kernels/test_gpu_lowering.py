@@ -170,8 +170,9 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
 
 
 def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
-    """The buffer's kernels over 3 runs (a grid axis of runs) and a sample of 80 draws (4
-    programs of the walk's block a run) lower to one Triton program each."""
+    """The buffer's kernels (the update with the add and the sample included) over 3 runs (a
+    grid axis of runs) and a sample of 80 draws (4 programs of the walk's block a run) lower to
+    one Triton program each."""
     runs, batch, capacity = 3, 80, 1000
     layout = sum_tree.layout(capacity, 8)
 
@@ -208,8 +209,31 @@ def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
             layout, tree, (obs, done), offset, uniform, settings, False
         )
 
+    def update_add_and_sample(tree, priority, count, obs, done, index, td, offset, mu):
+        return buffer_kernels.update_add_and_sample(
+            layout,
+            (tree, priority, priority, count, count),
+            (obs, done),
+            index,
+            td,
+            (True, 100, mu, 0.6, 1e-6, False),
+            (1.0, 1.0, 0),
+            (jnp.zeros((5,)), jnp.zeros((), bool)),
+            (True, 0.6, False),
+            (3, 100, 100),
+            offset,
+            index,
+            (True, True, 0.4),
+            False,
+        )
+
+    entries = (stacked((32,), jnp.int32), stacked((32,)))
     for fn, args in (
-        (update, (tree, priority, count, stacked((32,), jnp.int32), stacked((32,)), scalar)),
+        (update, (tree, priority, count, *entries, scalar)),
+        (
+            update_add_and_sample,
+            (tree, priority, count, obs, done, *entries, stacked((32,)), scalar),
+        ),
         (add, (tree, priority, count, obs, done, flag)),
         (sample, (tree, obs, done, stacked((batch,)), stacked((batch,), jnp.int32), scalar)),
     ):
