@@ -24,6 +24,11 @@ from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (Run
 from fper_jax.envs.base import step_reset_where_done
 from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (sweep_inputs)
 
+REPLAY_AHEAD = False
+"""With ``replay_kernels="pallas"``: each step's priority update runs in the next step's replay
+kernel (`replay.update_add_and_sample`: one kernel where there were two), the last one at the
+end of each call of training steps; the same states and metrics. Off until timed on a GPU."""
+
 # RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
 # imports above keep them importable from here.
 
@@ -224,9 +229,15 @@ def make_train_parts(
         ``learn`` is: inside the vmap over runs)."""
         return agent.lookahead is not None and agent.lookahead.used(config.batch_size)
 
-    def train_step(ts: TrainState, hp: HParams, clock: jax.Array, values=None):
+    def replays_ahead() -> bool:
+        """Whether the steps carry their priority update to the next step's replay kernel."""
+        return REPLAY_AHEAD and config.replay_kernels == "pallas"
+
+    def train_step(ts: TrainState, hp: HParams, clock: jax.Array, values=None, pending=None):
         """One step; ``values``: None, or with `uses_lookahead` the agent's values of
-        ``ts.obs`` (returned for the next step's, as the third output)."""
+        ``ts.obs`` (returned for the next step's, as the third output). ``pending``: None, or
+        with `replays_ahead` the last step's update not yet run (indices, td, apply), run here
+        with this step's add and sample; this step's is returned as the fourth output."""
         key, k_act, k_env, k_sample = jax.random.split(ts.key, 4)
         if values is None:
             action = agent.act(ts.agent, ts.obs, k_act, ts.step, hp.agent, explore=True)
@@ -242,9 +253,23 @@ def make_train_parts(
             ts.obs, action, timestep.reward, timestep.terminated, timestep.final_obs
         )
         beta = importance_exponent(hp, ts.step, config.total_steps)
-        buffer, batch = replay.add_and_sample(
-            ts.replay, transition, k_sample, config.batch_size, hp.replay, beta
-        )
+        if pending is None:
+            buffer, batch = replay.add_and_sample(
+                ts.replay, transition, k_sample, config.batch_size, hp.replay, beta
+            )
+        else:
+            indices, td, apply = pending
+            buffer, batch = replay.update_add_and_sample(
+                ts.replay,
+                indices,
+                td,
+                transition,
+                k_sample,
+                config.batch_size,
+                hp.replay,
+                beta,
+                apply=apply,
+            )
         learning = clock + 1 >= config.learning_starts
         if values is None:
             agent_state, td, info = learn_or_skip(learning, ts.agent, batch, hp.agent)
@@ -252,9 +277,15 @@ def make_train_parts(
             agent_state, td, info, values = learn_ahead_or_skip(
                 learning, ts.agent, batch, hp.agent, timestep.obs
             )
-        buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
-        # read from the updated state: reading the pre-update one would copy the buffer
-        sampled_age, sampled_count = replay.sampled_freshness(buffer, batch.indices)
+        if pending is None:
+            buffer = replay.update(buffer, batch.indices, td, hp.replay, apply=learning)
+            # read from the updated state: reading the pre-update one would copy the buffer
+            sampled_age, sampled_count = replay.sampled_freshness(buffer, batch.indices)
+        else:  # the update runs in the next step's kernel (or at the end of the call)
+            sampled_age, sampled_count = replay.sampled_freshness_after_update(
+                buffer, batch.indices, td, learning
+            )
+            pending = (batch.indices, td, learning)
         done = timestep.terminated | timestep.truncated
         episode_return = ts.episode_return + timestep.reward
         ts = ts.replace(
@@ -268,7 +299,7 @@ def make_train_parts(
         )
         ended_return = jnp.where(done, episode_return, 0.0)
         outputs = (done, ended_return, learning, info["loss/critic"], sampled_age, sampled_count)
-        return ts, outputs, values
+        return ts, outputs, values, pending
 
     def evaluate(agent_state, hp: HParams, key: jax.Array, step: jax.Array) -> jax.Array:
         """Mean return of ``eval_episodes`` greedy episodes, each up to the env's limit."""
@@ -310,15 +341,25 @@ def make_train_parts(
     def train_steps(ts: TrainState, hp: HParams, clock: jax.Array, n_steps: int):
         """``n_steps`` training steps: ((ts, clock), per-step outputs, each [n_steps]). With
         the agent's `Lookahead` (`uses_lookahead`) each step acts on the values the previous
-        step's ``learn`` gave for its observation (the first on a forward)."""
+        step's ``learn`` gave for its observation (the first on a forward). With
+        `replays_ahead` each step's priority update runs in the next step's replay kernel (the
+        first's is empty: apply False) and the last one after the scan."""
 
         def step(carry, _):
-            ts, clock, values = carry
-            ts, out, values = train_step(ts, hp, clock, values)
-            return (ts, clock + 1, values), out
+            ts, clock, values, pending = carry
+            ts, out, values, pending = train_step(ts, hp, clock, values, pending)
+            return (ts, clock + 1, values, pending), out
 
         values = agent.lookahead.values(ts.agent, ts.obs) if uses_lookahead() else None
-        (ts, clock, _), outputs = jax.lax.scan(step, (ts, clock, values), None, length=n_steps)
+        pending = None
+        if replays_ahead():
+            batch = config.batch_size
+            pending = (jnp.zeros(batch, jnp.int32), jnp.zeros(batch), jnp.asarray(False))
+        carry = (ts, clock, values, pending)
+        (ts, clock, _, pending), outputs = jax.lax.scan(step, carry, None, length=n_steps)
+        if pending is not None:
+            indices, td, apply = pending
+            ts = ts.replace(replay=replay.update(ts.replay, indices, td, hp.replay, apply=apply))
         return (ts, clock), outputs
 
     def train_block(ts: TrainState, hp: HParams, clock: jax.Array):

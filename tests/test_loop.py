@@ -267,3 +267,41 @@ def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monk
     reference, carried = finals
     assert int(np.sum(reference.replay.items.terminated)) >= 4  # episode ends in both runs
     assert_states_equal(reference, carried)
+
+
+def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same(monkeypatch):
+    """`loop.REPLAY_AHEAD` on the Pallas path (Pallas' interpreter here): each step's priority
+    update run with the next step's add and sample (`replay.update_add_and_sample`), the last
+    one at the end of each block, gives the update-in-its-step loop's states and metrics (the
+    sampled slots' freshness included) bit for bit, over two blocks and past the buffer's
+    fill, before and after learning starts."""
+    config = dataclasses.replace(
+        TINY,
+        hidden=(16,),
+        total_steps=120,
+        eval_every=60,
+        eval_episodes=1,
+        learning_starts=20,
+        capacity=100,
+        replay_kernels="pallas",
+    )
+    specs = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    fused = loop.replay.update_add_and_sample
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return fused(*args, **kwargs)
+
+    monkeypatch.setattr(loop.replay, "update_add_and_sample", counted)
+    results = []
+    for ahead in (False, True):
+        monkeypatch.setattr(loop, "REPLAY_AHEAD", ahead)
+        init, run = loop.make_sweep(config)
+        results.append(jax.device_get(run(init(keys, hps), hps, config.total_steps)))
+        assert bool(calls) == ahead  # traced only where on
+    (states, metrics), (states_ahead, metrics_ahead) = results
+    assert_states_equal(states, states_ahead)
+    assert leaves_equal(metrics, metrics_ahead)
+    assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts

@@ -192,6 +192,7 @@ def use_dqn_paths(
     fused_tile: str = "64x64/w4",
     fused_update: str = "auto",
     act_ahead: str = "auto",
+    replay_ahead: str = "auto",
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -224,7 +225,11 @@ def use_dqn_paths(
     ``flat_optimizer`` turns it off. ``act_ahead``: ``auto`` (the library's
     `dueling_dqn.ACT_AHEAD`), ``off`` or ``on``: where the update is fused, the next step's
     act from its torso kernel's sums (`agents.base.Lookahead`) instead of a forward.
+    ``replay_ahead`` (a loop path): ``auto`` (the library's `loop.REPLAY_AHEAD`), ``off`` or
+    ``on``: on the Pallas replay path, each step's priority update in the next step's replay
+    kernel (`replay.update_add_and_sample`).
     """
+    loop.REPLAY_AHEAD = REPLAY_AHEAD_DEFAULT if replay_ahead == "auto" else replay_ahead == "on"
     dueling_dqn.ACT_AHEAD = ACT_AHEAD_DEFAULT if act_ahead == "auto" else act_ahead == "on"
     on = "off" if flat_optimizer else fused_update
     dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
@@ -287,9 +292,10 @@ FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
 FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
 FUSED_UPDATE_NARROW_DEFAULT = dueling_dqn.FUSED_UPDATE_NARROW_KERNEL
 ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
+REPLAY_AHEAD_DEFAULT = loop.REPLAY_AHEAD
 
 
-def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, str, str, str, str]:
+def dqn_paths_of(args: argparse.Namespace) -> tuple:
     """`use_dqn_paths`' arguments from `add_dqn_path_args`' parsed flags."""
     return (
         args.target_copy,
@@ -301,6 +307,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple[str, str, bool, str, str, st
         args.fused_tile,
         args.fused_update,
         args.act_ahead,
+        args.replay_ahead,
     )
 
 
@@ -310,7 +317,8 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"DQN target copy {args.target_copy}, online forward on s_t {args.online_forward}, "
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
-        f"update {args.fused_update}, act ahead {args.act_ahead}"
+        f"update {args.fused_update}, act ahead {args.act_ahead}, replay ahead "
+        f"{args.replay_ahead}"
     )
 
 
@@ -325,7 +333,8 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather``,
-    ``--joint-forward``, ``--fused-rmsprop``, ``--fused-update`` and ``--act-ahead`` (see
+    ``--joint-forward``, ``--fused-rmsprop``, ``--fused-update``, ``--act-ahead`` and
+    ``--replay-ahead`` (see
     `use_dqn_paths`; `dqn_paths_of` reads them)."""
     parser.add_argument(
         "--target-copy",
@@ -388,6 +397,13 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="DQN act from the fused update's sums on the next observation (no forward): the "
         "library's default, never, or wherever the update is fused",
+    )
+    parser.add_argument(
+        "--replay-ahead",
+        choices=("auto", "off", "on"),
+        default="auto",
+        help="with --replay-kernels pallas, each step's priority update in the next step's "
+        "replay kernel (replay.update_add_and_sample): the library's default, never, always",
     )
 
 

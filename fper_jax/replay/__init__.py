@@ -17,6 +17,7 @@ from fper_jax.replay.buffer import (
     make_hparams,
     sample,
     sampled_freshness,
+    sampled_freshness_after_update,
     update,
     update_add_and_sample,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "ages",
     "freshness",
     "sampled_freshness",
+    "sampled_freshness_after_update",
     "init",
     "make_hparams",
     "sample",

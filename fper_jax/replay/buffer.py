@@ -759,6 +759,21 @@ def sampled_freshness(state: ReplayState, indices: jax.Array) -> tuple[jax.Array
     return age, jnp.mean(state.count[indices].astype(jnp.float32))
 
 
+def sampled_freshness_after_update(
+    state: ReplayState, indices: jax.Array, td: jax.Array, apply: ArrayLike = True
+) -> tuple[jax.Array, jax.Array]:
+    """`sampled_freshness` of the state ``update(state, indices, td, hp, apply)`` returns, read
+    from ``state`` itself: an update changes only the counts among what it reads (count[j] plus
+    the entries of slot j it does not ignore). ``indices``: [B] slots in [0, size) (a sample's),
+    ``td``: [B]. For a loop whose update runs later (`update_add_and_sample`)."""
+    in_range = (indices >= 0) & (indices < state.size)
+    valid = apply & in_range & jnp.isfinite(jnp.abs(td).astype(jnp.float32))
+    counted = jnp.sum((indices[:, None] == indices[None, :]) & valid[None, :], axis=1)
+    age = jnp.mean(ages(state, indices).astype(jnp.float32))
+    count = state.count[indices] + counted.astype(jnp.int32)
+    return age, jnp.mean(count.astype(jnp.float32))
+
+
 class Freshness(NamedTuple):
     """Buffer-wide freshness diagnostics; NaN where the buffer is empty.
 

@@ -49,6 +49,22 @@ def test_stamps_and_ages_count_adds():
     np.testing.assert_array_equal(np.asarray(replay.ages(state, jnp.arange(3))), [0, 3, 2])
 
 
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), batch=st.sampled_from([1, 4, 9]), apply=st.booleans())
+def test_sampled_freshness_after_update_reads_the_update_s_counts_before_it(seed, batch, apply):
+    """`sampled_freshness_after_update` of a state equals `sampled_freshness` of the state
+    the update returns, for slots that repeat in the batch and errors that are not finite."""
+    rng = np.random.default_rng(seed)
+    hp = replay.make_hparams(mu=0.9, lifetime_pointer=True)
+    state = run_sequence(8, hp, ReferenceFPER(8, 0.9, 0.6, 1e-6, True), rng, 30)
+    indices = jnp.asarray(rng.integers(0, int(state.size), batch), jnp.int32)
+    td = rng.normal(size=batch).astype(np.float32)
+    td[rng.random(batch) < 0.3] = rng.choice([np.nan, np.inf])
+    after = replay.sampled_freshness(UPDATE(state, indices, jnp.asarray(td), hp, apply), indices)
+    before = replay.sampled_freshness_after_update(state, indices, jnp.asarray(td), apply)
+    np.testing.assert_array_equal(np.asarray(before), np.asarray(after))
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
