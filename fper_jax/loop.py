@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax.sharding import Mesh
 
-from fper_jax import envs, replay, sharding
+from fper_jax import envs, replay, replay_kernels, sharding
 from fper_jax.agents import ddpg, dueling_dqn, td3
 from fper_jax.agents.base import Agent, Transition
 from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (RunSpec, sweep_specs)
@@ -25,9 +25,10 @@ from fper_jax.envs.base import step_reset_where_done
 from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (sweep_inputs)
 
 REPLAY_AHEAD = False
-"""With ``replay_kernels="pallas"``: each step's priority update runs in the next step's replay
-kernel (`replay.update_add_and_sample`: one kernel where there were two), the last one at the
-end of each call of training steps; the same states and metrics. Off until timed on a GPU."""
+"""With ``replay_kernels="pallas"`` and at most 32 draws a batch: each step's priority update
+runs in the next step's replay kernel (`replay.update_add_and_sample`: one kernel where there
+were two), the last one at the end of each call of training steps; the same states and metrics
+(checked in Pallas' interpreter). Off until timed on a GPU."""
 
 # RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
 # imports above keep them importable from here.
@@ -231,7 +232,8 @@ def make_train_parts(
 
     def replays_ahead() -> bool:
         """Whether the steps carry their priority update to the next step's replay kernel."""
-        return REPLAY_AHEAD and config.replay_kernels == "pallas"
+        one_kernel = config.batch_size <= replay_kernels.WALK_BLOCK  # else it saves nothing
+        return REPLAY_AHEAD and config.replay_kernels == "pallas" and one_kernel
 
     def train_step(ts: TrainState, hp: HParams, clock: jax.Array, values=None, pending=None):
         """One step; ``values``: None, or with `uses_lookahead` the agent's values of
@@ -354,7 +356,11 @@ def make_train_parts(
         pending = None
         if replays_ahead():
             batch = config.batch_size
-            pending = (jnp.zeros(batch, jnp.int32), jnp.zeros(batch), jnp.asarray(False))
+            pending = (
+                jnp.zeros(batch, jnp.int32),
+                jnp.zeros(batch, jnp.float32),
+                jnp.asarray(False),
+            )
         carry = (ts, clock, values, pending)
         (ts, clock, _, pending), outputs = jax.lax.scan(step, carry, None, length=n_steps)
         if pending is not None:

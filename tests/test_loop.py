@@ -269,12 +269,15 @@ def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monk
     assert_states_equal(reference, carried)
 
 
-def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same(monkeypatch):
+@pytest.mark.parametrize("run_width", [0, 1])
+def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same(
+    monkeypatch, run_width
+):
     """`loop.REPLAY_AHEAD` on the Pallas path (Pallas' interpreter here): each step's priority
     update run with the next step's add and sample (`replay.update_add_and_sample`), the last
     one at the end of each block, gives the update-in-its-step loop's states and metrics (the
     sampled slots' freshness included) bit for bit, over two blocks and past the buffer's
-    fill, before and after learning starts."""
+    fill, before and after learning starts; vmapped (``run_width`` 0) and one run a program."""
     config = dataclasses.replace(
         TINY,
         hidden=(16,),
@@ -284,6 +287,7 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
         learning_starts=20,
         capacity=100,
         replay_kernels="pallas",
+        run_width=run_width,
     )
     specs = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
     keys, hps = loop.sweep_inputs(TracedConfig(), specs)

@@ -767,7 +767,7 @@ def sampled_freshness_after_update(
     the entries of slot j it does not ignore). ``indices``: [B] slots in [0, size) (a sample's),
     ``td``: [B]. For a loop whose update runs later (`update_add_and_sample`)."""
     in_range = (indices >= 0) & (indices < state.size)
-    valid = apply & in_range & jnp.isfinite(jnp.abs(td).astype(jnp.float32))
+    valid = jnp.asarray(apply, bool) & in_range & jnp.isfinite(jnp.abs(td).astype(jnp.float32))
     counted = jnp.sum((indices[:, None] == indices[None, :]) & valid[None, :], axis=1)
     age = jnp.mean(ages(state, indices).astype(jnp.float32))
     count = state.count[indices] + counted.astype(jnp.int32)
