@@ -125,6 +125,7 @@ def test_update_add_and_sample_of_other_sizes_is_the_three_calls(updates, draws,
     outside [0, size) and an infinite error: the pure-JAX buffer's update, add and sample."""
     hp = replay.make_hparams(mu=0.9, prioritized=True, lifetime_pointer=True)
     example = dict(obs=jnp.zeros(3), done=jnp.zeros((), bool))
+    capacity = 24
 
     def filled(kernels):
         def add(state, key):
@@ -134,11 +135,11 @@ def test_update_add_and_sample_of_other_sizes_is_the_three_calls(updates, draws,
             td = jax.random.normal(jax.random.fold_in(key, 1), (8,))
             return replay.update(state, batch.indices, td, hp), None
 
-        state = replay.init(CAPACITY, example, 8, kernels)
-        return jax.lax.scan(add, state, jax.random.split(jax.random.key(1), CAPACITY + 30))[0]
+        state = replay.init(capacity, example, 8, kernels)
+        return jax.lax.scan(add, state, jax.random.split(jax.random.key(1), capacity + 8))[0]
 
     key = jax.random.key(2)
-    index = jax.random.randint(key, (updates,), 0, CAPACITY).at[:1].set(-3)
+    index = jax.random.randint(key, (updates,), 0, capacity).at[:1].set(-3)
     td = jax.random.normal(jax.random.fold_in(key, 1), (updates,)).at[1:2].set(jnp.inf)
     item = dict(obs=jnp.arange(3.0), done=jnp.asarray(True))
 
