@@ -632,18 +632,24 @@ def _add_sample_kernel(*refs, leaf_offset, batch, **statics):
     add's entries); then `_add_kernel`'s outputs, then `_sample_kernel`'s (one program:
     B_padded <= WALK_BLOCK). ``statics``: `_add_statics`."""
     arrays = BOOKKEEPING + len(statics["widths"])
-    draws_ref = refs[arrays]
     slot_refs = refs[arrays + 1 : 2 * arrays + 1]
-    counters = _add(draws_ref, pl.ds(0, 2), DRAW_COLUMNS, slot_refs, **statics)
-    _store_scalars(refs[2 * arrays + 1 : 2 * arrays + 6], counters)
+    _add_then_sample(refs[arrays], slot_refs, refs[2 * arrays + 1 :], leaf_offset, batch, statics)
+
+
+def _add_then_sample(packed_ref, slot_refs, refs, leaf_offset, batch, statics, given=None):
+    """The add of ``packed_ref``'s rows 0 and 1 of its columns after the draws' (`_add`, with
+    ``given``), its five counters stored in ``refs``' first five, a barrier, and the sample of
+    the new state into the rest of ``refs`` (`_sample`), inside a kernel."""
+    counters = _add(packed_ref, pl.ds(0, 2), DRAW_COLUMNS, slot_refs, given=given, **statics)
+    _store_scalars(refs[:5], counters)
     if not statics["interpret"]:
         pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
     _, size, newest, _, _ = counters
-    sample_outputs = refs[2 * arrays + 6 :]
+    sample_outputs = refs[5:]
     _sample(
         slot_refs[0],
         slot_refs[BOOKKEEPING:],
-        draws_ref,
+        packed_ref,
         sample_outputs,
         jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32),
         size,
@@ -744,25 +750,8 @@ def _update_add_sample_kernel(*refs, leaf_offset, batch, update_first, levels, *
         ADD_MAX_PRIORITY: _as_bits(max_priority),
         ADD_MAX_TD_ABS: _as_bits(max_td_abs),
     }
-    counters = _add(packed_ref, pl.ds(0, 2), DRAW_COLUMNS, slot_refs, given=given, **statics)
-    _store_scalars(refs[2 * arrays + 4 : 2 * arrays + 9], counters)
-    if not interpret:
-        pltriton.debug_barrier()  # the add's stores, seen by every thread of the walk
-    _, size, newest, _, _ = counters
-    sample_outputs = refs[2 * arrays + 9 :]
-    _sample(
-        slot_refs[0],
-        slot_refs[BOOKKEEPING:],
-        packed_ref,
-        sample_outputs,
-        jnp.arange(sample_outputs[0].shape[0], dtype=jnp.int32),
-        size,
-        newest,
-        offsets=statics["offsets"],
-        depth=statics["depth"],
-        branching=statics["branching"],
-        leaf_offset=leaf_offset,
-        batch=batch,
+    _add_then_sample(
+        packed_ref, slot_refs, refs[2 * arrays + 4 :], leaf_offset, batch, statics, given
     )
 
 
