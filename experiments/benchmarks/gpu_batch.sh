@@ -13,7 +13,9 @@
 # MODE:TILE's HLO at 1,024 runs and its kernels of >= 100 MB, copies included) tupd (CartPole
 # at UPD_RUNS runs with each --fused-update of UPD_SET) ufused (fused_update.py at UF_RUNS runs,
 # extra flags UF_ARGS, limit UF_LIM s) utest (the fused update's tests, compiled; UK: their
-# -k) pcli (the CLI on both replay paths, and the write of 1,000 entries on the Pallas path)
+# -k) pcli (the CLI on both replay paths, and the write of 1,000 entries on the Pallas path) rahead
+# (the update with the next add and sample as one kernel: the profile's replay rows, the step at
+# CMP_RUNS runs with --replay-ahead off and on, its kernel trace, its compiled tests)
 # cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
@@ -103,6 +105,17 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
             --cartpole-runs ${UPD_RUNS:-1,64,1024} --no-env-only \
             --replay-kernels ${TVAR_KERNELS:-pallas} --fused-update $U
         done ;;
+  rahead) step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
+           --no-env-only --replay-kernels pallas  # both replay rows of the profile
+          for A in off on; do  # each step's update in the next step's replay kernel, or not
+            step ${CMP_LIM:-100} python $B/train_throughput.py --only cartpole \
+              --cartpole-runs ${CMP_RUNS:-1,64} --no-env-only --replay-kernels pallas --replay-ahead $A
+          done
+          step 120 python $B/kernel_times.py --runs 1 --replay-kernels pallas --replay-ahead on \
+            --top 40 --json "$OUT/kt_ahead_R1.json"
+          FPER_TEST_KERNELS=pallas step ${PLIM:-200} python -m pytest -p no:cacheprovider -q -rf \
+            --tb=short tests/replay_kernels/test_buffer_kernels.py tests/test_loop.py \
+            -k "update_add_and_sample or replay_kernel" ;;
   ufused) step ${UF_LIM:-150} python $B/fused_update.py --runs ${UF_RUNS:-1,64,1024} ${UF_ARGS:-} ;;
   utest) step ${PLIM:-300} python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_fused_dqn.py ${UK:+-k "$UK"} ;;
