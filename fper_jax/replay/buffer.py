@@ -611,10 +611,7 @@ def update(
 
         if indices.shape[0] <= replay_kernels.WRITE_BLOCK:  # one program of the write
             return _update_in_kernel(state, indices, td, hp, apply)
-    td_abs_batch = jnp.abs(td).astype(jnp.float32)
-    finite = jnp.isfinite(td_abs_batch)
-    in_range = (indices >= 0) & (indices < state.size)
-    valid = apply & in_range & finite
+    td_abs_batch, finite, in_range, valid = _entries(state, indices, td, apply)
     slot = jnp.where(in_range, indices, 0)  # an ignored entry's slot only feeds dropped writes
     td_abs_batch = jnp.where(valid, td_abs_batch, 0.0)
     count = state.count.at[slot].add(valid.astype(jnp.int32))
@@ -631,6 +628,17 @@ def update(
     return new_state.replace(
         max_priority=max_priority, max_td_abs=max_td_abs, nonfinite_td=nonfinite_td
     )
+
+
+def _entries(
+    state: ReplayState, indices: jax.Array, td: jax.Array, apply: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """An update's [B] entries: |delta| (float32), whether finite, whether the slot is in
+    [0, size), and whether the entry counts (``apply``, in range and finite)."""
+    td_abs = jnp.abs(td).astype(jnp.float32)
+    finite = jnp.isfinite(td_abs)
+    in_range = (indices >= 0) & (indices < state.size)
+    return td_abs, finite, in_range, apply & in_range & finite
 
 
 def _update_in_kernel(
@@ -766,8 +774,7 @@ def sampled_freshness_after_update(
     from ``state`` itself: an update changes only the counts among what it reads (count[j] plus
     the entries of slot j it does not ignore). ``indices``: [B] slots in [0, size) (a sample's),
     ``td``: [B]. For a loop whose update runs later (`update_add_and_sample`)."""
-    in_range = (indices >= 0) & (indices < state.size)
-    valid = jnp.asarray(apply, bool) & in_range & jnp.isfinite(jnp.abs(td).astype(jnp.float32))
+    valid = _entries(state, indices, td, jnp.asarray(apply, bool))[3]
     counted = jnp.sum((indices[:, None] == indices[None, :]) & valid[None, :], axis=1)
     age = jnp.mean(ages(state, indices).astype(jnp.float32))
     count = state.count[indices] + counted.astype(jnp.int32)
