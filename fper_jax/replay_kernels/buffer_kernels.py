@@ -431,15 +431,21 @@ def add_item(
     entries = _add_entries(leaves, rows, settings, counters)
     widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(_add_kernel, **_add_statics(tree_layout, widths, interpret))
-    outputs = pl.pallas_call(
+    counters = [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5
+    outputs = _aliased_call(kernel, slot_arrays, entries, counters, interpret)
+    return _add_results(outputs, leaves)
+
+
+def _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret: bool):
+    """``kernel`` of the slot arrays (aliased to its first outputs) and one packed input,
+    with ``more_shapes`` after the slot arrays' outputs: one program."""
+    return pl.pallas_call(
         kernel,
-        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
-        + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5,
+        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + more_shapes,
         input_output_aliases={i: i for i in range(len(slot_arrays))},
         interpret=interpret,
         compiler_params=_TRITON,
-    )(*slot_arrays, entries)
-    return _add_results(outputs, leaves)
+    )(*slot_arrays, packed)
 
 
 # a sample's columns (floats as bits)
@@ -709,15 +715,10 @@ def add_and_sample(
         leaf_offset=tree_layout.leaf_offset,
         batch=batch,
     )
-    outputs = pl.pallas_call(
-        kernel,
-        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
-        + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5
-        + _sample_shapes(slot_arrays[BOOKKEEPING:], padded),
-        input_output_aliases={i: i for i in range(len(slot_arrays))},
-        interpret=interpret,
-        compiler_params=_TRITON,
-    )(*slot_arrays, draws)
+    more_shapes = [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5 + _sample_shapes(
+        slot_arrays[BOOKKEEPING:], padded
+    )
+    outputs = _aliased_call(kernel, slot_arrays, draws, more_shapes, interpret)
     n = len(slot_arrays) + 5
     return (*_add_results(outputs[:n], leaves), _sample_results(outputs[n:], leaves, batch))
 
@@ -825,16 +826,12 @@ def update_add_and_sample(
         update_first=DRAW_COLUMNS + ADD_COLUMNS + sum(widths),
         levels=levels,
     )
-    outputs = pl.pallas_call(
-        kernel,
-        out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays]
-        + [jax.ShapeDtypeStruct((1,), jnp.float32)] * 2
+    more_shapes = (
+        [jax.ShapeDtypeStruct((1,), jnp.float32)] * 2
         + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 6
-        + _sample_shapes(slot_arrays[BOOKKEEPING:], _padded(batch)),
-        input_output_aliases={i: i for i in range(len(slot_arrays))},
-        interpret=interpret,
-        compiler_params=_TRITON,
-    )(*slot_arrays, packed)
+        + _sample_shapes(slot_arrays[BOOKKEEPING:], _padded(batch))
+    )
+    outputs = _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret)
     n = len(slot_arrays)
     totals = tuple(x[0] for x in outputs[n : n + 3])
     outputs = list(outputs)
