@@ -59,6 +59,29 @@ CALLS = ("jit", "pjit", "closed_call", "core_call", "checkpoint", "remat", "cust
 nested jit is ``pjit`` or ``jit`` by jax version)."""
 
 
+def compiled_update_add_and_sample(layout, arrays, slots, index, td, offset, mu):
+    """`buffer_kernels.update_add_and_sample` compiled (not interpreted): the update of
+    ``index``, ``td`` with FPER's ``mu``, the add of a zero row, 32 draws from ``offset`` (the
+    index as their uniform draws)."""
+    width = slots[0].shape[-1]
+    return buffer_kernels.update_add_and_sample(
+        layout,
+        arrays,
+        slots,
+        index,
+        td,
+        (True, 100, mu, 0.6, 1e-6, False),
+        (1.0, 1.0, 0),
+        (jnp.zeros((width,)), jnp.zeros((), bool)),
+        (True, 0.6, False),
+        (3, 100, 100),
+        offset,
+        index,
+        (True, True, 0.4),
+        False,
+    )
+
+
 @pytest.mark.parametrize("capacity, branching", [(10_000, 8), (1_000_000, 8), (10_000, 32)])
 def test_each_kernel_is_one_triton_program(capacity, branching):
     layout = sum_tree.layout(capacity, branching)
@@ -126,22 +149,8 @@ def test_each_kernel_is_one_triton_program(capacity, branching):
         )
 
     def update_add_and_sample(tree, priority, td_abs, count, obs, done, index, td, offset):
-        return buffer_kernels.update_add_and_sample(
-            layout,
-            (tree, priority, td_abs, count, count),
-            (obs, done),
-            index,
-            td,
-            (True, 100, 0.9, 0.6, 1e-6, False),
-            (1.0, 1.0, 0),
-            (jnp.zeros((17,)), jnp.zeros((), bool)),
-            (True, 0.6, False),
-            (3, 100, 100),
-            offset,
-            index,
-            (True, True, 0.4),
-            False,
-        )
+        arrays = (tree, priority, td_abs, count, count)
+        return compiled_update_add_and_sample(layout, arrays, (obs, done), index, td, offset, 0.9)
 
     four = (tree, slots, draws, draws)
     obs = jax.ShapeDtypeStruct((capacity, 17), jnp.float32)  # a width that is not a power of 2
@@ -210,22 +219,8 @@ def test_the_buffer_kernels_lower_vmapped_and_in_blocks():
         )
 
     def update_add_and_sample(tree, priority, count, obs, done, index, td, offset, mu):
-        return buffer_kernels.update_add_and_sample(
-            layout,
-            (tree, priority, priority, count, count),
-            (obs, done),
-            index,
-            td,
-            (True, 100, mu, 0.6, 1e-6, False),
-            (1.0, 1.0, 0),
-            (jnp.zeros((5,)), jnp.zeros((), bool)),
-            (True, 0.6, False),
-            (3, 100, 100),
-            offset,
-            index,
-            (True, True, 0.4),
-            False,
-        )
+        arrays = (tree, priority, priority, count, count)
+        return compiled_update_add_and_sample(layout, arrays, (obs, done), index, td, offset, mu)
 
     entries = (stacked((32,), jnp.int32), stacked((32,)))
     for fn, args in (
