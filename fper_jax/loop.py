@@ -30,6 +30,11 @@ runs in the next step's replay kernel (`replay.update_add_and_sample`: one kerne
 were two), the last one at the end of each call of training steps; the same states and metrics
 (checked in Pallas' interpreter). Off until timed on a GPU."""
 
+SCAN_UNROLL = 1
+"""Training steps per trip of the compiled loop of a call's steps (``lax.scan``'s ``unroll``):
+the trip's own cost (the loop's condition, its launches) shared by that many steps; the same
+operations in the same order."""
+
 # RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
 # imports above keep them importable from here.
 
@@ -362,7 +367,9 @@ def make_train_parts(
                 jnp.asarray(False),
             )
         carry = (ts, clock, values, pending)
-        (ts, clock, _, pending), outputs = jax.lax.scan(step, carry, None, length=n_steps)
+        (ts, clock, _, pending), outputs = jax.lax.scan(
+            step, carry, None, length=n_steps, unroll=SCAN_UNROLL
+        )
         if pending is not None:
             indices, td, apply = pending
             ts = ts.replace(replay=replay.update(ts.replay, indices, td, hp.replay, apply=apply))

@@ -15,7 +15,9 @@
 # extra flags UF_ARGS, limit UF_LIM s) utest (the fused update's tests, compiled; UK: their
 # -k) pcli (the CLI on both replay paths, and the write of 1,000 entries on the Pallas path) rahead
 # (the update with the next add and sample as one kernel: the profile's replay rows, the step at
-# CMP_RUNS runs with --replay-ahead off and on, its kernel trace, its compiled tests)
+# CMP_RUNS runs with --replay-ahead off and on, its kernel trace, its compiled tests) rstep (one
+# run's replay step with the tree's branching, Triton's warps and the scan's unroll varied; the
+# train step with the scan unrolled 4 times, or not)
 # cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
@@ -116,6 +118,13 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
           FPER_TEST_KERNELS=pallas step ${PLIM:-200} python -m pytest -p no:cacheprovider -q -rf \
             --tb=short tests/replay_kernels/test_buffer_kernels.py tests/test_loop.py \
             -k "update_add_and_sample or replay_kernel" ;;
+  rstep) step 150 python $B/replay_step.py --branching 16,32,64,128 --trace  # the replay step's
+          step 100 python $B/replay_step.py --warps 1,2,8 --trace          # kernel settings
+          step 100 python $B/replay_step.py --unroll 2,4,8 --trace
+          for U in 1 4; do  # the train step's scan unrolled, or not
+            step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64 \
+              --no-env-only --replay-kernels pallas --scan-unroll $U
+          done ;;
   ufused) step ${UF_LIM:-150} python $B/fused_update.py --runs ${UF_RUNS:-1,64,1024} ${UF_ARGS:-} ;;
   utest) step ${PLIM:-300} python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_fused_dqn.py ${UK:+-k "$UK"} ;;

@@ -193,6 +193,7 @@ def use_dqn_paths(
     fused_update: str = "auto",
     act_ahead: str = "auto",
     replay_ahead: str = "auto",
+    scan_unroll: int = 0,
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -227,8 +228,10 @@ def use_dqn_paths(
     act from its torso kernel's sums (`agents.base.Lookahead`) instead of a forward.
     ``replay_ahead`` (a loop path): ``auto`` (the library's `loop.REPLAY_AHEAD`), ``off`` or
     ``on``: on the Pallas replay path, each step's priority update in the next step's replay
-    kernel (`replay.update_add_and_sample`).
+    kernel (`replay.update_add_and_sample`). ``scan_unroll``: training steps per trip of the
+    loop's scan (`loop.SCAN_UNROLL`; 0: the library's).
     """
+    loop.SCAN_UNROLL = SCAN_UNROLL_DEFAULT if scan_unroll == 0 else scan_unroll
     loop.REPLAY_AHEAD = REPLAY_AHEAD_DEFAULT if replay_ahead == "auto" else replay_ahead == "on"
     dueling_dqn.ACT_AHEAD = ACT_AHEAD_DEFAULT if act_ahead == "auto" else act_ahead == "on"
     on = "off" if flat_optimizer else fused_update
@@ -293,6 +296,7 @@ FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
 FUSED_UPDATE_NARROW_DEFAULT = dueling_dqn.FUSED_UPDATE_NARROW_KERNEL
 ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
 REPLAY_AHEAD_DEFAULT = loop.REPLAY_AHEAD
+SCAN_UNROLL_DEFAULT = loop.SCAN_UNROLL
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple:
@@ -308,6 +312,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple:
         args.fused_update,
         args.act_ahead,
         args.replay_ahead,
+        args.scan_unroll,
     )
 
 
@@ -318,7 +323,7 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
         f"update {args.fused_update}, act ahead {args.act_ahead}, replay ahead "
-        f"{args.replay_ahead}"
+        f"{args.replay_ahead}, scan unroll {args.scan_unroll or SCAN_UNROLL_DEFAULT}"
     )
 
 
@@ -404,6 +409,12 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="with --replay-kernels pallas, each step's priority update in the next step's "
         "replay kernel (replay.update_add_and_sample): the library's default, never, always",
+    )
+    parser.add_argument(
+        "--scan-unroll",
+        type=int,
+        default=0,
+        help="training steps per trip of the loop's scan (loop.SCAN_UNROLL; 0: the library's)",
     )
 
 

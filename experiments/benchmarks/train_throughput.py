@@ -54,6 +54,7 @@ import benchtools  # this folder's timing helpers (the script's folder is on sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import replay_step  # the profile's replay steps
 import roofline  # noqa: E402  (DQN code-path switches for before/after rows)
 
 from fper_jax import (  # noqa: E402
@@ -287,42 +288,12 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             s, td, metrics = agent.learn(s, batch, weights, hp.agent)
             return s, None
 
-        return jax.lax.scan(body, state, None, length=steps)[0]
+        return jax.lax.scan(body, state, None, length=steps, unroll=loop.SCAN_UNROLL)[0]
 
     named_learn_scan = functools.partial(learn_scan, agent=named_agent)
 
-    example = Transition(
-        jnp.zeros(4), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), bool), jnp.zeros(4)
-    )
-
-    def replay_scan(carry):
-        def body(c, _):
-            buffer, key, t = c
-            key, k_sample = jax.random.split(key)
-            obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
-            item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-            buffer, sample = replay.add_and_sample(buffer, item, k_sample, BATCH, hp.replay, 0.4)
-            td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
-            buffer = replay.update(buffer, sample.indices, td, hp.replay, apply=True)
-            return (buffer, key, t + 1), None
-
-        return jax.lax.scan(body, carry, None, length=steps)[0]
-
-    def replay_ahead_scan(carry):
-        # the same buffer operations, each step's update run with the next step's add and
-        # sample (`replay.update_add_and_sample`: one kernel on the Pallas path)
-        def body(c, _):
-            buffer, key, t, pending = c
-            key, k_sample = jax.random.split(key)
-            obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
-            item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-            buffer, sample = replay.update_add_and_sample(
-                buffer, *pending, item, k_sample, BATCH, hp.replay, 0.4, apply=t > 0
-            )
-            td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
-            return (buffer, key, t + 1, (sample.indices, td)), None
-
-        return jax.lax.scan(body, carry, None, length=steps)[0]
+    replay_scan = replay_step.scan_steps("separate", steps, hp.replay, loop.SCAN_UNROLL)
+    replay_ahead_scan = replay_step.scan_steps("ahead", steps, hp.replay, loop.SCAN_UNROLL)
 
     def act_env_scan(carry):
         def body(c, _):
@@ -332,10 +303,10 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             env_state, ts = env.step(env_state, action, k_step)
             return (env_state, ts.obs, key, t + 1, acc + ts.reward), None
 
-        return jax.lax.scan(body, carry, None, length=steps)[0]
+        return jax.lax.scan(body, carry, None, length=steps, unroll=loop.SCAN_UNROLL)[0]
 
     env_state, obs = env.reset(key)
-    buffer = replay.init(config.capacity, example, kernels=config.replay_kernels)
+    buffer = replay.init(config.capacity, replay_step.example_item(), kernels=config.replay_kernels)
     act_carry = (env_state, obs, key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     parts = [
         ("agent.learn alone, unbatched (no vmap)", jax.jit(learn_scan), agent_state, 1),
@@ -348,20 +319,13 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
         (
             "replay add+sample+update alone, vmapped",
             jax.jit(jax.vmap(replay_scan)),
-            stack((buffer, key, jnp.zeros((), jnp.int32))),
+            stack(replay_step.initial_carry("separate", buffer, key)),
             runs,
         ),
         (
             "replay update+add+sample alone, vmapped (update_add_and_sample)",
             jax.jit(jax.vmap(replay_ahead_scan)),
-            stack(
-                (
-                    buffer,
-                    key,
-                    jnp.zeros((), jnp.int32),
-                    (jnp.zeros(BATCH, jnp.int32), jnp.zeros(BATCH)),
-                )
-            ),
+            stack(replay_step.initial_carry("ahead", buffer, key)),
             runs,
         ),
         ("act + env.step alone, vmapped", jax.jit(jax.vmap(act_env_scan)), stack(act_carry), runs),
