@@ -38,13 +38,12 @@ def one_case(name: str) -> None:
     (on a GPU only), so a parent that cuts it still knows whether it got past lowering."""
     import jax
     import jax.numpy as jnp
-    from jax.experimental.pallas import triton as pltriton
 
     from fper_jax.replay import sum_tree
     from fper_jax.replay_kernels import tree_walk
 
     kernel, capacity, branching, batch, warps = CASES[name]
-    tree_walk._TRITON = pltriton.CompilerParams(num_warps=warps, num_stages=1)
+    tree_walk.NUM_WARPS = warps
     layout = sum_tree.layout(capacity, branching)
     tree = jax.ShapeDtypeStruct((layout.size, 4), jnp.float32)
     floats = jax.ShapeDtypeStruct((batch,), jnp.float32)

@@ -15,8 +15,8 @@ Each variant sets, on the Pallas path (``--replay-kernels``, default pallas):
 
 * the tree's branching K (``--branching``; depth = ceil(log_K N), the dependent memory reads of
   a walk or a write);
-* Triton's warps per program of the replay kernels (``--warps``; the library's is
-  ``tree_walk._TRITON``, which this script replaces for a variant and restores after);
+* Triton's warps per program of the replay kernels (``--warps``; `tree_walk.NUM_WARPS`, set
+  for a variant and restored after);
 * the scan's unroll (``--unroll``: steps per trip of the compiled loop, whose per-trip cost the
   steps then share).
 
@@ -43,12 +43,11 @@ from collections import defaultdict
 import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
-from jax.experimental.pallas import triton as pltriton
 
 from fper_jax import presets, replay
 from fper_jax.agents.base import Transition
 from fper_jax.hparams import make_run_hparams
-from fper_jax.replay_kernels import buffer_kernels, tree_walk
+from fper_jax.replay_kernels import tree_walk
 
 BATCH = 32
 CAPACITY = 10_000
@@ -117,16 +116,16 @@ def initial_carry(form: str, buffer, key):
 
 @contextlib.contextmanager
 def triton_warps(num_warps: int):
-    """The replay kernels compiled with ``num_warps`` warps per program, within the block
-    (jax's caches cleared on entry and exit, so each compile reads the setting)."""
-    saved = tree_walk._TRITON
-    params = pltriton.CompilerParams(num_warps=num_warps, num_stages=saved.num_stages)
+    """The replay kernels compiled with ``num_warps`` warps per program
+    (`tree_walk.NUM_WARPS`) within the block; jax's caches cleared on entry and exit, so each
+    trace reads the setting."""
+    saved = tree_walk.NUM_WARPS
     jax.clear_caches()
-    tree_walk._TRITON = buffer_kernels._TRITON = params
+    tree_walk.NUM_WARPS = num_warps
     try:
         yield
     finally:
-        tree_walk._TRITON = buffer_kernels._TRITON = saved
+        tree_walk.NUM_WARPS = saved
         jax.clear_caches()
 
 

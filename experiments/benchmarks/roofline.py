@@ -68,6 +68,7 @@ from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_dqn, losses  # noq
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
+from fper_jax.replay_kernels import tree_walk  # noqa: E402
 
 BATCH = 32
 CAPACITY = 10_000
@@ -194,6 +195,7 @@ def use_dqn_paths(
     act_ahead: str = "auto",
     replay_ahead: str = "auto",
     scan_unroll: int = 0,
+    replay_warps: int = 0,
 ) -> None:
     """Which DQN code paths to compile, for before/after measurements (patched into the DQN
     module; the library's paths are the defaults).
@@ -229,8 +231,10 @@ def use_dqn_paths(
     ``replay_ahead`` (a loop path): ``auto`` (the library's `loop.REPLAY_AHEAD`), ``off`` or
     ``on``: on the Pallas replay path, each step's priority update in the next step's replay
     kernel (`replay.update_add_and_sample`). ``scan_unroll``: training steps per trip of the
-    loop's scan (`loop.SCAN_UNROLL`; 0: the library's).
+    loop's scan (`loop.SCAN_UNROLL`; 0: the library's). ``replay_warps``: Triton's warps per
+    program of the replay kernels (`tree_walk.NUM_WARPS`; 0: the library's).
     """
+    tree_walk.NUM_WARPS = REPLAY_WARPS_DEFAULT if replay_warps == 0 else replay_warps
     loop.SCAN_UNROLL = SCAN_UNROLL_DEFAULT if scan_unroll == 0 else scan_unroll
     loop.REPLAY_AHEAD = REPLAY_AHEAD_DEFAULT if replay_ahead == "auto" else replay_ahead == "on"
     dueling_dqn.ACT_AHEAD = ACT_AHEAD_DEFAULT if act_ahead == "auto" else act_ahead == "on"
@@ -297,6 +301,7 @@ FUSED_UPDATE_NARROW_DEFAULT = dueling_dqn.FUSED_UPDATE_NARROW_KERNEL
 ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
 REPLAY_AHEAD_DEFAULT = loop.REPLAY_AHEAD
 SCAN_UNROLL_DEFAULT = loop.SCAN_UNROLL
+REPLAY_WARPS_DEFAULT = tree_walk.NUM_WARPS
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple:
@@ -313,6 +318,7 @@ def dqn_paths_of(args: argparse.Namespace) -> tuple:
         args.act_ahead,
         args.replay_ahead,
         args.scan_unroll,
+        args.replay_warps,
     )
 
 
@@ -323,7 +329,8 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
         f"update {args.fused_update}, act ahead {args.act_ahead}, replay ahead "
-        f"{args.replay_ahead}, scan unroll {args.scan_unroll or SCAN_UNROLL_DEFAULT}"
+        f"{args.replay_ahead}, scan unroll {args.scan_unroll or SCAN_UNROLL_DEFAULT}, replay warps "
+        f"{args.replay_warps or REPLAY_WARPS_DEFAULT}"
     )
 
 
@@ -338,8 +345,8 @@ def masked_dqn_td_error(q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, d
 
 def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
     """``--target-copy``, ``--online-forward``, ``--flat-optimizer``, ``--td-gather``,
-    ``--joint-forward``, ``--fused-rmsprop``, ``--fused-update``, ``--act-ahead`` and
-    ``--replay-ahead`` (see
+    ``--joint-forward``, ``--fused-rmsprop``, ``--fused-update``, ``--act-ahead``,
+    ``--replay-ahead``, ``--scan-unroll`` and ``--replay-warps`` (see
     `use_dqn_paths`; `dqn_paths_of` reads them)."""
     parser.add_argument(
         "--target-copy",
@@ -415,6 +422,12 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         help="training steps per trip of the loop's scan (loop.SCAN_UNROLL; 0: the library's)",
+    )
+    parser.add_argument(
+        "--replay-warps",
+        type=int,
+        default=0,
+        help="Triton's warps per replay kernel program (tree_walk.NUM_WARPS; 0: the library's)",
     )
 
 

@@ -57,7 +57,6 @@ from jax.experimental.pallas import triton as pltriton
 
 from fper_jax.replay.sum_tree import MIN, MIN_MASS, SUM, TD_ARGMIN, TreeLayout, max_mass
 from fper_jax.replay_kernels.tree_walk import (
-    _TRITON,
     WALK_BLOCK,
     WRITE_BLOCK,
     _padded,
@@ -65,6 +64,7 @@ from fper_jax.replay_kernels.tree_walk import (
     entry_columns,
     flat_slots,
     layout_statics,
+    triton_params,
     walk,
     write_slots,
 )
@@ -198,7 +198,7 @@ def update_priorities(
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + scalar,
         input_output_aliases={i: i for i in range(4)},
         interpret=interpret,
-        compiler_params=_TRITON,
+        compiler_params=triton_params(),
     )(*slot_arrays, entries)
     tree, priority, td_abs, count, max_priority, max_td_abs, nonfinite_td, pointer = outputs
     return (
@@ -444,7 +444,7 @@ def _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret: bool):
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + more_shapes,
         input_output_aliases={i: i for i in range(len(slot_arrays))},
         interpret=interpret,
-        compiler_params=_TRITON,
+        compiler_params=triton_params(),
     )(*slot_arrays, packed)
 
 
@@ -610,7 +610,7 @@ def sample_batch(
         ],
         out_specs=[per_draw, per_draw, per_draw, *(whole((padded, x.shape[1])) for x in flat)],
         interpret=interpret,
-        compiler_params=_TRITON,
+        compiler_params=triton_params(),
     )(tree, *flat, draws)
     return _sample_results(outputs, leaves, batch)
 

@@ -82,7 +82,15 @@ def flat_slots(arrays) -> tuple[tuple[int, ...], list[jax.Array]]:
 # whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
 # K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
 # in place with [B, K] gathers and scatters. The write is one program (a grid of 1) per call.
-_TRITON = pltriton.CompilerParams(num_warps=4, num_stages=1)
+NUM_WARPS = 4
+"""Triton's warps per program of the replay kernels (the walk, the write and
+`buffer_kernels`'), read when a kernel is traced (jax's caches keep a traced kernel's)."""
+
+
+def triton_params() -> pltriton.CompilerParams:
+    """The replay kernels' Triton settings: `NUM_WARPS` warps, one pipeline stage."""
+    return pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+
 
 WALK_BLOCK = 32
 """Draws per program of the walk (B of the paper's DQN): [32, K] tensors per level."""
@@ -152,7 +160,7 @@ def find_prefix_sum(
         in_specs=[pl.BlockSpec(tree.shape, lambda i: (0, 0)), draws],
         out_specs=draws,
         interpret=interpret,
-        compiler_params=_TRITON,
+        compiler_params=triton_params(),
     )(tree, target)
     return leaf[:batch]
 
@@ -378,7 +386,7 @@ def update(
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (tree, *flat_arrays)],
         input_output_aliases={i: i for i in range(1 + len(arrays))},
         interpret=interpret,
-        compiler_params=_TRITON,
+        compiler_params=triton_params(),
     )
 
     columns = [

@@ -335,3 +335,36 @@ def test_a_wide_write_runs_the_program_of_one_block_in_a_loop():
     assert len(block) == len(wide) == 1
     assert wide == block
     assert (block_loop, wide_loop) == (False, True)
+
+
+def test_the_replay_kernels_take_their_warps_from_num_warps(monkeypatch):
+    layout = sum_tree.layout(10_000, 32)
+    tree = jax.ShapeDtypeStruct((layout.size, 4), jnp.float32)
+    draws = jax.ShapeDtypeStruct((32,), jnp.float32)
+    slots = jax.ShapeDtypeStruct((32,), jnp.int32)
+    priority = jax.ShapeDtypeStruct((10_000,), jnp.float32)
+    count = jax.ShapeDtypeStruct((10_000,), jnp.int32)
+    obs = jax.ShapeDtypeStruct((10_000, 4), jnp.float32)
+    done = jax.ShapeDtypeStruct((10_000,), jnp.bool_)
+
+    def walk(tree, target):
+        return tree_walk.find_prefix_sum(tree, layout, target, interpret=False)
+
+    def update_add_and_sample(tree, priority, count, obs, done, index, td, offset):
+        arrays = (tree, priority, priority, count, count)
+        return compiled_update_add_and_sample(layout, arrays, (obs, done), index, td, offset, 0.9)
+
+    def warps(fn, *args):
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        return [int(n) for n in re.findall(r"num_warps = (\d+) : i32", text)]
+
+    cases = (
+        (walk, (tree, draws)),
+        (update_add_and_sample, (tree, priority, count, obs, done, slots, draws, draws)),
+    )
+    for num_warps in (tree_walk.NUM_WARPS, 8, 2):
+        jax.clear_caches()  # a traced kernel keeps the warps it was traced with
+        monkeypatch.setattr(tree_walk, "NUM_WARPS", num_warps)
+        for fn, args in cases:
+            assert warps(fn, *args) == [num_warps], fn.__name__
+    jax.clear_caches()
