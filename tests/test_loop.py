@@ -309,3 +309,33 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
     assert_states_equal(states, states_ahead)
     assert leaves_equal(metrics, metrics_ahead)
     assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts
+
+
+def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
+    """`loop.SCAN_UNROLL`: the steps of a block run 4 (a divisor of the block's 60) or 7 (not:
+    a remainder) a trip of the compiled loop give the one-a-trip loop's states and metrics bit
+    for bit, past the buffer's fill and the start of learning."""
+    config = dataclasses.replace(
+        TINY,
+        hidden=(16,),
+        total_steps=120,
+        eval_every=60,
+        eval_episodes=1,
+        learning_starts=20,
+        capacity=100,
+    )
+    specs = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
+    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    results = []
+    for unroll in (1, 4, 7):
+        monkeypatch.setattr(loop, "SCAN_UNROLL", unroll)
+        init, run = loop.make_sweep(config)
+        states = init(keys, hps)
+        program = str(run.trace(states, hps, config.total_steps).jaxpr)
+        assert f"unroll={unroll}" in program  # the steps' scan takes the setting
+        results.append(jax.device_get(run(states, hps, config.total_steps)))
+    (states, metrics), *unrolled = results
+    for states_unrolled, metrics_unrolled in unrolled:
+        assert_states_equal(states, states_unrolled)
+        assert leaves_equal(metrics, metrics_unrolled)
+    assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts
