@@ -17,7 +17,9 @@
 # (the update with the next add and sample as one kernel: the profile's replay rows, the step at
 # CMP_RUNS runs with --replay-ahead off and on, its kernel trace, its compiled tests) rstep (one
 # run's replay step with the tree's branching, Triton's warps and the scan's unroll varied; the
-# train step with the scan unrolled 4 times, or not)
+# train step with the scan unrolled 4 times, or not) next (the defaults against 8 replay warps,
+# the update carried ahead and the scan unrolled 4 times: the profile at 1 run, the step at 1, 64
+# and 1,024; then the compiled tests at 8 warps)
 # cmdbuf;
 # issue 18: diag, ll = the LunarLander ablation cells: LL_SEEDS="0 5 10 15" seed groups, each
 # group's two sweeps (main, mu) as parallel jobs of LL_WORKERS=2 host workers). A step that would
@@ -125,6 +127,18 @@ for what in ${WHAT:-mjx first compile eval kern}; do case $what in
             step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1,64 \
               --no-env-only --replay-kernels pallas --scan-unroll $U
           done ;;
+  next) C="--replay-warps 8 --replay-ahead on --scan-unroll 4"  # the candidate GPU defaults
+        for V in "" "$C"; do
+          step 100 python $B/train_throughput.py --only cartpole --cartpole-runs 1 --profile \
+            --no-env-only --replay-kernels pallas $V
+          step 120 python $B/train_throughput.py --only cartpole --cartpole-runs 64,1024 \
+            --no-env-only --replay-kernels pallas $V
+        done
+        FPER_TEST_KERNELS=pallas FPER_TEST_REPLAY_WARPS=8 step ${PLIM:-200} python -m pytest \
+          -p no:cacheprovider -q -rf --tb=short tests/replay_kernels/test_buffer_kernels.py \
+          tests/test_loop.py -k "update_add_and_sample or replay_kernel"
+        FPER_TEST_KERNELS=pallas FPER_TEST_REPLAY_WARPS=8 step ${PLIM:-200} python -m pytest \
+          -p no:cacheprovider -q -rf --tb=short tests/replay ;;
   ufused) step ${UF_LIM:-150} python $B/fused_update.py --runs ${UF_RUNS:-1,64,1024} ${UF_ARGS:-} ;;
   utest) step ${PLIM:-300} python -m pytest -p no:cacheprovider -q -rf --tb=short \
            tests/agents/test_fused_dqn.py ${UK:+-k "$UK"} ;;
