@@ -269,6 +269,19 @@ def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monk
     assert_states_equal(reference, carried)
 
 
+TWO_BLOCKS = dataclasses.replace(
+    TINY,
+    hidden=(16,),
+    total_steps=120,
+    eval_every=60,
+    eval_episodes=1,
+    learning_starts=20,
+    capacity=100,
+)
+"""Two blocks of 60 steps, past a 100-slot buffer's fill, learning from step 20."""
+TWO_RUNS = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
+
+
 @pytest.mark.parametrize("run_width", [0, 1])
 def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same(
     monkeypatch, run_width
@@ -278,19 +291,8 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
     one at the end of each block, gives the update-in-its-step loop's states and metrics (the
     sampled slots' freshness included) bit for bit, over two blocks and past the buffer's
     fill, before and after learning starts; vmapped (``run_width`` 0) and one run a program."""
-    config = dataclasses.replace(
-        TINY,
-        hidden=(16,),
-        total_steps=120,
-        eval_every=60,
-        eval_episodes=1,
-        learning_starts=20,
-        capacity=100,
-        replay_kernels="pallas",
-        run_width=run_width,
-    )
-    specs = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
-    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    config = dataclasses.replace(TWO_BLOCKS, replay_kernels="pallas", run_width=run_width)
+    keys, hps = loop.sweep_inputs(TracedConfig(), TWO_RUNS)
     fused = loop.replay.update_add_and_sample
     calls = []
 
@@ -315,17 +317,8 @@ def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
     """`loop.SCAN_UNROLL`: the steps of a block run 4 (a divisor of the block's 60) or 7 (not:
     a remainder) a trip of the compiled loop give the one-a-trip loop's states and metrics bit
     for bit, past the buffer's fill and the start of learning."""
-    config = dataclasses.replace(
-        TINY,
-        hidden=(16,),
-        total_steps=120,
-        eval_every=60,
-        eval_episodes=1,
-        learning_starts=20,
-        capacity=100,
-    )
-    specs = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
-    keys, hps = loop.sweep_inputs(TracedConfig(), specs)
+    config = TWO_BLOCKS
+    keys, hps = loop.sweep_inputs(TracedConfig(), TWO_RUNS)
     results = []
     for unroll in (1, 4, 7):
         monkeypatch.setattr(loop, "SCAN_UNROLL", unroll)
