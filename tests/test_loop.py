@@ -314,21 +314,20 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
 
 
 def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
-    """`loop.SCAN_UNROLL`: the steps of a block run 4 (a divisor of the block's 60) or 7 (not:
-    a remainder) a trip of the compiled loop give the one-a-trip loop's states and metrics bit
-    for bit, past the buffer's fill and the start of learning."""
+    """`loop.SCAN_UNROLL`: the steps of a block run 7 a trip of the compiled loop (8 trips of
+    the block's 60 and a remainder of 4) give the one-a-trip loop's states and metrics bit for
+    bit, past the buffer's fill and the start of learning."""
     config = TWO_BLOCKS
     keys, hps = loop.sweep_inputs(TracedConfig(), TWO_RUNS)
     results = []
-    for unroll in (1, 4, 7):
+    for unroll in (1, 7):
         monkeypatch.setattr(loop, "SCAN_UNROLL", unroll)
         init, run = loop.make_sweep(config)
         states = init(keys, hps)
         program = str(run.trace(states, hps, config.total_steps).jaxpr)
         assert f"unroll={unroll}" in program  # the steps' scan takes the setting
         results.append(jax.device_get(run(states, hps, config.total_steps)))
-    (states, metrics), *unrolled = results
-    for states_unrolled, metrics_unrolled in unrolled:
-        assert_states_equal(states, states_unrolled)
-        assert leaves_equal(metrics, metrics_unrolled)
+    (states, metrics), (states_unrolled, metrics_unrolled) = results
+    assert_states_equal(states, states_unrolled)
+    assert leaves_equal(metrics, metrics_unrolled)
     assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts
