@@ -43,29 +43,20 @@ from collections import defaultdict
 import benchtools  # this folder's timing helpers (the script's folder is on sys.path)
 import jax
 import jax.numpy as jnp
+import kernel_times  # the trace readers
+import roofline  # the replay benchmarks' setting: B, N, the variant, the transitions
+from roofline import BATCH, BETA, CAPACITY, example_item, replay_item, replay_td
 
 from fper_jax import presets, replay
-from fper_jax.agents.base import Transition
 from fper_jax.hparams import make_run_hparams
 from fper_jax.replay_kernels import tree_walk
 
-BATCH = 32
-CAPACITY = 10_000
-VARIANT, MU = "fper_lp", 0.90
-BETA = 0.4
 FORMS = ("separate", "ahead")
-
-
-def example_item() -> Transition:
-    """One CartPole transition's shapes and dtypes."""
-    return Transition(
-        jnp.zeros(4), jnp.zeros((), jnp.int32), jnp.zeros(()), jnp.zeros((), bool), jnp.zeros(4)
-    )
 
 
 def replay_hparams():
     """The traced replay settings of the CartPole FPER + lifetime pointer run (the preset's)."""
-    return make_run_hparams(presets.CARTPOLE.traced, VARIANT, MU).replay
+    return make_run_hparams(presets.CARTPOLE.traced, roofline.VARIANT, roofline.MU).replay
 
 
 def scan_steps(form: str, steps: int, replay_hp, unroll: int = 1):
@@ -74,29 +65,22 @@ def scan_steps(form: str, steps: int, replay_hp, unroll: int = 1):
     if form not in FORMS:
         raise ValueError(f"form={form!r}; expected one of {', '.join(FORMS)}")
 
-    def transition(t):
-        obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
-        return Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-
-    def td_of(sample):
-        return sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
-
     def separate(c, _):
         buffer, key, t = c
         key, k_sample = jax.random.split(key)
         buffer, sample = replay.add_and_sample(
-            buffer, transition(t), k_sample, BATCH, replay_hp, BETA
+            buffer, replay_item(t), k_sample, BATCH, replay_hp, BETA
         )
-        buffer = replay.update(buffer, sample.indices, td_of(sample), replay_hp, apply=True)
+        buffer = replay.update(buffer, sample.indices, replay_td(sample), replay_hp, apply=True)
         return (buffer, key, t + 1), None
 
     def ahead(c, _):
         buffer, key, t, pending = c
         key, k_sample = jax.random.split(key)
         buffer, sample = replay.update_add_and_sample(
-            buffer, *pending, transition(t), k_sample, BATCH, replay_hp, BETA, apply=t > 0
+            buffer, *pending, replay_item(t), k_sample, BATCH, replay_hp, BETA, apply=t > 0
         )
-        return (buffer, key, t + 1, (sample.indices, td_of(sample))), None
+        return (buffer, key, t + 1, (sample.indices, replay_td(sample))), None
 
     body = separate if form == "separate" else ahead
 
@@ -131,8 +115,6 @@ def triton_warps(num_warps: int):
 
 def device_us(run, carry, calls: int) -> tuple[float, dict[str, float]]:
     """(device µs per call, {kernel: device µs per call}) of ``calls`` traced calls."""
-    import kernel_times  # the trace readers (imports the roofline script)
-
     carry = benchtools.block(run(carry))
     with tempfile.TemporaryDirectory() as log_dir:
         with jax.profiler.trace(log_dir, create_perfetto_trace=True):
@@ -174,7 +156,7 @@ def main(argv=None) -> None:
     replay_hp = replay_hparams()
     forms = [f for f in args.forms.split(",") if f]
     print(
-        f"- N {CAPACITY:,}, B {BATCH}, {VARIANT} (mu {MU}), {args.runs} run(s), "
+        f"- N {CAPACITY:,}, B {BATCH}, {roofline.VARIANT} (mu {roofline.MU}), {args.runs} run(s), "
         f"replay kernels {args.replay_kernels}, {args.steps} steps per call\n"
     )
     header = "| K | depth | warps | unroll | form | µs per step | first call s |"
@@ -186,8 +168,8 @@ def main(argv=None) -> None:
     )
     for branching, warps, unroll, form in settings:
         buffer = replay.init(CAPACITY, example_item(), branching, args.replay_kernels)
-        stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * args.runs), tree)  # noqa: E731
-        carry = stack(initial_carry(form, buffer, jax.random.PRNGKey(0)))
+        carry = initial_carry(form, buffer, jax.random.PRNGKey(0))
+        carry = jax.tree.map(lambda x: jnp.stack([x] * args.runs), carry)
         depth = buffer.layout.depth
         with triton_warps(warps):
             run = jax.jit(jax.vmap(scan_steps(form, args.steps, replay_hp, unroll)))

@@ -75,6 +75,7 @@ CAPACITY = 10_000
 HIDDEN = (512, 128)
 OBS_DIM, NUM_ACTIONS = 4, 2
 VARIANT, MU = "fper_lp", 0.90
+BETA = 0.4  # PER's importance-sampling exponent in the replay benchmarks
 TARGET_PERIOD = 500
 F32 = 4  # bytes
 
@@ -638,6 +639,30 @@ def kernels_by_part(
 # ----------------------------------------------------------------------------- parts alone
 
 
+def example_item() -> Transition:
+    """One CartPole transition's shapes and dtypes (a buffer's ``example_item``)."""
+    return Transition(
+        jnp.zeros(OBS_DIM),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros(()),
+        jnp.zeros((), bool),
+        jnp.zeros(OBS_DIM),
+    )
+
+
+def replay_item(t: jax.Array) -> Transition:
+    """The replay benchmarks' transition of step ``t`` ([] int32): a smooth observation, the
+    action t % 2, reward 1, an episode end every 200 steps."""
+    obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
+    return Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
+
+
+def replay_td(sample) -> jax.Array:
+    """The replay benchmarks' [B] TD errors of a `replay.Sample` (learning's stand-in: they
+    depend on the sampled items and weights)."""
+    return sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
+
+
 def part_programs(
     runs: int, parts: tuple[str, ...], replay_kernels: str = "jax"
 ) -> dict[str, tuple[Callable, tuple]]:
@@ -648,16 +673,9 @@ def part_programs(
     axis = "run_batch"
     agent = loop.make_agent(config, env.spec, axis)
     hp = HParams.create(TracedConfig(), VARIANT, MU)
-    example = Transition(
-        jnp.zeros(OBS_DIM),
-        jnp.zeros((), jnp.int32),
-        jnp.zeros(()),
-        jnp.zeros((), bool),
-        jnp.zeros(OBS_DIM),
-    )
     key = jax.random.PRNGKey(0)
     agent_state = jax.eval_shape(agent.init, key, jnp.zeros(OBS_DIM), hp.agent)
-    buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example, kernels=replay_kernels))
+    buffer = jax.eval_shape(lambda: replay.init(CAPACITY, example_item(), kernels=replay_kernels))
     env_state, obs = jax.eval_shape(env.reset, key)
     batch = Transition(
         jnp.zeros((BATCH, OBS_DIM)),
@@ -671,11 +689,8 @@ def part_programs(
         return agent.learn(state, batch, weights, hp)[:2]
 
     def replay_step(buffer, key, t, hp):
-        obs = jnp.sin(0.01 * t.astype(jnp.float32) + jnp.arange(4.0))
-        item = Transition(obs, t % 2, jnp.ones(()), t % 200 == 199, obs + 0.01)
-        buffer, sample = replay.add_and_sample(buffer, item, key, BATCH, hp, 0.4)
-        td = sample.items.reward - 0.5 * sample.items.obs.sum(-1) * sample.weights
-        return replay.update(buffer, sample.indices, td, hp, apply=True)
+        buffer, sample = replay.add_and_sample(buffer, replay_item(t), key, BATCH, hp, BETA)
+        return replay.update(buffer, sample.indices, replay_td(sample), hp, apply=True)
 
     def act_env(agent_state, env_state, obs, key, t, hp):
         k_act, k_step = jax.random.split(key)

@@ -306,7 +306,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
         return jax.lax.scan(body, carry, None, length=steps, unroll=loop.SCAN_UNROLL)[0]
 
     env_state, obs = env.reset(key)
-    buffer = replay.init(config.capacity, replay_step.example_item(), kernels=config.replay_kernels)
+    buffer = replay.init(config.capacity, roofline.example_item(), kernels=config.replay_kernels)
     act_carry = (env_state, obs, key, jnp.zeros((), jnp.int32), jnp.zeros(()))
     parts = [
         ("agent.learn alone, unbatched (no vmap)", jax.jit(learn_scan), agent_state, 1),
