@@ -7,9 +7,9 @@ import os
 import jax
 import pytest
 
-from fper_jax.replay_kernels import tree_walk
-
 if os.environ.get("FPER_TEST_REPLAY_WARPS"):
+    from fper_jax.replay_kernels import tree_walk
+
     tree_walk.NUM_WARPS = int(os.environ["FPER_TEST_REPLAY_WARPS"])
 
 
