@@ -24,16 +24,34 @@ from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (Run
 from fper_jax.envs.base import step_reset_where_done
 from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (sweep_inputs)
 
-REPLAY_AHEAD = False
+REPLAY_AHEAD = True
 """With ``replay_kernels="pallas"`` and at most 32 draws a batch: each step's priority update
 runs in the next step's replay kernel (`replay.update_add_and_sample`: one kernel where there
 were two), the last one at the end of each call of training steps; the same states and metrics
-(checked in Pallas' interpreter). Off until timed on a GPU."""
+(checked in Pallas' interpreter)."""
 
-SCAN_UNROLL = 1
+SCAN_UNROLL: int | None = None
 """Training steps per trip of the compiled loop of a call's steps (``lax.scan``'s ``unroll``):
 the trip's own cost (the loop's condition, its launches) shared by that many steps; the same
-operations in the same order."""
+operations in the same order. None: `scan_unroll`'s choice."""
+
+PALLAS_SCAN_UNROLL_ON_GPU = 4
+"""`scan_unroll`'s steps per trip with ``replay_kernels="pallas"`` on a GPU (a JAX env): a step
+of a few short kernels, where the trip's cost is a large share."""
+
+
+def scan_unroll(config: TrainConfig) -> int:
+    """Training steps per trip of the loop's scan: `SCAN_UNROLL`, or where that is None
+    `PALLAS_SCAN_UNROLL_ON_GPU` with Pallas replay kernels on a GPU and an env in JAX that is
+    not MJX (MJX's step is long and its compile grows with the unroll; a gymnasium env's step
+    is a host call), else 1."""
+    if SCAN_UNROLL is not None:
+        return SCAN_UNROLL
+    name = envs.ALIASES.get(config.env, config.env)
+    short_step = name not in envs.BRAX_NAMES and not name.startswith(envs.GYM_PREFIX)
+    pallas_on_gpu = config.replay_kernels == "pallas" and jax.default_backend() == "gpu"
+    return PALLAS_SCAN_UNROLL_ON_GPU if pallas_on_gpu and short_step else 1
+
 
 # RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
 # imports above keep them importable from here.
@@ -368,7 +386,7 @@ def make_train_parts(
             )
         carry = (ts, clock, values, pending)
         (ts, clock, _, pending), outputs = jax.lax.scan(
-            step, carry, None, length=n_steps, unroll=SCAN_UNROLL
+            step, carry, None, length=n_steps, unroll=scan_unroll(config)
         )
         if pending is not None:
             indices, td, apply = pending

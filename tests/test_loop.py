@@ -331,3 +331,27 @@ def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
     assert_states_equal(states, states_unrolled)
     assert leaves_equal(metrics, metrics_unrolled)
     assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts
+
+
+@pytest.mark.parametrize(
+    ("env", "replay_kernels", "backend", "unroll"),
+    [
+        ("cartpole", "pallas", "gpu", loop.PALLAS_SCAN_UNROLL_ON_GPU),
+        ("cartpole", "jax", "gpu", 1),
+        ("cartpole", "pallas", "cpu", 1),
+        ("halfcheetah", "pallas", "gpu", 1),
+        ("gym:CartPole-v1", "pallas", "gpu", 1),
+    ],
+)
+def test_the_scan_is_unrolled_on_a_gpu_with_pallas_replay_and_a_jax_env(
+    monkeypatch, env, replay_kernels, backend, unroll
+):
+    """`loop.scan_unroll` with `loop.SCAN_UNROLL` None: `loop.PALLAS_SCAN_UNROLL_ON_GPU` steps a
+    trip only with Pallas replay kernels on a GPU and an env in JAX outside MJX; a set
+    `loop.SCAN_UNROLL` wins everywhere."""
+    config = loop.TrainConfig(env=env, replay_kernels=replay_kernels)
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(loop, "SCAN_UNROLL", None)
+    assert loop.scan_unroll(config) == unroll
+    monkeypatch.setattr(loop, "SCAN_UNROLL", 3)
+    assert loop.scan_unroll(config) == 3

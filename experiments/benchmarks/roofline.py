@@ -232,8 +232,8 @@ def use_dqn_paths(
     ``replay_ahead`` (a loop path): ``auto`` (the library's `loop.REPLAY_AHEAD`), ``off`` or
     ``on``: on the Pallas replay path, each step's priority update in the next step's replay
     kernel (`replay.update_add_and_sample`). ``scan_unroll``: training steps per trip of the
-    loop's scan (`loop.SCAN_UNROLL`; 0: the library's). ``replay_warps``: Triton's warps per
-    program of the replay kernels (`tree_walk.NUM_WARPS`; 0: the library's).
+    loop's scan (`loop.SCAN_UNROLL`; 0: the library's, `loop.scan_unroll`). ``replay_warps``:
+    Triton's warps per program of the replay kernels (`tree_walk.NUM_WARPS`; 0: the library's).
     """
     tree_walk.NUM_WARPS = REPLAY_WARPS_DEFAULT if replay_warps == 0 else replay_warps
     loop.SCAN_UNROLL = SCAN_UNROLL_DEFAULT if scan_unroll == 0 else scan_unroll
@@ -330,7 +330,7 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"flat optimizer {args.flat_optimizer}, TD gather {args.td_gather}, joint forward "
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
         f"update {args.fused_update}, act ahead {args.act_ahead}, replay ahead "
-        f"{args.replay_ahead}, scan unroll {args.scan_unroll or SCAN_UNROLL_DEFAULT}, replay warps "
+        f"{args.replay_ahead}, scan unroll {args.scan_unroll or 'auto'}, replay warps "
         f"{args.replay_warps or REPLAY_WARPS_DEFAULT}"
     )
 
@@ -422,7 +422,8 @@ def add_dqn_path_args(parser: argparse.ArgumentParser) -> None:
         "--scan-unroll",
         type=int,
         default=0,
-        help="training steps per trip of the loop's scan (loop.SCAN_UNROLL; 0: the library's)",
+        help="training steps per trip of the loop's scan (loop.SCAN_UNROLL; 0: the library's: "
+        "loop.scan_unroll)",
     )
     parser.add_argument(
         "--replay-warps",

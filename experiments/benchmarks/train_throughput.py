@@ -270,6 +270,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     named_agent = loop.make_agent(config, spec, "run_batch")
     hp = make_run_hparams(traced_of(config), CARTPOLE_VARIANT, CARTPOLE_MU)
     steps = args.chunk
+    unroll = loop.scan_unroll(config)  # the train step's
     key = jax.random.PRNGKey(0)
     k_obs, k_next, k_act = jax.random.split(key, 3)
     batch = Transition(
@@ -288,12 +289,12 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             s, td, metrics = agent.learn(s, batch, weights, hp.agent)
             return s, None
 
-        return jax.lax.scan(body, state, None, length=steps, unroll=loop.SCAN_UNROLL)[0]
+        return jax.lax.scan(body, state, None, length=steps, unroll=unroll)[0]
 
     named_learn_scan = functools.partial(learn_scan, agent=named_agent)
 
-    replay_scan = replay_step.scan_steps("separate", steps, hp.replay, loop.SCAN_UNROLL)
-    replay_ahead_scan = replay_step.scan_steps("ahead", steps, hp.replay, loop.SCAN_UNROLL)
+    replay_scan = replay_step.scan_steps("separate", steps, hp.replay, unroll)
+    replay_ahead_scan = replay_step.scan_steps("ahead", steps, hp.replay, unroll)
 
     def act_env_scan(carry):
         def body(c, _):
@@ -303,7 +304,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
             env_state, ts = env.step(env_state, action, k_step)
             return (env_state, ts.obs, key, t + 1, acc + ts.reward), None
 
-        return jax.lax.scan(body, carry, None, length=steps, unroll=loop.SCAN_UNROLL)[0]
+        return jax.lax.scan(body, carry, None, length=steps, unroll=unroll)[0]
 
     env_state, obs = env.reset(key)
     buffer = replay.init(config.capacity, roofline.example_item(), kernels=config.replay_kernels)

@@ -82,9 +82,11 @@ def flat_slots(arrays) -> tuple[tuple[int, ...], list[jax.Array]]:
 # whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
 # K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
 # in place with [B, K] gathers and scatters. The write is one program (a grid of 1) per call.
-NUM_WARPS = 4
+NUM_WARPS = 8
 """Triton's warps per program of the replay kernels (the walk, the write and
-`buffer_kernels`'), read when a kernel is traced (jax's caches keep a traced kernel's)."""
+`buffer_kernels`'), read when a kernel is traced (jax's caches keep a traced kernel's). The
+kernels are chains of dependent reads of a few hundred bytes: more warps issue a level's reads
+in fewer rounds."""
 
 
 def triton_params() -> pltriton.CompilerParams:

@@ -78,15 +78,18 @@ def compiled_hlo(fn, donate, *args):
 
 
 def test_the_checker_sees_a_copy():
-    """A gather that the later scatter does not depend on is copied: the checker must see it."""
+    """An array kept in the carry beside its own updated self is copied in the loop body on
+    every backend: the checker must see it. (A read of the array that the write does not depend
+    on is copied by XLA:CPU; XLA:GPU orders the read before the write instead.)"""
 
-    def step(x, i):
-        read = x[i]  # not an ancestor of the write below
-        return x.at[(i * 7) % 1000].set(1.0), read
+    def step(carry, i):
+        x, _ = carry
+        return (x.at[(i * 7) % 1000].set(1.0), x), x[i]
 
-    fn = jax.jit(lambda x: jax.lax.scan(step, x, jnp.arange(10)))
-    hlo = fn.lower(jnp.zeros(1000)).compile().as_text()
+    fn = jax.jit(lambda carry: jax.lax.scan(step, carry, jnp.arange(10)))
+    hlo = fn.lower((jnp.zeros(1000), jnp.zeros(1000))).compile().as_text()
     assert big_copies_in_loop_bodies(hlo, 1000)
+    assert big_copies_in_loop_bodies(hlo, 1001) == []  # by size
 
 
 @pytest.mark.parametrize(
