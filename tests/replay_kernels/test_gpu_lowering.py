@@ -362,7 +362,7 @@ def test_the_replay_kernels_take_their_warps_from_num_warps(monkeypatch):
         (walk, (tree, draws)),
         (update_add_and_sample, (tree, priority, count, obs, done, slots, draws, draws)),
     )
-    for num_warps in (tree_walk.NUM_WARPS, 8, 2):
+    for num_warps in (tree_walk.NUM_WARPS, 4, 2):
         jax.clear_caches()  # a traced kernel keeps the warps it was traced with
         monkeypatch.setattr(tree_walk, "NUM_WARPS", num_warps)
         for fn, args in cases:
