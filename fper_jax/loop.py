@@ -36,19 +36,19 @@ the trip's own cost (the loop's condition, its launches) shared by that many ste
 operations in the same order. None: `scan_unroll`'s choice."""
 
 PALLAS_SCAN_UNROLL_ON_GPU = 4
-"""`scan_unroll`'s steps per trip with ``replay_kernels="pallas"`` on a GPU (a JAX env): a step
-of a few short kernels, where the trip's cost is a large share."""
+"""`scan_unroll`'s steps per trip with ``replay_kernels="pallas"`` on a GPU and an env stepped
+on the device: a step of a few short kernels, where the trip's cost is a large share."""
 
 
-def scan_unroll(config: TrainConfig) -> int:
+def scan_unroll(config: TrainConfig, env: envs.Env) -> int:
     """Training steps per trip of the loop's scan: `SCAN_UNROLL`, or where that is None
-    `PALLAS_SCAN_UNROLL_ON_GPU` with Pallas replay kernels on a GPU and an env in JAX that is
-    not MJX (MJX's step is long and its compile grows with the unroll; a gymnasium env's step
-    is a host call), else 1."""
+    `PALLAS_SCAN_UNROLL_ON_GPU` with Pallas replay kernels on a GPU and an ``env`` stepped on
+    the device with a cheap reset, else 1. Left at 1: a `host_stepped` env (its step is a host
+    call) and one with ``step_no_reset`` (MJX: a long step, and a compile that grows with the
+    unroll)."""
     if SCAN_UNROLL is not None:
         return SCAN_UNROLL
-    name = envs.ALIASES.get(config.env, config.env)
-    short_step = name not in envs.BRAX_NAMES and not name.startswith(envs.GYM_PREFIX)
+    short_step = not env.host_stepped and env.step_no_reset is None
     pallas_on_gpu = config.replay_kernels == "pallas" and jax.default_backend() == "gpu"
     return PALLAS_SCAN_UNROLL_ON_GPU if pallas_on_gpu and short_step else 1
 
@@ -386,7 +386,7 @@ def make_train_parts(
             )
         carry = (ts, clock, values, pending)
         (ts, clock, _, pending), outputs = jax.lax.scan(
-            step, carry, None, length=n_steps, unroll=scan_unroll(config)
+            step, carry, None, length=n_steps, unroll=scan_unroll(config, env)
         )
         if pending is not None:
             indices, td, apply = pending

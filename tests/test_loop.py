@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import loop, presets, sharding
+from fper_jax import envs, loop, presets, sharding
 from fper_jax.agents.base import Lookahead
 from fper_jax.config import TracedConfig
 from fper_jax.hparams import make_run_hparams
@@ -334,24 +334,40 @@ def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    ("env", "replay_kernels", "backend", "unroll"),
+    ("kind", "replay_kernels", "backend", "unroll"),
     [
-        ("cartpole", "pallas", "gpu", loop.PALLAS_SCAN_UNROLL_ON_GPU),
-        ("cartpole", "jax", "gpu", 1),
-        ("cartpole", "pallas", "cpu", 1),
-        ("halfcheetah", "pallas", "gpu", 1),
-        ("gym:CartPole-v1", "pallas", "gpu", 1),
+        ("device", "pallas", "gpu", loop.PALLAS_SCAN_UNROLL_ON_GPU),
+        ("device", "jax", "gpu", 1),
+        ("device", "pallas", "cpu", 1),
+        ("no-reset step (MJX)", "pallas", "gpu", 1),
+        ("host-stepped", "pallas", "gpu", 1),
     ],
 )
-def test_the_scan_is_unrolled_on_a_gpu_with_pallas_replay_and_a_jax_env(
-    monkeypatch, env, replay_kernels, backend, unroll
+def test_the_scan_is_unrolled_on_a_gpu_with_pallas_replay_and_a_device_env(
+    monkeypatch, kind, replay_kernels, backend, unroll
 ):
     """`loop.scan_unroll` with `loop.SCAN_UNROLL` None: `loop.PALLAS_SCAN_UNROLL_ON_GPU` steps a
-    trip only with Pallas replay kernels on a GPU and an env in JAX outside MJX; a set
-    `loop.SCAN_UNROLL` wins everywhere."""
-    config = loop.TrainConfig(env=env, replay_kernels=replay_kernels)
+    trip only with Pallas replay kernels on a GPU and an env stepped on the device without a
+    ``step_no_reset`` (not MJX's, not the gymnasium bridge's); a set `loop.SCAN_UNROLL` wins
+    everywhere."""
+    cartpole = envs.make("cartpole")
+    env = {
+        "device": cartpole,
+        "no-reset step (MJX)": dataclasses.replace(cartpole, step_no_reset=cartpole.step),
+        "host-stepped": dataclasses.replace(cartpole, host_stepped=True),
+    }[kind]
+    config = loop.TrainConfig(replay_kernels=replay_kernels)
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
     monkeypatch.setattr(loop, "SCAN_UNROLL", None)
-    assert loop.scan_unroll(config) == unroll
+    assert loop.scan_unroll(config, env) == unroll
     monkeypatch.setattr(loop, "SCAN_UNROLL", 3)
-    assert loop.scan_unroll(config) == 3
+    assert loop.scan_unroll(config, env) == 3
+
+
+def test_the_env_makers_mark_the_envs_the_scan_is_not_unrolled_for():
+    """The properties `loop.scan_unroll` reads, as the env makers set them: MJX's envs have a
+    ``step_no_reset``, the gymnasium bridge's are `host_stepped`, CartPole neither."""
+    cartpole = envs.make("cartpole")
+    assert not cartpole.host_stepped and cartpole.step_no_reset is None
+    assert envs.make("halfcheetah").step_no_reset is not None
+    assert envs.make("gym:CartPole-v1").host_stepped

@@ -132,7 +132,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--forms", default="separate,ahead", help="separate, ahead")
     p.add_argument("--branching", default="32", help="tree branching factors K")
-    p.add_argument("--warps", default="4", help="Triton warps per replay kernel program")
+    p.add_argument(
+        "--warps",
+        default=str(tree_walk.NUM_WARPS),
+        help="Triton warps per replay kernel program (default: the library's)",
+    )
     p.add_argument("--unroll", default="1", help="scan steps per loop trip")
     p.add_argument("--runs", type=int, default=1, help="vmapped runs (the sweep's width)")
     p.add_argument("--replay-kernels", default="pallas", choices=("pallas", "jax"))

@@ -270,7 +270,7 @@ def profile_cartpole(runs: int, per_step_full_us: float | None, args) -> list[tu
     named_agent = loop.make_agent(config, spec, "run_batch")
     hp = make_run_hparams(traced_of(config), CARTPOLE_VARIANT, CARTPOLE_MU)
     steps = args.chunk
-    unroll = loop.scan_unroll(config)  # the train step's
+    unroll = loop.scan_unroll(config, env)  # the train step's
     key = jax.random.PRNGKey(0)
     k_obs, k_next, k_act = jax.random.split(key, 3)
     batch = Transition(
