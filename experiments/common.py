@@ -70,6 +70,11 @@ class Setting:
     extra: further sweeps of the same setting, (tag, settings) each, written to ``run_<tag>``
       folders (``run_<tag>_seeds<a>-<b>`` in groups) and pooled with ``run``'s runs: cells a
       grid over ``settings`` would repeat needlessly (they must not repeat one of its cells).
+    pooled: other experiments' setting folders, relative to ``experiments/results`` (e.g.
+      ``"ablation_freshness/cartpole"``), whose run folders join this setting's statistics and
+      figure (their cells must not repeat one of this setting's).
+    first_seed: added to ``--seed``: a setting whose seeds must not overlap another's (a
+      replication on fresh seeds).
     """
 
     key: str
@@ -78,6 +83,8 @@ class Setting:
     total_steps: int
     bridged: bool = False
     extra: tuple[tuple[str, dict[str, Any]], ...] = ()
+    pooled: tuple[str, ...] = ()
+    first_seed: int = 0
 
 
 def label_of(cell_label: str) -> str:
@@ -340,8 +347,9 @@ def train_setting(
             continue
         base = {**settings, "total_steps": total, **overrides}
         prefix = "run" if tag is None else f"run_{tag}"
+        first = args.seed + setting.first_seed
         folders = job_folders(
-            setting_dir, setting.bridged, args.seed, args.seeds, args.group_size, prefix
+            setting_dir, setting.bridged, first, args.seeds, args.group_size, prefix
         )
         jobs += [(folder, first, n, base) for folder, first, n in folders]
     for folder, first, n, base in jobs:
@@ -396,6 +404,25 @@ def timing_summary(setting_dir: Path) -> dict[str, Any]:
     }
 
 
+def pooled_folders(setting: Setting, own: Path) -> list[Path]:
+    """The run folders of ``setting.pooled`` whose env, threshold, budget and evaluation
+    interval equal those of ``own`` (one of the setting's folders); the others are named on
+    stderr and left out (e.g. under a quick check's smaller budget)."""
+    from omegaconf import OmegaConf
+
+    def key(folder: Path) -> tuple:
+        cfg = OmegaConf.load(folder / "config.yaml")
+        return tuple(cfg[k] for k in ("env", "threshold", "total_steps", "eval_every"))
+
+    reference = key(own)
+    found = [f for pooled in setting.pooled for f in run_folders(RESULTS / pooled)]
+    kept = [f for f in found if key(f) == reference]
+    for f in found:
+        if f not in kept:
+            print(f"{setting.key}: {f} not pooled (another budget or env)", file=sys.stderr)
+    return kept
+
+
 def experiment_stats(
     name: str,
     settings: Sequence[Setting],
@@ -409,6 +436,7 @@ def experiment_stats(
         folders = run_folders(out / setting.key)
         if not folders:
             continue
+        folders += pooled_folders(setting, folders[0])
         chosen = None
         choose = pairs.get(setting.key) if isinstance(pairs, dict) else pairs
         if choose is not None:
@@ -437,12 +465,13 @@ def curves_axes(ax, runs, threshold: float, title: str) -> None:
     ax.legend(loc="best", fontsize="small")
 
 
-def load_runs(setting_dir: Path) -> list:
-    """Pooled `RunCurve`s of a setting's run folders."""
+def load_runs(setting_dir: Path, pooled: Sequence[str] = ()) -> list:
+    """Pooled `RunCurve`s of a setting's run folders (and of ``pooled``'s, see `Setting`)."""
     from fper_jax.results import read_metrics_csv
 
     runs = []
-    for folder in run_folders(setting_dir):
+    dirs = [setting_dir, *(RESULTS / p for p in pooled)]
+    for folder in (f for d in dirs for f in run_folders(d)):
         runs.extend(read_metrics_csv(folder / "metrics.csv"))
     return runs
 
@@ -459,7 +488,7 @@ def curves_figure(settings: Sequence[Setting], out: Path, stats: dict[str, Any],
     for i, (ax, setting) in enumerate(zip(axes, present, strict=True)):
         threshold = stats["settings"][setting.key]["threshold"]
         title = f"({chr(97 + i)}) {setting.title}" if len(present) > 1 else setting.title
-        curves_axes(ax, load_runs(out / setting.key), threshold, title)
+        curves_axes(ax, load_runs(out / setting.key, setting.pooled), threshold, title)
     fig.savefig(path, dpi=130)
     return path
 
