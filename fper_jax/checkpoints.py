@@ -38,7 +38,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from fper_jax import sharding
+from fper_jax import execution, sharding
 from fper_jax.cli_config import SPEED_KEYS, UsageError
 
 CHECKPOINT_DIR = "checkpoints"
@@ -50,6 +50,9 @@ NOT_RESULT_KEYS = ("out", "resume", *SPEED_KEYS)
 # Result keys added after runs were saved without them: left out of a run's result config at
 # these values (the behaviour before they existed), so those runs still resume.
 LATER_KEYS = {"replay_kernels": "jax"}
+# Keys of `fper_jax.execution.Execution`: a record from before them was computed as the same
+# rules choose today (they were read at trace time then), so their absence is no change.
+EXECUTION_KEYS = execution.KEYS
 _SWEEP, _RUN = "sweep", "run"
 _LEGACY = "default"  # the one item of checkpoints written before FORMAT 1
 _SHOWN = 60  # characters of a value shown in a message
@@ -207,6 +210,8 @@ def _cut(value: Any) -> str:
 
 def _changed(saved: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
     def value(config: Mapping[str, Any], k: str) -> Any:  # a later key left out: its old value
+        if k in EXECUTION_KEYS and k not in config:  # chosen then by the rules that chose now's
+            return now.get(k)
         return config.get(k, LATER_KEYS.get(k))
 
     keys = sorted(set(saved) | set(now))

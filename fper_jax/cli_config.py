@@ -18,7 +18,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from fper_jax import presets
+from fper_jax import execution, presets
 from fper_jax.config import (
     ENV_ALIASES,
     GYM_PREFIX,
@@ -127,14 +127,22 @@ _OWN = (  # the command line's own keys; the training settings follow (`fields`)
         ),
     ),
 )
-_TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name != "env")
+_TRAIN_KEYS = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "execution")
+)
+EXECUTION_KEYS = execution.KEYS  # `Execution`'s fields, keys of their own
 _TRACED_KEYS = tuple(f.name for f in dataclasses.fields(TracedConfig) if f.name != "mu")
 
 
 def _schema_fields() -> list[tuple[str, Any, dataclasses.Field]]:
     """The settings' fields as command-line keys, help included (tuples become lists)."""
     rows = list(_OWN)
-    for cls, names in ((TrainConfig, _TRAIN_KEYS), (TracedConfig, _TRACED_KEYS)):
+    groups = (
+        (TrainConfig, _TRAIN_KEYS),
+        (execution.Execution, EXECUTION_KEYS),
+        (TracedConfig, _TRACED_KEYS),
+    )
+    for cls, names in groups:
         hints = typing.get_type_hints(cls)
         for name in names:
             f, kind = _field(cls, name), hints[name]
@@ -155,9 +163,9 @@ def _with_factory(f: dataclasses.Field) -> dataclasses.Field:
 
 
 CliConfig = dataclasses.make_dataclass("CliConfig", _schema_fields())
-CliConfig.__doc__ = """Every command-line key: the CLI's own, then every `TrainConfig` and
-`TracedConfig` field (so a new setting is a key at once). Defaults are CartPole's; the chosen
-preset's replace them."""
+CliConfig.__doc__ = """Every command-line key: the CLI's own, then every `TrainConfig`,
+`fper_jax.execution.Execution` and `TracedConfig` field (so a new setting is a key at once).
+Defaults are CartPole's; the chosen preset's replace them."""
 
 KEYS = tuple(f.name for f in dataclasses.fields(CliConfig))
 HELP: dict[str, str] = {f.name: help_of(f) for f in dataclasses.fields(CliConfig)}
@@ -455,7 +463,8 @@ def plan_of(
         specs = tuple(sweep_specs(cli.variant, cli.mu, seeds))
         traced = TracedConfig(mu=cli.mu[0], **{k: getattr(cli, k) for k in _TRACED_KEYS})
         train = {k: getattr(cli, k) for k in _TRAIN_KEYS}
-        config = TrainConfig(env=env, **{**train, "hidden": tuple(cli.hidden)})
+        how = execution.Execution(**{k: getattr(cli, k) for k in EXECUTION_KEYS})
+        config = TrainConfig(env=env, execution=how, **{**train, "hidden": tuple(cli.hidden)})
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -489,6 +498,16 @@ def plan_of(
     if resume and "run_width" not in overrides:  # a folder from before run_width: one batch
         cli.run_width = 0
     config = dataclasses.replace(config, run_width=cli.run_width)
+    from fper_jax import loop
+
+    n_sharded = 1 if is_bridged(env) else (cli.devices or n_devices)
+    try:  # how each step is computed, chosen once here and recorded in config.yaml
+        how = loop.plan_execution(config, len(specs), n_sharded)
+    except ValueError as e:
+        raise UsageError(str(e).splitlines()[0]) from None
+    config = dataclasses.replace(config, execution=how)
+    for key in EXECUTION_KEYS:
+        setattr(cli, key, getattr(how, key))
 
     if cli.out is None:
         stamp = (now or datetime.datetime.now()).strftime("%Y%m%d-%H%M%S")

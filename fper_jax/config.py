@@ -20,6 +20,9 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+from fper_jax.execution import Execution
+from fper_jax.schema import help_of, setting  # noqa: F401 (help_of: the settings' help text)
+
 AGENTS = ("dueling_dqn", "ddpg", "td3")
 OPTIMIZERS = ("rmsprop", "adam")
 REPLAY_KERNELS = ("jax", "pallas")  # as fper_jax.replay.sum_tree.KERNELS (tested)
@@ -41,16 +44,6 @@ VARIANTS: dict[str, dict[str, bool | str]] = {
         prioritized=True, combined=False, lifetime_pointer=True, fresh=True, pointer_rule="priority"
     ),
 }
-
-
-def setting(default: Any, help: str, type_name: str | None = None) -> Any:
-    """A dataclass field with its help text (and, optionally, how errors name its type)."""
-    metadata = {"help": help} if type_name is None else {"help": help, "type_name": type_name}
-    return dataclasses.field(default=default, metadata=metadata)
-
-
-def help_of(field: dataclasses.Field) -> str:
-    return field.metadata["help"]
 
 
 INT32_MAX = 2**31 - 1  # step counters, slots and episode counts are int32 on the device
@@ -138,6 +131,9 @@ class TrainConfig:
         "runs vmapped together per device; W>=1: a run's result does not depend on its sweep, "
         "0: all in one batch, fastest (null: 1 on CPU, else 0)",
         "an integer or null",
+    )
+    execution: Execution = dataclasses.field(
+        default=Execution(), metadata={"help": "how a step is computed (`Execution`'s keys)"}
     )
 
     def __post_init__(self) -> None:

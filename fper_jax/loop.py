@@ -17,44 +17,13 @@ import jax.numpy as jnp
 from flax import struct
 from jax.sharding import Mesh
 
-from fper_jax import envs, replay, replay_kernels, sharding
+from fper_jax import envs, execution, replay, sharding
 from fper_jax.agents import ddpg, dueling_dqn, td3
 from fper_jax.agents.base import Agent, Transition
-from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (RunSpec, sweep_specs)
+from fper_jax.config import RunSpec, TrainConfig, sweep_specs  # noqa: F401 (re-exported)
 from fper_jax.envs.base import step_reset_where_done
-from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (sweep_inputs)
-
-REPLAY_AHEAD = True
-"""With ``replay_kernels="pallas"`` and at most 32 draws a batch: each step's priority update
-runs in the next step's replay kernel (`replay.update_add_and_sample`: one kernel where there
-were two), the last one at the end of each call of training steps; the same states and metrics
-(checked in Pallas' interpreter)."""
-
-SCAN_UNROLL: int | None = None
-"""Training steps per trip of the compiled loop of a call's steps (``lax.scan``'s ``unroll``):
-the trip's own cost (the loop's condition, its launches) shared by that many steps; the same
-operations in the same order. None: `scan_unroll`'s choice."""
-
-PALLAS_SCAN_UNROLL_ON_GPU = 4
-"""`scan_unroll`'s steps per trip with ``replay_kernels="pallas"`` on a GPU and an env stepped
-on the device: a step of a few short kernels, where the trip's cost is a large share."""
-
-
-def scan_unroll(config: TrainConfig, env: envs.Env) -> int:
-    """Training steps per trip of the loop's scan: `SCAN_UNROLL`, or where that is None
-    `PALLAS_SCAN_UNROLL_ON_GPU` with Pallas replay kernels on a GPU and an ``env`` stepped on
-    the device with a cheap reset, else 1. Left at 1: a `host_stepped` env (its step is a host
-    call) and one with ``step_no_reset`` (MJX: a long step, and a compile that grows with the
-    unroll)."""
-    if SCAN_UNROLL is not None:
-        return SCAN_UNROLL
-    short_step = not env.host_stepped and env.step_no_reset is None
-    pallas_on_gpu = config.replay_kernels == "pallas" and jax.default_backend() == "gpu"
-    return PALLAS_SCAN_UNROLL_ON_GPU if pallas_on_gpu and short_step else 1
-
-
-# RunSpec, sweep_specs and sweep_inputs moved to `fper_jax.config` / `fper_jax.hparams`; the
-# imports above keep them importable from here.
+from fper_jax.execution import Execution
+from fper_jax.hparams import HParams, sweep_inputs  # noqa: F401 (re-exported)
 
 
 @struct.dataclass
@@ -87,9 +56,64 @@ class Metrics(NamedTuple):
     nonfinite_td: jax.Array  # [] int32, non-finite |δ| the buffer has ignored so far
 
 
-def make_agent(config: TrainConfig, spec: envs.EnvSpec, axis_name: str | None = None) -> Agent:
+def resolve_execution(
+    config: TrainConfig,
+    spec: envs.EnvSpec,
+    axis_name: str | None,
+    runs: int | None = None,
+    short_step: bool = False,
+) -> Execution:
+    """``config.execution`` with its ``auto`` / ``null`` fields chosen (`execution.resolve`)
+    for an env of ``spec`` (``short_step``: stepped on the device with a cheap reset), the
+    backend and the runs a device vmaps (``runs``; 1 without ``axis_name``; None: not known,
+    see `Execution.resolved`)."""
+    dqn = config.agent == "dueling_dqn" and spec.is_discrete
+    fitting = (
+        dueling_dqn.kernels_fitting(
+            spec.obs_shape, spec.num_actions, config.hidden, config.batch_size
+        )
+        if dqn
+        else ()
+    )
+    facts = execution.Facts(
+        backend=jax.default_backend(),
+        runs=1 if axis_name is None else runs,
+        vmapped=axis_name is not None,
+        dqn=dqn,
+        optimizer=config.optimizer,
+        replay_kernels=config.replay_kernels,
+        batch_size=config.batch_size,
+        kernels_fitting=fitting,
+        short_step=short_step,
+    )
+    return execution.resolve(config.execution, facts)
+
+
+def plan_execution(config: TrainConfig, n_runs: int, n_devices: int) -> Execution:
+    """`resolve_execution` before the env or any program exists: for a sweep of ``n_runs``
+    runs over ``n_devices`` devices (`execution.runs_per_device`), the env described by
+    `envs.describe`. The command line records its result and builds the sweep with it."""
+    spec, short_step = envs.describe(config.env)
+    width = sharding.resolve_run_width(config.run_width, spec is not None and not short_step)
+    n_padded = -(-n_runs // n_devices) * n_devices
+    runs = execution.runs_per_device(width, n_padded, n_devices)
+    axis = None if width == 1 else sharding.BATCH_AXIS
+    if spec is None:  # a brax env: continuous actions, no choice depends on its shapes
+        spec = envs.EnvSpec(config.env, (1,), None, (1,), -1.0, 1.0, 1)
+    return resolve_execution(config, spec, axis, runs, short_step)
+
+
+def make_agent(
+    config: TrainConfig,
+    spec: envs.EnvSpec,
+    axis_name: str | None = None,
+    how: Execution | None = None,
+) -> Agent:
     """The agent ``config.agent`` for an env of ``spec``; ``axis_name``: the ``vmap`` over runs
-    its ``learn`` runs under, if any (DQN's target copy then branches, see `make_train`)."""
+    its ``learn`` runs under, if any (DQN's target copy then branches, see `make_train`);
+    ``how``: a resolved `Execution` (default: `resolve_execution`'s, the vmap's width not
+    known)."""
+    how = resolve_execution(config, spec, axis_name) if how is None else how
     if config.agent == "dueling_dqn":
         if not spec.is_discrete:
             raise ValueError(f"dueling_dqn needs a discrete env; {spec.name} is continuous")
@@ -102,6 +126,12 @@ def make_agent(config: TrainConfig, spec: envs.EnvSpec, axis_name: str | None = 
             optimizer=config.optimizer,
             huber_delta=config.huber_delta,
             axis_name=axis_name,
+            joint_forward=how.joint_forward,
+            fused_rmsprop=how.fused_rmsprop,
+            fused_input_grad=how.fused_input_grad,
+            fused_update=how.update == "fused",
+            update_kernel=how.update_kernel,
+            act_ahead=bool(how.act_ahead),
         )
     if spec.is_discrete:
         raise ValueError(f"{config.agent} needs a continuous env; {spec.name} is discrete")
@@ -149,6 +179,7 @@ class TrainParts(NamedTuple):
     # [n_steps]) and (ts, hp, step outputs [eval_every]) -> (TrainState, row, EvalInputs)
     train_steps: Callable
     finish_block: Callable
+    execution: Execution  # how the steps are computed (`resolve_execution`'s)
 
 
 class EvalInputs(NamedTuple):
@@ -179,6 +210,7 @@ def make_train_parts(
     env: envs.Env | None = None,
     eval_env: envs.Env | None = None,
     axis_name: str | None = None,
+    runs: int | None = None,
 ) -> TrainParts:
     """Builds the pure functions of one training run.
 
@@ -190,6 +222,8 @@ def make_train_parts(
       axis_name: the name of the ``vmap`` over runs that ``run`` will be called under, if any.
         An env with ``step_no_reset`` (MJX) then resets only on steps where some run's
         episode ended (`envs.base.step_reset_where_done`).
+      runs: the width of that vmap, where known: ``config.execution``'s choices that depend on
+        it are then made here (`resolve_execution`), else in the trace.
 
     Returns:
       `TrainParts`: ``init(key, hp) -> TrainState`` and ``run(train_state, hp, n_steps) ->
@@ -198,7 +232,6 @@ def make_train_parts(
       ``train_block`` then ``evaluate``, once per evaluation, in one ``lax.scan``. All are
       unbatched; ``jax.vmap`` them over runs.
     """
-    config.validate()
 
     def make_env() -> envs.Env:
         return envs.make(
@@ -209,7 +242,9 @@ def make_train_parts(
     if eval_env is None:  # pure envs are shared; a bridged env needs a host pool of its own
         eval_env = make_env() if env.host_stepped else env
     spec = env.spec
-    agent = make_agent(config, spec, axis_name)
+    short_step = not env.host_stepped and env.step_no_reset is None
+    how = resolve_execution(config, spec, axis_name, runs, short_step)
+    agent = make_agent(config, spec, axis_name, how)
     example = _example_transition(spec)
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
@@ -217,7 +252,9 @@ def make_train_parts(
         env_state, obs = env.reset(k_env)
         return TrainState(
             agent=agent.init(k_agent, obs, hp.agent),
-            replay=replay.init(config.capacity, example, kernels=config.replay_kernels),
+            replay=replay.init(
+                config.capacity, example, kernels=config.replay_kernels, warps=how.replay_warps
+            ),
             env_state=env_state,
             obs=obs,
             key=k_run,
@@ -255,8 +292,7 @@ def make_train_parts(
 
     def replays_ahead() -> bool:
         """Whether the steps carry their priority update to the next step's replay kernel."""
-        one_kernel = config.batch_size <= replay_kernels.WALK_BLOCK  # else it saves nothing
-        return REPLAY_AHEAD and config.replay_kernels == "pallas" and one_kernel
+        return bool(how.replay_ahead)
 
     def train_step(ts: TrainState, hp: HParams, clock: jax.Array, values=None, pending=None):
         """One step; ``values``: None, or with `uses_lookahead` the agent's values of
@@ -386,7 +422,7 @@ def make_train_parts(
             )
         carry = (ts, clock, values, pending)
         (ts, clock, _, pending), outputs = jax.lax.scan(
-            step, carry, None, length=n_steps, unroll=scan_unroll(config, env)
+            step, carry, None, length=n_steps, unroll=how.scan_unroll
         )
         if pending is not None:
             indices, td, apply = pending
@@ -466,7 +502,7 @@ def make_train_parts(
         )
         return ts, rows
 
-    return TrainParts(init, run, train_block, evaluate, train_steps, finish_block)
+    return TrainParts(init, run, train_block, evaluate, train_steps, finish_block, how)
 
 
 class SweepParts(NamedTuple):
@@ -483,6 +519,7 @@ class SweepParts(NamedTuple):
     # (states [R], hps [R], step outputs: a tuple of pieces [R, n] making up eval_every steps)
     # -> (TrainState [R], Metrics [R], EvalInputs [R]); train_block is train_steps then this
     finish_block: Callable
+    execution: Execution  # how the steps are computed (`resolve_execution`'s)
 
 
 def make_sweep(
@@ -510,8 +547,14 @@ def make_sweep(
     return parts.init, parts.run
 
 
-def make_sweep_parts(config: TrainConfig, mesh: Mesh | None = None, **env_kwargs) -> SweepParts:
+def make_sweep_parts(
+    config: TrainConfig, mesh: Mesh | None = None, n_runs: int | None = None, **env_kwargs
+) -> SweepParts:
     """`make_sweep`'s ``init`` and ``run``, and ``run``'s halves as programs of their own.
+
+    ``n_runs``: the sweep's runs (a multiple of the mesh's size), where known: at run width 0
+    the choices of ``config.execution`` that depend on a device's share are then made here
+    and returned resolved (``SweepParts.execution``), else in the trace.
 
     ``train_block`` (``eval_every`` steps of every run; states donated) and ``evaluate`` (the
     greedy evaluation after it) compile separately, so they can compile in parallel and the
@@ -526,7 +569,9 @@ def make_sweep_parts(config: TrainConfig, mesh: Mesh | None = None, **env_kwargs
     )
     width = sharding.resolve_run_width(config.run_width, host_stepped)
     axis = None if width == 1 else sharding.BATCH_AXIS  # W = 1 runs unbatched: no vmap
-    parts = make_train_parts(config, axis_name=axis, **env_kwargs)
+    n_devices = 1 if mesh is None else mesh.size
+    runs = execution.runs_per_device(width, n_runs, n_devices)
+    parts = make_train_parts(config, axis_name=axis, runs=runs, **env_kwargs)
 
     def sweep_init(keys: jax.Array, hps: HParams) -> TrainState:
         return sharding.map_runs(parts.init, width, keys, hps, axis_name=axis)
@@ -576,4 +621,5 @@ def make_sweep_parts(config: TrainConfig, mesh: Mesh | None = None, **env_kwargs
             sweep_train_steps, width, mesh, static_argnums=2, donate_argnums=0
         ),
         finish_block=sharding.jit_runs(sweep_finish_block, width, mesh, donate_argnums=0),
+        execution=parts.execution,
     )

@@ -107,6 +107,7 @@ def _write_outputs(
 
     runs = results.runs_from_metrics(plan.specs, _MetricsView(metrics))
     summary = results.summarize(plan.config.env, plan.config.threshold, runs)
+    summary["execution"] = dataclasses.asdict(plan.config.execution)  # how the steps ran
     if jax.process_index() != 0:  # on several hosts, process 0 writes the run folder
         return summary
     results.write_metrics_csv(plan.out / METRICS_FILE, runs)

@@ -1,16 +1,7 @@
-"""Shared fixtures, and ``FPER_TEST_REPLAY_WARPS``: where set, the Triton warps of the replay
-kernels (`tree_walk.NUM_WARPS`) the compiled tests run with on a GPU (a setting checked before
-it becomes the library's)."""
-
-import os
+"""Shared fixtures."""
 
 import jax
 import pytest
-
-if os.environ.get("FPER_TEST_REPLAY_WARPS"):
-    from fper_jax.replay_kernels import tree_walk
-
-    tree_walk.NUM_WARPS = int(os.environ["FPER_TEST_REPLAY_WARPS"])
 
 
 @pytest.fixture

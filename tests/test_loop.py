@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import envs, loop, presets, sharding
+from fper_jax import envs, execution, loop, presets, sharding
 from fper_jax.agents.base import Lookahead
 from fper_jax.config import TracedConfig
+from fper_jax.execution import Execution
 from fper_jax.hparams import make_run_hparams
 from tests.agents.sweeps import assert_states_equal
 
@@ -236,16 +237,16 @@ def test_the_loop_hands_the_lookahead_the_observation_the_next_step_acts_on(monk
     )
     make_agent = loop.make_agent
 
-    def on_obs(config, spec, axis_name=None):
-        agent = make_agent(config, spec, axis_name)
+    def on_obs(config, spec, axis_name=None, how=None):
+        agent = make_agent(config, spec, axis_name, how)
         return dataclasses.replace(
             agent,
             act=lambda state, obs, key, step, hp, explore: obs_parity(obs, key, step, hp, explore),
             lookahead=None,
         )
 
-    def ahead(config, spec, axis_name=None):
-        agent = make_agent(config, spec, axis_name)
+    def ahead(config, spec, axis_name=None, how=None):
+        agent = make_agent(config, spec, axis_name, how)
         lookahead = Lookahead(
             used=lambda batch_size: True,
             values=lambda state, obs: obs,
@@ -286,12 +287,12 @@ TWO_RUNS = [loop.RunSpec("fper_lp", 0.9, 0), loop.RunSpec("per", 1.0, 1)]
 def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same(
     monkeypatch, run_width
 ):
-    """`loop.REPLAY_AHEAD` on the Pallas path (Pallas' interpreter here): each step's priority
+    """``replay_ahead`` on the Pallas path (Pallas' interpreter here): each step's priority
     update run with the next step's add and sample (`replay.update_add_and_sample`), the last
     one at the end of each block, gives the update-in-its-step loop's states and metrics (the
     sampled slots' freshness included) bit for bit, over two blocks and past the buffer's
     fill, before and after learning starts; vmapped (``run_width`` 0) and one run a program."""
-    config = dataclasses.replace(TWO_BLOCKS, replay_kernels="pallas", run_width=run_width)
+    base = dataclasses.replace(TWO_BLOCKS, replay_kernels="pallas", run_width=run_width)
     keys, hps = loop.sweep_inputs(TracedConfig(), TWO_RUNS)
     fused = loop.replay.update_add_and_sample
     calls = []
@@ -303,7 +304,7 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
     monkeypatch.setattr(loop.replay, "update_add_and_sample", counted)
     results = []
     for ahead in (False, True):
-        monkeypatch.setattr(loop, "REPLAY_AHEAD", ahead)
+        config = dataclasses.replace(base, execution=Execution(replay_ahead=ahead))
         init, run = loop.make_sweep(config)
         results.append(jax.device_get(run(init(keys, hps), hps, config.total_steps)))
         assert bool(calls) == ahead  # traced only where on
@@ -313,15 +314,14 @@ def test_each_step_s_update_run_in_the_next_step_s_replay_kernel_trains_the_same
     assert np.all(np.asarray(metrics.sampled_count) > 0)  # counts after learning starts
 
 
-def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
-    """`loop.SCAN_UNROLL`: the steps of a block run 7 a trip of the compiled loop (8 trips of
+def test_an_unrolled_scan_of_the_steps_trains_the_same():
+    """``scan_unroll``: the steps of a block run 7 a trip of the compiled loop (8 trips of
     the block's 60 and a remainder of 4) give the one-a-trip loop's states and metrics bit for
     bit, past the buffer's fill and the start of learning."""
-    config = TWO_BLOCKS
     keys, hps = loop.sweep_inputs(TracedConfig(), TWO_RUNS)
     results = []
     for unroll in (1, 7):
-        monkeypatch.setattr(loop, "SCAN_UNROLL", unroll)
+        config = dataclasses.replace(TWO_BLOCKS, execution=Execution(scan_unroll=unroll))
         init, run = loop.make_sweep(config)
         states = init(keys, hps)
         program = str(run.trace(states, hps, config.total_steps).jaxpr)
@@ -334,40 +334,34 @@ def test_an_unrolled_scan_of_the_steps_trains_the_same(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    ("kind", "replay_kernels", "backend", "unroll"),
+    ("short_step", "replay_kernels", "backend", "unroll"),
     [
-        ("device", "pallas", "gpu", loop.PALLAS_SCAN_UNROLL_ON_GPU),
-        ("device", "jax", "gpu", 1),
-        ("device", "pallas", "cpu", 1),
-        ("no-reset step (MJX)", "pallas", "gpu", 1),
-        ("host-stepped", "pallas", "gpu", 1),
+        (True, "pallas", "gpu", execution.PALLAS_SCAN_UNROLL),
+        (True, "jax", "gpu", 1),
+        (True, "pallas", "cpu", 1),
+        (False, "pallas", "gpu", 1),  # MJX's no-reset step, or the gymnasium bridge's host step
     ],
 )
 def test_the_scan_is_unrolled_on_a_gpu_with_pallas_replay_and_a_device_env(
-    monkeypatch, kind, replay_kernels, backend, unroll
+    short_step, replay_kernels, backend, unroll
 ):
-    """`loop.scan_unroll` with `loop.SCAN_UNROLL` None: `loop.PALLAS_SCAN_UNROLL_ON_GPU` steps a
-    trip only with Pallas replay kernels on a GPU and an env stepped on the device without a
-    ``step_no_reset`` (not MJX's, not the gymnasium bridge's); a set `loop.SCAN_UNROLL` wins
-    everywhere."""
-    cartpole = envs.make("cartpole")
-    env = {
-        "device": cartpole,
-        "no-reset step (MJX)": dataclasses.replace(cartpole, step_no_reset=cartpole.step),
-        "host-stepped": dataclasses.replace(cartpole, host_stepped=True),
-    }[kind]
-    config = loop.TrainConfig(replay_kernels=replay_kernels)
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    monkeypatch.setattr(loop, "SCAN_UNROLL", None)
-    assert loop.scan_unroll(config, env) == unroll
-    monkeypatch.setattr(loop, "SCAN_UNROLL", 3)
-    assert loop.scan_unroll(config, env) == 3
+    """``scan_unroll=null`` resolves to `execution.PALLAS_SCAN_UNROLL` steps a trip only with
+    Pallas replay kernels on a GPU and an env stepped on the device with a cheap reset; a set
+    value wins everywhere."""
+    facts = execution.Facts(backend, 1, False, True, "rmsprop", replay_kernels, 32, (), short_step)
+    assert execution.resolve(Execution(), facts).scan_unroll == unroll
+    assert execution.resolve(Execution(scan_unroll=3), facts).scan_unroll == 3
 
 
 def test_the_env_makers_mark_the_envs_the_scan_is_not_unrolled_for():
-    """The properties `loop.scan_unroll` reads, as the env makers set them: MJX's envs have a
-    ``step_no_reset``, the gymnasium bridge's are `host_stepped`, CartPole neither."""
+    """The properties the loop's short step is read from, as the env makers set them: MJX's
+    envs have a ``step_no_reset``, the gymnasium bridge's are `host_stepped`, CartPole neither;
+    `envs.describe` (what the command line plans with) says the same of each."""
     cartpole = envs.make("cartpole")
     assert not cartpole.host_stepped and cartpole.step_no_reset is None
     assert envs.make("halfcheetah").step_no_reset is not None
-    assert envs.make("gym:CartPole-v1").host_stepped
+    gym = envs.make("gym:CartPole-v1")
+    assert gym.host_stepped
+    assert envs.describe("cartpole") == (cartpole.spec, True)
+    assert envs.describe("halfcheetah") == (None, False)
+    assert envs.describe("gym:CartPole-v1") == (gym.spec, False)

@@ -103,6 +103,10 @@ def measure(runs, name, fused, kernel, inputs, first, args) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    raise SystemExit(
+        "not ported to fper_jax.execution yet: this benchmark rebound module globals the "
+        "library no longer reads (pass TrainConfig.execution / replay.init(warps=) instead)"
+    )
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", default="1,64,1024", help="comma list of run counts R")
     p.add_argument("--steps", type=int, default=200, help="updates per timed call")

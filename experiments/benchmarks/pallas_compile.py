@@ -70,6 +70,10 @@ def one_case(name: str) -> None:
 
 
 def main() -> None:
+    raise SystemExit(
+        "not ported to fper_jax.execution yet: this benchmark rebound module globals the "
+        "library no longer reads (pass TrainConfig.execution / replay.init(warps=) instead)"
+    )
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated case names")
     p.add_argument("--timeout", type=float, default=40.0, help="seconds per case")

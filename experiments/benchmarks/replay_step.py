@@ -153,6 +153,10 @@ def _ints(text: str) -> list[int]:
 
 
 def main(argv=None) -> None:
+    raise SystemExit(
+        "not ported to fper_jax.execution yet: this benchmark rebound module globals the "
+        "library no longer reads (pass TrainConfig.execution / replay.init(warps=) instead)"
+    )
     args = parse_args(argv)
     print("# One run's replay step: the kernels' settings\n")
     for line in benchtools.machine_lines():

@@ -60,6 +60,7 @@ from jax.extend import core as jex_core
 
 from fper_jax import (  # noqa: E402
     envs,
+    execution,
     loop,  # noqa: E402
     replay,
 )
@@ -68,7 +69,6 @@ from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_dqn, losses  # noq
 from fper_jax.agents.base import Transition  # noqa: E402
 from fper_jax.config import TracedConfig, TrainConfig  # noqa: E402
 from fper_jax.hparams import HParams  # noqa: E402
-from fper_jax.replay_kernels import tree_walk  # noqa: E402
 
 BATCH = 32
 CAPACITY = 10_000
@@ -235,36 +235,35 @@ def use_dqn_paths(
     loop's scan (`loop.SCAN_UNROLL`; 0: the library's, `loop.scan_unroll`). ``replay_warps``:
     Triton's warps per program of the replay kernels (`tree_walk.NUM_WARPS`; 0: the library's).
     """
-    tree_walk.NUM_WARPS = REPLAY_WARPS_DEFAULT if replay_warps == 0 else replay_warps
-    loop.SCAN_UNROLL = SCAN_UNROLL_DEFAULT if scan_unroll == 0 else scan_unroll
-    loop.REPLAY_AHEAD = REPLAY_AHEAD_DEFAULT if replay_ahead == "auto" else replay_ahead == "on"
-    dueling_dqn.ACT_AHEAD = ACT_AHEAD_DEFAULT if act_ahead == "auto" else act_ahead == "on"
-    on = "off" if flat_optimizer else fused_update
-    dueling_dqn.FUSED_UPDATE_ON_GPU = FUSED_UPDATE_DEFAULT if on == "auto" else on != "off"
-    dueling_dqn.FUSED_UPDATE_MIN_RUNS = FUSED_UPDATE_MIN_RUNS_DEFAULT if on == "auto" else 1
-    explicit = on not in ("auto", "off")
-    dueling_dqn.FUSED_UPDATE_KERNEL = (
-        parse_update_kernel(on) if explicit else FUSED_UPDATE_KERNEL_DEFAULT
-    )
-    dueling_dqn.FUSED_UPDATE_NARROW_KERNEL = None if explicit else FUSED_UPDATE_NARROW_DEFAULT
-    dueling_dqn.JOINT_FORWARD_MAX_RUNS = {
-        "auto": JOINT_FORWARD_DEFAULT,
-        "off": 0,
-        "on": 1 << 30,
-    }[joint_forward if online_forward == "when-double" else "off"]
-    fused_rmsprop = "off" if flat_optimizer else fused_rmsprop
-    dueling_dqn.FUSED_RMSPROP_ON_GPU = {
-        "auto": FUSED_RMSPROP_DEFAULT,
-        "off": False,
-        "on": True,
-        "on-dx": True,
-    }[fused_rmsprop]
-    dueling_dqn.FUSED_RMSPROP_INPUT_GRAD = (
-        INPUT_GRAD_DEFAULT if fused_rmsprop == "auto" else fused_rmsprop == "on-dx"
-    )
-    kernel_spec = fused_tile.removesuffix("/unordered")
-    dueling_dqn.FUSED_RMSPROP_KERNEL = parse_kernel(kernel_spec)
-    dueling_dqn.FUSED_RMSPROP_AFTER_BACKWARD = kernel_spec == fused_tile
+    # The library's execution choices are settings now (`fper_jax.execution.Execution`, a
+    # field of `TrainConfig`); this switchboard has not been ported to them, so it refuses
+    # every value but the library's own instead of patching globals nothing reads.
+    asked = {
+        "joint_forward": joint_forward,
+        "fused_rmsprop": fused_rmsprop,
+        "fused_tile": fused_tile,
+        "fused_update": fused_update,
+        "act_ahead": act_ahead,
+        "replay_ahead": replay_ahead,
+        "scan_unroll": scan_unroll,
+        "replay_warps": replay_warps,
+    }
+    library = {
+        "joint_forward": "auto",
+        "fused_rmsprop": "auto",
+        "fused_tile": "64x64/w4",
+        "fused_update": "auto",
+        "act_ahead": "auto",
+        "replay_ahead": "auto",
+        "scan_unroll": 0,
+        "replay_warps": 0,
+    }
+    moved = [f"{k}={v}" for k, v in asked.items() if v != library[k]]
+    if moved or flat_optimizer:
+        raise SystemExit(
+            f"{', '.join(moved or ['flat_optimizer'])}: not ported to fper_jax.execution yet; "
+            "set TrainConfig.execution (CLI keys update, act_ahead, ...) instead"
+        )
     dueling_dqn.dqn_td_error = masked_dqn_td_error if td_gather == "where" else losses.dqn_td_error
     dueling_dqn.make_optimizer = (
         (lambda name, lr: optax.flatten(agent_base.make_optimizer(name, lr)))
@@ -290,19 +289,6 @@ def use_dqn_paths(
         dueling_dqn.computed_where_any = zeros
     else:
         dueling_dqn.computed_where_any = agent_base.computed_where_any
-
-
-JOINT_FORWARD_DEFAULT = dueling_dqn.JOINT_FORWARD_MAX_RUNS
-FUSED_RMSPROP_DEFAULT = dueling_dqn.FUSED_RMSPROP_ON_GPU
-INPUT_GRAD_DEFAULT = dueling_dqn.FUSED_RMSPROP_INPUT_GRAD
-FUSED_UPDATE_DEFAULT = dueling_dqn.FUSED_UPDATE_ON_GPU
-FUSED_UPDATE_MIN_RUNS_DEFAULT = dueling_dqn.FUSED_UPDATE_MIN_RUNS
-FUSED_UPDATE_KERNEL_DEFAULT = dueling_dqn.FUSED_UPDATE_KERNEL
-FUSED_UPDATE_NARROW_DEFAULT = dueling_dqn.FUSED_UPDATE_NARROW_KERNEL
-ACT_AHEAD_DEFAULT = dueling_dqn.ACT_AHEAD
-REPLAY_AHEAD_DEFAULT = loop.REPLAY_AHEAD
-SCAN_UNROLL_DEFAULT = loop.SCAN_UNROLL
-REPLAY_WARPS_DEFAULT = tree_walk.NUM_WARPS
 
 
 def dqn_paths_of(args: argparse.Namespace) -> tuple:
@@ -331,7 +317,7 @@ def describe_dqn_paths(args: argparse.Namespace) -> str:
         f"{args.joint_forward}, fused RMSprop {args.fused_rmsprop} ({args.fused_tile}), fused "
         f"update {args.fused_update}, act ahead {args.act_ahead}, replay ahead "
         f"{args.replay_ahead}, scan unroll {args.scan_unroll or 'auto'}, replay warps "
-        f"{args.replay_warps or REPLAY_WARPS_DEFAULT}"
+        f"{args.replay_warps or execution.REPLAY_WARPS}"
     )
 
 

@@ -8,7 +8,7 @@ online params every ``target_period`` learner updates (the paper says "from time
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import chex
@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from fper_jax import execution
 from fper_jax.agents import dense_rmsprop, fused_dqn, fused_layers
 from fper_jax.agents.base import (
     Agent,
@@ -66,54 +67,22 @@ def linear_epsilon(
     return eps_start + fraction * (eps_end - eps_start)
 
 
-JOINT_FORWARD_MAX_RUNS = 8
-"""The widest vmap of runs (per device) that `make_agent`'s ``joint_forward`` defaults to on a
-GPU (measured in experiments/benchmarks/RESULTS.md: a gain at few runs, a loss from 64)."""
-
-FUSED_RMSPROP_ON_GPU = False
-"""`make_agent`'s ``fused_rmsprop`` default on a GPU (with RMSprop): off until it is measured
-there against the optax step (experiments/benchmarks/dense_rmsprop.py, train_throughput.py)."""
-
-FUSED_RMSPROP_KERNEL = dense_rmsprop.DEFAULT_KERNEL
-"""The fused step's tiles, warps, aliasing and gradient (`dense_rmsprop.Kernel`)."""
-FUSED_RMSPROP_AFTER_BACKWARD = True
-"""Where the backward is not split at the fused layer: an in-place kernel (not ``grad_by`` xla)
-ordered after the backward, whose dz Wᵀ reads the old W (`fused_layers.dense_steps`'
-``after``), so that XLA need not copy W and ν for it; False: no order. Whether this removes
-the copies seen on a GPU is not yet measured."""
-FUSED_RMSPROP_INPUT_GRAD = False
-"""`make_agent`'s ``fused_input_grad`` default: off until measured on a GPU."""
+KERNELS = {"wide": fused_dqn.DEFAULT_KERNEL, "narrow": fused_dqn.NARROW_KERNEL}
+"""The fused update's kernels by `fper_jax.execution.Execution.update_kernel` name."""
 SPLIT_MAX_WIDTH = 128
 """The widest layer ``fused_input_grad`` splits the backward at (a tile spans its columns)."""
-FUSED_UPDATE_ON_GPU = True
-"""`make_agent`'s ``fused_update`` default on a GPU, for at least `FUSED_UPDATE_MIN_RUNS` runs
-(the named vmap's width; 1 without one)."""
-FUSED_UPDATE_MIN_RUNS = 1
-"""The narrowest vmap of runs (per device; 1 without a vmap) that ``fused_update`` defaults to
-on a GPU (measured in experiments/benchmarks/RESULTS.md: a gain from 1 to 1,024 runs)."""
-FUSED_UPDATE_KERNEL = fused_dqn.DEFAULT_KERNEL
-"""The `fused_dqn.Kernel` of ``fused_update``, wider than `FUSED_UPDATE_NARROW_RUNS`."""
-FUSED_UPDATE_NARROW_KERNEL = fused_dqn.NARROW_KERNEL
-"""The kernel at up to `FUSED_UPDATE_NARROW_RUNS` runs where it takes the network (else
-`FUSED_UPDATE_KERNEL`); None: `FUSED_UPDATE_KERNEL` at every width. A vmap without a name
-counts as one run."""
-FUSED_UPDATE_NARROW_RUNS = 8
-"""The widest vmap (per device) of `FUSED_UPDATE_NARROW_KERNEL` (faster at 1, 4 and 8 runs;
-9 to 15 not measured)."""
-ACT_AHEAD = True
-"""`make_agent`'s ``act_ahead`` default (a gain at 1 to 1,024 runs on an H200, RESULTS.md)."""
 
 
-def fused_update_kernel(
-    runs: int, supports: Callable[[fused_dqn.Kernel], bool]
-) -> fused_dqn.Kernel:
-    """The `fused_dqn.Kernel` of ``fused_update`` for a vmap of ``runs`` runs: the narrow
-    kernel up to `FUSED_UPDATE_NARROW_RUNS` where ``supports(kernel)``, else
-    `FUSED_UPDATE_KERNEL`."""
-    narrow = FUSED_UPDATE_NARROW_KERNEL
-    if narrow is not None and runs <= FUSED_UPDATE_NARROW_RUNS and supports(narrow):
-        return narrow
-    return FUSED_UPDATE_KERNEL
+def kernels_fitting(
+    obs_shape: Sequence[int], num_actions: int, torso: Sequence[int], batch_size: int
+) -> tuple[str, ...]:
+    """The names of `KERNELS` whose fused update takes this network and batch."""
+    obs_dim = math.prod(obs_shape)
+    return tuple(
+        name
+        for name, kernel in KERNELS.items()
+        if fused_dqn.supports(obs_dim, tuple(torso), num_actions, batch_size, kernel)
+    )
 
 
 def make_agent(
@@ -125,11 +94,14 @@ def make_agent(
     optimizer: str = TrainConfig.optimizer,
     huber_delta: float | None = None,
     axis_name: str | None = None,
-    joint_forward: bool | None = None,
-    fused_rmsprop: bool | None = None,
-    fused_input_grad: bool | None = None,
-    fused_update: bool | None = None,
-    act_ahead: bool | None = None,
+    joint_forward: bool | None = False,
+    fused_rmsprop: bool = False,
+    fused_input_grad: bool = False,
+    fused_update: bool = False,
+    update_kernel: str | fused_dqn.Kernel = "auto",
+    act_ahead: bool = False,
+    rmsprop_kernel: dense_rmsprop.Kernel = dense_rmsprop.DEFAULT_KERNEL,
+    rmsprop_after_backward: bool = True,
 ) -> Agent:
     """Build a Dueling DQN agent.
 
@@ -148,39 +120,33 @@ def make_agent(
         Double DQN (`base.computed_where_any`).
       joint_forward: the online net's forward passes on s_{t-1} (the loss's) and on s_t
         (Double DQN's argmax) as one forward of the 2B states, with no conditional around the
-        s_t half: fewer kernels (and, where some run is Double DQN, one read of the weights
-        fewer), but B more rows in the loss's forward and backward (the s_t half's gradient
-        is zero), also where no run needs them. That pays where kernels, not bytes, bound
-        the step: few runs. None (default): on
-        where the backend is not the CPU and ``learn`` runs under the named vmap
-        ``axis_name`` of at most `JOINT_FORWARD_MAX_RUNS` runs; off on the CPU, where two
-        forwards keep earlier results bit-equal (XLA:CPU rounds a row of a 2B-row matmul
-        apart from the same row of a B-row one). The results differ only by that rounding.
+        s_t half: fewer kernels, but B more rows in the loss's forward and backward. None: on
+        where ``learn`` runs under the named vmap ``axis_name`` of at most
+        `fper_jax.execution.JOINT_FORWARD_MAX_RUNS` runs (`execution.joint_forward_for`).
+        XLA:CPU rounds a row of a 2B-row matmul apart from the same row of a B-row one, so the
+        results differ by that rounding.
       fused_rmsprop: the RMSprop step of each torso layer's weights that
-        `dense_rmsprop.supports` (the paper's [512, 128] layer at batch 32) as one kernel
-        that computes the weight gradient xᵀ dz per tile (`dense_rmsprop.dense_rmsprop_step`
-        with `FUSED_RMSPROP_KERNEL`; the Pallas interpreter on a CPU), instead of XLA's
-        gradient kernel and optax's update: a write and a read of the gradient fewer. Needs
-        ``optimizer="rmsprop"``. None (default): `FUSED_RMSPROP_ON_GPU` on a GPU with
-        RMSprop, else off. The results differ from optax's by float rounding only.
+        `dense_rmsprop.supports` as one kernel that computes the weight gradient xᵀ dz per
+        tile (`dense_rmsprop.dense_rmsprop_step` with ``rmsprop_kernel``; the Pallas
+        interpreter on a CPU), instead of XLA's gradient kernel and optax's update. Needs
+        ``optimizer="rmsprop"``. The results differ from optax's by float rounding only.
       fused_input_grad: with ``fused_rmsprop``, where one layer is fused and it is at most
-        `SPLIT_MAX_WIDTH` wide (a power of two: a tile spans it), split the backward at it:
-        the kernel also computes the gradient for the layer below, dx = dz Wᵀ, from the W
-        it reads anyway (`fused_layers.split_value_and_grad`), one more read of W fewer.
-        None (default): `FUSED_RMSPROP_INPUT_GRAD`.
+        `SPLIT_MAX_WIDTH` wide (a power of two), split the backward at it: the kernel also
+        computes dx = dz Wᵀ for the layer below (`fused_layers.split_value_and_grad`).
       fused_update: the whole update (forwards, δ, loss, backward, RMSprop) in Pallas kernels
-        (`fused_dqn.update` with `fused_update_kernel`'s; the Pallas interpreter on a CPU)
-        where `fused_dqn.supports` the network and batch; it takes precedence over
-        ``fused_rmsprop``. Needs ``optimizer="rmsprop"``; True with a network it does not take
-        raises in ``learn``. None (default): `FUSED_UPDATE_ON_GPU` on a GPU with RMSprop, where
-        supported and ``learn`` runs on at least `FUSED_UPDATE_MIN_RUNS` runs (the named
-        vmap ``axis_name``'s width, or 1). The results differ from optax's by float rounding
-        only.
-      act_ahead: where ``learn`` is the fused update, the agent's `Lookahead` tells the loop
-        to use it: the torso's kernel also sums the next step's forward on s_t from the new
-        weights it holds (`fused_dqn.update`'s ``act_obs``), so the next ``act`` reads no
-        weights but the heads'. None (default): `ACT_AHEAD`. The greedy actions differ only
-        where Q(s_t, ·)'s rounding breaks a near tie.
+        (`fused_dqn.update`; the Pallas interpreter on a CPU); it takes precedence over
+        ``fused_rmsprop``. Needs ``optimizer="rmsprop"`` and a network `kernels_fitting`
+        takes (else ``learn`` raises). The results differ from optax's by float rounding only.
+      update_kernel: the fused update's kernel: a `fused_dqn.Kernel`, a name of `KERNELS`, or
+        "auto": `execution.update_kernel_for` the width of the vmap ``axis_name`` (1 without
+        one).
+      act_ahead: with ``fused_update``, the agent's `Lookahead` tells the loop to use it: the
+        torso's kernel also sums the next step's forward on s_t from the new weights it holds
+        (`fused_dqn.update`'s ``act_obs``), so the next ``act`` reads no weights but the
+        heads'. The greedy actions differ only where Q(s_t, ·)'s rounding breaks a near tie.
+      rmsprop_kernel: ``fused_rmsprop``'s tiles, warps, aliasing and gradient.
+      rmsprop_after_backward: where the backward is not split at the fused layer, order the
+        in-place kernel after the backward (`fused_layers.dense_steps`' ``after``).
 
     Returns:
       An `Agent` whose state is a `DQNState` and whose actions are int32.
@@ -202,6 +168,9 @@ def make_agent(
         raise ValueError(f"fused_rmsprop needs optimizer 'rmsprop', got {optimizer!r}")
     if fused_update and optimizer != "rmsprop":
         raise ValueError(f"fused_update needs optimizer 'rmsprop', got {optimizer!r}")
+    named = isinstance(update_kernel, str)
+    if named and update_kernel != "auto" and update_kernel not in KERNELS:
+        raise ValueError(f"update_kernel must be auto or one of {tuple(KERNELS)}")
     # The torso's Dense layers: path in the network -> (fan_in, fan_out).
     torso_layers = {
         ("MLP_0", f"Dense_{i}"): sides
@@ -211,45 +180,39 @@ def make_agent(
     network = DuelingQNetwork(torso=torso, num_actions=num_actions, obs_ndim=len(obs_shape))
 
     def use_joint_forward() -> bool:
-        """``joint_forward``, or its default (inside ``learn``: the vmap's width is known)."""
+        """``joint_forward``, or where None its rule (inside ``learn``: the vmap's width)."""
         if joint_forward is not None:
             return joint_forward
-        if jax.default_backend() == "cpu" or axis_name is None:
-            return False
-        return jax.lax.axis_size(axis_name) <= JOINT_FORWARD_MAX_RUNS
+        return axis_name is not None and execution.joint_forward_for(runs())
 
     def layers_to_fuse(batch_size: int) -> dict[fused_layers.Path, int]:
         """The layers whose RMSprop step is `dense_rmsprop`'s: path -> width."""
-        on = fused_rmsprop
-        if on is None:
-            on = FUSED_RMSPROP_ON_GPU and optimizer == "rmsprop" and jax.default_backend() == "gpu"
-        if not on:
+        if not fused_rmsprop:
             return {}
         return {
             path: fan_out
             for path, (fan_in, fan_out) in torso_layers.items()
-            if dense_rmsprop.supports(batch_size, fan_in, fan_out, FUSED_RMSPROP_KERNEL)
+            if dense_rmsprop.supports(batch_size, fan_in, fan_out, rmsprop_kernel)
         }
 
     def runs() -> int:
         """The width of the vmap over runs ``learn`` is traced in (1 without one)."""
         return 1 if axis_name is None else jax.lax.axis_size(axis_name)
 
-    def update_kernel(batch_size: int) -> fused_dqn.Kernel:
-        """``fused_update``'s kernel at this width (`fused_update_kernel`)."""
-        obs_dim = math.prod(obs_shape)
-        return fused_update_kernel(
-            runs(), lambda k: fused_dqn.supports(obs_dim, torso, num_actions, batch_size, k)
-        )
+    def kernel_of(batch_size: int) -> fused_dqn.Kernel:
+        """``fused_update``'s kernel: ``update_kernel``, or where auto its rule at this width."""
+        if not isinstance(update_kernel, str):
+            return update_kernel
+        name = update_kernel
+        if name == "auto":
+            fitting = kernels_fitting(obs_shape, num_actions, torso, batch_size)
+            name = execution.update_kernel_for(runs(), fitting)
+        return KERNELS[name]
 
     def use_fused_update(batch_size: int) -> bool:
-        """Whether ``learn`` is `fused_dqn.update` (``fused_update`` or its default)."""
-        kernel = update_kernel(batch_size)
+        """``fused_update``; raises where the network does not fit its kernel."""
+        kernel = kernel_of(batch_size)
         supported = fused_dqn.supports(math.prod(obs_shape), torso, num_actions, batch_size, kernel)
-        if fused_update is None:
-            on_gpu = optimizer == "rmsprop" and jax.default_backend() == "gpu"
-            wide = runs() >= FUSED_UPDATE_MIN_RUNS
-            return FUSED_UPDATE_ON_GPU and on_gpu and supported and wide
         if fused_update and not supported:
             raise ValueError(
                 f"fused_update takes {fused_dqn.requirements(kernel)}; got torso "
@@ -278,7 +241,7 @@ def make_agent(
             hp.lr,
             hp.double,
             huber_delta=huber_delta,
-            kernel=update_kernel(batch.action.shape[0]),
+            kernel=kernel_of(batch.action.shape[0]),
             act_obs=act_obs,
         )
         opt_state = fused_layers.stepped_state(state.opt_state, hp.lr, out.nu)
@@ -365,10 +328,9 @@ def make_agent(
         batch, q_t_online = loss_args[0], loss_args[3]
         obs = loss_obs(batch, q_t_online)  # B rows, or 2B with joint_forward
         probes = {path: jnp.zeros((obs.shape[0], width)) for path, width in fused.items()}
-        split = FUSED_RMSPROP_INPUT_GRAD if fused_input_grad is None else fused_input_grad
         width = max(fused.values())
         if (
-            split
+            fused_input_grad
             and len(fused) == 1
             and width <= SPLIT_MAX_WIDTH
             and dense_rmsprop.power_of_two(width)
@@ -390,12 +352,12 @@ def make_agent(
                 path,
                 fused_layers.kernel_nu(state.opt_state, path),
                 hp.lr,
-                FUSED_RMSPROP_KERNEL,
+                rmsprop_kernel,
             )
             return loss_aux, grads, {path: step}
         batch_size = batch.action.shape[0]
-        kernel = FUSED_RMSPROP_KERNEL
-        ordered = FUSED_RMSPROP_AFTER_BACKWARD and kernel.in_place and kernel.grad_by != "xla"
+        kernel = rmsprop_kernel
+        ordered = rmsprop_after_backward and kernel.in_place and kernel.grad_by != "xla"
         (loss, (td_error, q_taken, inputs)), (grads, dz) = jax.value_and_grad(
             loss_fn, argnums=(0, 6), has_aux=True
         )(state.params, *loss_args, probes)
@@ -463,9 +425,8 @@ def make_agent(
         return new_state, td_error, metrics
 
     def uses_lookahead(batch_size: int) -> bool:
-        """``act_ahead`` (or its default) where ``learn`` is the fused update."""
-        on = ACT_AHEAD if act_ahead is None else act_ahead
-        return on and use_fused_update(batch_size)
+        """``act_ahead`` (with the fused update)."""
+        return act_ahead and use_fused_update(batch_size)
 
     def values(state: DQNState, obs: jax.Array) -> jax.Array:
         """Q(s, ·) [*batch, A] of the online net."""

@@ -11,7 +11,7 @@ from fper_jax.config import GYM_PREFIX
 from fper_jax.envs.base import Env, EnvSpec, TimeStep
 from fper_jax.envs.brax import BRAX_NAMES
 
-__all__ = ["Env", "EnvSpec", "TimeStep", "make", "names"]
+__all__ = ["Env", "EnvSpec", "TimeStep", "describe", "make", "names"]
 
 
 def names() -> tuple[str, ...]:
@@ -67,4 +67,27 @@ def make(
         from fper_jax.envs.gym_bridge import make_gym_env
 
         return make_gym_env(name[len(GYM_PREFIX) :], host_workers=host_workers)
+    raise ValueError(f"unknown env {name!r}; known: {', '.join(names())}")
+
+
+def describe(name: str) -> tuple[EnvSpec | None, bool]:
+    """(spec, short step) of the env `make(name)` builds, without building its simulator or
+    host pool: the spec (None for the brax envs, continuous) and whether it is stepped on the
+    device with a cheap reset (neither MJX's ``step_no_reset`` nor the host bridge), for
+    choosing how a step is computed before the env exists (`fper_jax.execution`)."""
+    name = ALIASES.get(name, name)
+    if name == "cartpole":
+        from fper_jax.envs.cartpole import SPEC
+
+        return SPEC, True
+    if name in BRAX_NAMES:
+        return None, False
+    if name.startswith(GYM_PREFIX) and len(name) > len(GYM_PREFIX):
+        from fper_jax.envs import gym_bridge, host_envs
+
+        gym_env = host_envs.make_host_env(name[len(GYM_PREFIX) :], {})
+        try:
+            return gym_bridge.spec_from_gym_env(name, gym_env, None), False
+        finally:
+            gym_env.close()
     raise ValueError(f"unknown env {name!r}; known: {', '.join(names())}")

@@ -55,7 +55,9 @@ def seed_from_key(key: jax.Array) -> jax.Array:
     return jax.random.bits(key, (), jnp.uint32)
 
 
-def _spec_from_gym_env(name: str, gym_env, max_episode_steps: int | None) -> EnvSpec:
+def spec_from_gym_env(name: str, gym_env, max_episode_steps: int | None) -> EnvSpec:
+    """The `EnvSpec` of a gymnasium env (Box observations; Discrete or one symmetric Box of
+    actions); ValueError for other spaces or no time limit."""
     from gymnasium import spaces
 
     obs_space = gym_env.observation_space
@@ -173,7 +175,7 @@ def make_gym_env(
     if isinstance(host_workers, bool) or not isinstance(host_workers, int) or host_workers < 0:
         raise ValueError(f"host_workers must be an int >= 0, got {host_workers!r}")
     first_env = host_envs.make_host_env(env_id, make_kwargs)
-    spec = _spec_from_gym_env(name, first_env, max_episode_steps)
+    spec = spec_from_gym_env(name, first_env, max_episode_steps)
     if host_workers:
         first_env.close()
         pool_envs = host_envs.ProcessEnvs(env_id, make_kwargs, spec.obs_shape, host_workers)

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from fper_jax.execution import REPLAY_WARPS
 from fper_jax.replay import sum_tree
 
 ArrayLike = jax.typing.ArrayLike
@@ -192,6 +193,7 @@ def init(
     example_item: Any,
     branching: int = sum_tree.DEFAULT_BRANCHING,
     kernels: str = "jax",
+    warps: int = REPLAY_WARPS,
 ) -> ReplayState:
     """An empty buffer.
 
@@ -201,11 +203,12 @@ def init(
       branching: children per tree node (static; 2 gives binary trees).
       kernels: ``"jax"`` (gathers and scatters) or ``"pallas"``: `add`, `sample` and `update`
         as one Pallas kernel each (`fper_jax.replay_kernels`; the interpreter on a CPU).
+      warps: Triton's warps per program of those kernels on a GPU.
 
     Returns:
       ``ReplayState`` with zeroed storage and empty trees.
     """
-    tree_layout = sum_tree.layout(capacity, branching, kernels)
+    tree_layout = sum_tree.layout(capacity, branching, kernels, warps)
     items = jax.tree.map(
         lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example_item
     )

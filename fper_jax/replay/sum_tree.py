@@ -36,6 +36,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from fper_jax.execution import REPLAY_WARPS
+
 DEFAULT_BRANCHING = 32
 SUM, MIN, TD_MIN, TD_ARGMIN = range(4)
 IDENTITY = (0.0, math.inf, math.inf, 0.0)
@@ -55,6 +57,7 @@ class TreeLayout:
       kernels: ``"jax"`` (this module's gathers and scatters) or ``"pallas"`` (`update` and
         `find_prefix_sum` as one Pallas kernel each, `fper_jax.replay_kernels`; the Pallas
         interpreter on a CPU).
+      warps: Triton's warps per program of the ``"pallas"`` kernels on a GPU.
     """
 
     capacity: int
@@ -62,6 +65,7 @@ class TreeLayout:
     level_sizes: tuple[int, ...]
     offsets: tuple[int, ...]
     kernels: str = "jax"
+    warps: int = REPLAY_WARPS
 
     @property
     def depth(self) -> int:
@@ -81,13 +85,19 @@ class TreeLayout:
 KERNELS = ("jax", "pallas")
 
 
-def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "jax") -> TreeLayout:
+def layout(
+    capacity: int,
+    branching: int = DEFAULT_BRANCHING,
+    kernels: str = "jax",
+    warps: int = REPLAY_WARPS,
+) -> TreeLayout:
     """Computes the static layout of a tree over ``capacity`` leaves.
 
     Args:
       capacity: number of leaves, any integer in [1, 2^24] (not only powers of ``branching``).
       branching: children per node, >= 2 (a power of two for ``kernels="pallas"``).
       kernels: how `update` and `find_prefix_sum` run, one of ``KERNELS`` (see `TreeLayout`).
+      warps: Triton's warps per program of the Pallas kernels (a power of two).
 
     Returns:
       The ``TreeLayout``; level ``l`` stores ``K`` slots for each node of level ``l - 1`` that
@@ -113,7 +123,9 @@ def layout(capacity: int, branching: int = DEFAULT_BRANCHING, kernels: str = "ja
     nodes = [math.ceil(capacity / branching ** (depth - level)) for level in range(depth + 1)]
     level_sizes = (1,) + tuple(nodes[level - 1] * branching for level in range(1, depth + 1))
     offsets = tuple(int(sum(level_sizes[:level])) for level in range(depth + 1))
-    return TreeLayout(capacity, branching, level_sizes, offsets, kernels)
+    if isinstance(warps, bool) or not isinstance(warps, int) or warps < 1 or warps & (warps - 1):
+        raise ValueError(f"warps must be a power of two >= 1, got {warps!r}")
+    return TreeLayout(capacity, branching, level_sizes, offsets, kernels, warps)
 
 
 def run_kernel(kernel, *operands):

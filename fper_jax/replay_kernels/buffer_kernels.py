@@ -198,7 +198,7 @@ def update_priorities(
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + scalar,
         input_output_aliases={i: i for i in range(4)},
         interpret=interpret,
-        compiler_params=triton_params(),
+        compiler_params=triton_params(tree_layout),
     )(*slot_arrays, entries)
     tree, priority, td_abs, count, max_priority, max_td_abs, nonfinite_td, pointer = outputs
     return (
@@ -432,19 +432,20 @@ def add_item(
     widths, slot_arrays = _add_slot_arrays(arrays, leaves)
     kernel = functools.partial(_add_kernel, **_add_statics(tree_layout, widths, interpret))
     counters = [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5
-    outputs = _aliased_call(kernel, slot_arrays, entries, counters, interpret)
+    outputs = _aliased_call(kernel, slot_arrays, entries, counters, interpret, tree_layout)
     return _add_results(outputs, leaves)
 
 
-def _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret: bool):
+def _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret: bool, tree_layout):
     """``kernel`` of the slot arrays (aliased to its first outputs) and one packed input,
-    with ``more_shapes`` after the slot arrays' outputs: one program."""
+    with ``more_shapes`` after the slot arrays' outputs: one program (``tree_layout``'s
+    Triton warps)."""
     return pl.pallas_call(
         kernel,
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in slot_arrays] + more_shapes,
         input_output_aliases={i: i for i in range(len(slot_arrays))},
         interpret=interpret,
-        compiler_params=triton_params(),
+        compiler_params=triton_params(tree_layout),
     )(*slot_arrays, packed)
 
 
@@ -610,7 +611,7 @@ def sample_batch(
         ],
         out_specs=[per_draw, per_draw, per_draw, *(whole((padded, x.shape[1])) for x in flat)],
         interpret=interpret,
-        compiler_params=triton_params(),
+        compiler_params=triton_params(tree_layout),
     )(tree, *flat, draws)
     return _sample_results(outputs, leaves, batch)
 
@@ -718,7 +719,7 @@ def add_and_sample(
     more_shapes = [jax.ShapeDtypeStruct((1,), jnp.int32)] * 5 + _sample_shapes(
         slot_arrays[BOOKKEEPING:], padded
     )
-    outputs = _aliased_call(kernel, slot_arrays, draws, more_shapes, interpret)
+    outputs = _aliased_call(kernel, slot_arrays, draws, more_shapes, interpret, tree_layout)
     n = len(slot_arrays) + 5
     return (*_add_results(outputs[:n], leaves), _sample_results(outputs[n:], leaves, batch))
 
@@ -831,7 +832,7 @@ def update_add_and_sample(
         + [jax.ShapeDtypeStruct((1,), jnp.int32)] * 6
         + _sample_shapes(slot_arrays[BOOKKEEPING:], _padded(batch))
     )
-    outputs = _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret)
+    outputs = _aliased_call(kernel, slot_arrays, packed, more_shapes, interpret, tree_layout)
     n = len(slot_arrays)
     totals = tuple(x[0] for x in outputs[n : n + 3])
     outputs = list(outputs)

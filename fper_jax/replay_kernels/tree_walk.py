@@ -82,16 +82,9 @@ def flat_slots(arrays) -> tuple[tuple[int, ...], list[jax.Array]]:
 # whole block into shared memory, which the tree does not fit (the write wants 373 kB at N 1e4,
 # K 8; an H100 block has 227 kB), and refuses the walk's copy; Triton reads and writes the tree
 # in place with [B, K] gathers and scatters. The write is one program (a grid of 1) per call.
-NUM_WARPS = 8
-"""Triton's warps per program of the replay kernels (the walk, the write and
-`buffer_kernels`'), read when a kernel is traced (jax's caches keep a traced kernel's). The
-kernels are chains of dependent reads of a few hundred bytes: more warps issue a level's reads
-in fewer rounds."""
-
-
-def triton_params() -> pltriton.CompilerParams:
-    """The replay kernels' Triton settings: `NUM_WARPS` warps, one pipeline stage."""
-    return pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+def triton_params(tree_layout: TreeLayout) -> pltriton.CompilerParams:
+    """The replay kernels' Triton settings: the layout's warps, one pipeline stage."""
+    return pltriton.CompilerParams(num_warps=tree_layout.warps, num_stages=1)
 
 
 WALK_BLOCK = 32
@@ -162,7 +155,7 @@ def find_prefix_sum(
         in_specs=[pl.BlockSpec(tree.shape, lambda i: (0, 0)), draws],
         out_specs=draws,
         interpret=interpret,
-        compiler_params=triton_params(),
+        compiler_params=triton_params(tree_layout),
     )(tree, target)
     return leaf[:batch]
 
@@ -388,7 +381,7 @@ def update(
         out_shape=[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (tree, *flat_arrays)],
         input_output_aliases={i: i for i in range(1 + len(arrays))},
         interpret=interpret,
-        compiler_params=triton_params(),
+        compiler_params=triton_params(tree_layout),
     )
 
     columns = [

@@ -1,26 +1,24 @@
 """A small compiled CartPole sweep for the agents' tests: the DQN states after 25 env steps
-(21 learner updates) with each variant of `dueling_dqn.make_agent`."""
+(21 learner updates) with each variant of `fper_jax.execution.Execution`."""
 
-import functools
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from fper_jax import loop
-from fper_jax.agents import dueling_dqn
 from fper_jax.config import TracedConfig, TrainConfig
 from fper_jax.envs.cartpole import make_cartpole
+from fper_jax.execution import Execution
 
 STEPS = 25
 UPDATES = 21  # learning starts after 5 steps, one update per step from the 5th
 
 
-def trained_agents(
-    monkeypatch, variants, specs, torso, batch_size, run_width=0, traced=None, whole=False
-):
+def trained_agents(variants, specs, torso, batch_size, run_width=0, traced=None, whole=False):
     """[the runs' DQN states after `STEPS` steps of `loop.make_sweep`] for each dict of
-    ``make_agent`` keyword arguments in ``variants``, the sweep of ``specs`` (`loop.RunSpec`)
+    `Execution` fields in ``variants``, the sweep of ``specs`` (`loop.RunSpec`)
     at run width ``run_width`` with ``traced`` (default ``TracedConfig(lr=1e-3)``); with
     ``whole`` the runs' whole `loop.TrainState`s."""
     config = TrainConfig(
@@ -36,11 +34,10 @@ def trained_agents(
     )
     env = make_cartpole()
     keys, hps = loop.sweep_inputs(TracedConfig(lr=1e-3) if traced is None else traced, specs)
-    make_agent = dueling_dqn.make_agent
     states = []
-    for kwargs in variants:
-        monkeypatch.setattr(loop.dueling_dqn, "make_agent", functools.partial(make_agent, **kwargs))
-        init, run = loop.make_sweep(config, env=env, eval_env=env)
+    for fields in variants:
+        how = dataclasses.replace(config, execution=Execution(**fields))
+        init, run = loop.make_sweep(how, env=env, eval_env=env)
         final, _ = run(init(keys, hps), hps, STEPS)
         states.append(jax.device_get(final if whole else final.agent))
     return states

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import loop
+from fper_jax import execution, loop
 from fper_jax.agents import dueling_dqn, fused_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
 from fper_jax.config import TracedConfig
@@ -36,12 +36,6 @@ def float32_products():
         yield
 
 
-def use_kernel(monkeypatch, kernel):
-    """The agent's ``fused_update`` in ``kernel`` at every width (no narrow kernel)."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_KERNEL", kernel)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", None)
-
-
 @pytest.fixture(
     params=[
         fused_dqn.Kernel(),
@@ -50,10 +44,10 @@ def use_kernel(monkeypatch, kernel):
     ],
     ids=["one", "split", "narrow"],
 )
-def one_or_split(request, monkeypatch):
+def one_or_split(request):
     """The agent's ``fused_update`` as one kernel, split in three (the default: one forward
     program), and split with four forward programs (the narrow default's)."""
-    use_kernel(monkeypatch, request.param)
+    return request.param
 
 
 def assert_close(actual, desired, rtol=RTOL, atol=1e-7):
@@ -70,11 +64,9 @@ def assert_trees_close(a, b, rtol=RTOL, atol=1e-7):
         assert_close(x, y, rtol=rtol, atol=atol)
 
 
-def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=None):
+def two_runs(obs_shape, num_actions, huber_delta=None, kernel="auto"):
     """(optax agent, fused agent, their start, the runs' hps): two runs under a named vmap from
     the same `start_state`, the second Double DQN with its own learning rate and discount."""
-    if kernel is not None:
-        use_kernel(monkeypatch, kernel)
     make = functools.partial(
         dueling_dqn.make_agent,
         obs_shape,
@@ -83,7 +75,8 @@ def two_runs(obs_shape, num_actions, huber_delta=None, kernel=None, monkeypatch=
         huber_delta=huber_delta,
         axis_name=AXIS,
     )
-    optax_agent, fused_agent = make(fused_update=False), make(fused_update=True)
+    optax_agent = make(fused_update=False)
+    fused_agent = make(fused_update=True, update_kernel=kernel)
     hps = jax.tree.map(lambda x: jnp.stack([x, x]), AgentHParams.create())
     hps = hps.replace(
         lr=jnp.asarray([1e-3, 3e-3]),
@@ -129,9 +122,7 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
     kernel = fused_dqn.Kernel(
         chunk=chunk, branch=branch, split=split > 0, forward_programs=max(split, 1)
     )
-    optax_agent, fused_agent, start, hps = two_runs(
-        obs_shape, num_actions, huber_delta, kernel, monkeypatch
-    )
+    optax_agent, fused_agent, start, hps = two_runs(obs_shape, num_actions, huber_delta, kernel)
     weights = jnp.linspace(0.5, 1.0, BATCH)[None].repeat(2, 0)
     learn = [jax.jit(jax.vmap(a.learn, axis_name=AXIS)) for a in (optax_agent, fused_agent)]
     states = [start, start]
@@ -159,15 +150,17 @@ def test_three_updates_of_a_vmapped_sweep_equal_optax_within_rounding(
     assert float(jnp.max(jnp.abs(td[0] - td[1]))) > 1e-3
 
 
-def one_update(state, batch, hp, torso=TORSO):
-    """(optax's (state, δ, metrics), the fused update's) of one unbatched run."""
+def one_update(state, batch, hp, torso=TORSO, kernel="auto"):
+    """(optax's (state, δ, metrics), the fused update's, in ``kernel``) of one unbatched run."""
     num_actions = state.params["params"]["advantage"]["bias"].shape[0]
     obs_shape = batch.obs.shape[1:]
     weights = jnp.linspace(0.5, 1.0, batch.action.shape[0])
     return [
-        jax.jit(dueling_dqn.make_agent(obs_shape, num_actions, torso=torso, fused_update=f).learn)(
-            state, batch, weights, hp
-        )
+        jax.jit(
+            dueling_dqn.make_agent(
+                obs_shape, num_actions, torso=torso, fused_update=f, update_kernel=kernel
+            ).learn
+        )(state, batch, weights, hp)
         for f in (False, True)
     ]
 
@@ -204,7 +197,8 @@ def test_the_paper_s_network_at_batch_32_one_unbatched_run(one_or_split, precisi
     hp = AgentHParams.create()
     rtol = RTOL_TF32 if GPU and precision == "default" else RTOL
     with jax.default_matmul_precision(precision):
-        assert_updates_close(*one_update(state, batch, hp, torso=(512, 128)), rtol=rtol)
+        updates = one_update(state, batch, hp, torso=(512, 128), kernel=one_or_split)
+        assert_updates_close(*updates, rtol=rtol)
 
 
 def test_double_dqn_argmax_ties_take_the_first_action(one_or_split):
@@ -221,10 +215,11 @@ def test_double_dqn_argmax_ties_take_the_first_action(one_or_split):
     state = state.replace(params=params)
     batch = random_transitions(jax.random.key(6), BATCH, (4,), num_actions=3)
     hp = AgentHParams.create().replace(double=jnp.asarray(True))
-    reference, fused = one_update(state, batch, hp)
+    reference, fused = one_update(state, batch, hp, kernel=one_or_split)
     assert_updates_close(reference, fused)
     last_pick = hp.replace(double=jnp.asarray(False))  # the target's own argmax: other δ
-    assert float(jnp.max(jnp.abs(one_update(state, batch, last_pick)[1][1] - fused[1]))) > 1e-3
+    other = one_update(state, batch, last_pick, kernel=one_or_split)[1][1]
+    assert float(jnp.max(jnp.abs(other - fused[1]))) > 1e-3
 
 
 def test_relu_at_exactly_zero_passes_no_gradient(one_or_split):
@@ -243,15 +238,15 @@ def test_relu_at_exactly_zero_passes_no_gradient(one_or_split):
     state = state.replace(params={"params": {**state.params["params"], "MLP_0": torso}})
     batch = random_transitions(jax.random.key(8), BATCH, (4,), num_actions=2)
     batch = batch._replace(obs=batch.obs.at[::2].set(0.0))
-    assert_updates_close(*one_update(state, batch, AgentHParams.create()))
+    assert_updates_close(*one_update(state, batch, AgentHParams.create(), kernel=one_or_split))
 
 
 def test_the_loop_trains_as_with_optax_within_rounding(monkeypatch):
     """The compiled loop (scan, vmap over PER and FPER runs) with the fused update: after 21
     learner updates the agents' parameters and optimizer states equal optax's."""
     specs = [loop.RunSpec("per", 1.0, 0), loop.RunSpec("fper", 0.9, 1)]
-    variants = [{"fused_update": False}, {"fused_update": True}]
-    agents = trained_agents(monkeypatch, variants, specs, TORSO, BATCH)
+    variants = [{"update": "xla"}, {"update": "fused"}]
+    agents = trained_agents(variants, specs, TORSO, BATCH)
     optax_states, fused_states = agents
     np.testing.assert_array_equal(fused_states.update_count, UPDATES)
     rtol = max(RTOL, 1e-4)
@@ -318,30 +313,28 @@ def test_lookahead_learn_is_learn_and_the_new_net_s_values_of_the_next_observati
         )
 
 
-def test_the_loop_acting_on_the_update_s_values_takes_the_same_steps(monkeypatch, one_or_split):
+def test_the_loop_acting_on_the_update_s_values_takes_the_same_steps(monkeypatch):
     """With ``act_ahead`` the loop acts on Q(s_t, ·) from the fused update's sums (a forward
     before learning starts) instead of a forward: greedy (ε = 0), after 25 steps every run's
     state (the replay's actions included) is bit-equal to acting on a forward."""
     specs = [loop.RunSpec("per", 1.0, 0), loop.RunSpec("fper", 0.9, 1)]
-    variants = [{"fused_update": True, "act_ahead": a} for a in (False, True)]
+    variants = [{"update": "fused", "act_ahead": a} for a in (False, True)]
     calls = []
     q_values = fused_dqn.q_values
     monkeypatch.setattr(fused_dqn, "q_values", lambda *a: calls.append(1) or q_values(*a))
     greedy = TracedConfig(lr=3e-2, eps_start=0.0, eps_end=0.0)
-    on_forward, on_sums = trained_agents(
-        monkeypatch, variants, specs, TORSO, BATCH, traced=greedy, whole=True
-    )
+    on_forward, on_sums = trained_agents(variants, specs, TORSO, BATCH, traced=greedy, whole=True)
     assert calls  # the second sweep acted on the update's sums
     np.testing.assert_array_equal(on_sums.agent.update_count, UPDATES)
     assert_states_equal(on_sums, on_forward)
 
 
-def lowered_learn(kernel=None, monkeypatch=None, runs=3, torso=(512, 128)) -> str:
+def lowered_learn(kernel="auto", runs=3, torso=(512, 128)) -> str:
     """The vmapped learn (``runs`` runs, batch 32; the paper's network by default) lowered for
-    a GPU, with ``kernel`` (set through ``monkeypatch``) or the agent's default."""
-    if kernel is not None:
-        use_kernel(monkeypatch, kernel)
-    agent = dueling_dqn.make_agent((4,), 2, torso=torso, fused_update=True, axis_name=AXIS)
+    a GPU, with ``kernel`` or the agent's choice at that width."""
+    agent = dueling_dqn.make_agent(
+        (4,), 2, torso=torso, fused_update=True, axis_name=AXIS, update_kernel=kernel
+    )
     hp = AgentHParams.create()
     state = agent.init(jax.random.key(0), jnp.zeros(4), hp)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * runs), tree)  # noqa: E731
@@ -359,10 +352,10 @@ def test_lowered_for_a_gpu_the_update_is_one_triton_kernel_or_three_and_no_xla_p
     default = lowered_learn()
     assert re.findall(r"custom_call @(\S+?)\(", default) == ["__gpu$xla.gpu.triton"] * 3
     assert not re.search(r"stablehlo\.dot_general", default)
-    text = lowered_learn(fused_dqn.Kernel(), monkeypatch)
+    text = lowered_learn(fused_dqn.Kernel())
     assert re.findall(r"custom_call @(\S+?)\(", text) == ["__gpu$xla.gpu.triton"]
     assert not re.search(r"stablehlo\.dot_general", text)
-    split = lowered_learn(fused_dqn.Kernel(split=True, forward_programs=4), monkeypatch)
+    split = lowered_learn(fused_dqn.Kernel(split=True, forward_programs=4))
     assert re.findall(r"custom_call @(\S+?)\(", split) == ["__gpu$xla.gpu.triton"] * 3
     assert not re.search(r"stablehlo\.dot_general", split)
     # the heads' kernel aliases b2, wv, bv, wa, ba and their ν; the torso's W1, b1, W2 and ν
@@ -386,42 +379,48 @@ def test_the_default_kernel_is_the_narrow_one_up_to_eight_runs_and_the_wide_one_
         assert stages == ["3"] * 3
 
 
-def test_the_narrow_kernel_gives_way_where_it_does_not_take_the_network(monkeypatch):
-    """`dueling_dqn.fused_update_kernel`: the narrow kernel up to `FUSED_UPDATE_NARROW_RUNS`
-    where it takes the network, else the wide one; None turns it off."""
-    pick = dueling_dqn.fused_update_kernel
-    narrow, wide = fused_dqn.NARROW_KERNEL, fused_dqn.DEFAULT_KERNEL
-    assert [pick(r, lambda k: True) for r in (1, 8, 9)] == [narrow, narrow, wide]
-    assert pick(1, lambda k: k != narrow) == wide
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", None)
-    assert pick(1, lambda k: True) == wide
+def test_the_narrow_kernel_gives_way_where_it_does_not_take_the_network():
+    """`execution.update_kernel_for`: the narrow kernel up to `NARROW_MAX_RUNS` runs where it
+    takes the network, else the wide one; the agent applies it at its vmap's width."""
+    pick = execution.update_kernel_for
+    both = ("wide", "narrow")
+    assert [pick(r, both) for r in (1, 8, 9)] == ["narrow", "narrow", "wide"]
+    assert pick(1, ("wide",)) == "wide"
     # TORSO's two chunks of 32 cannot feed four forward programs: the agent takes the wide one
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_NARROW_KERNEL", narrow)
+    assert dueling_dqn.kernels_fitting((4,), 2, TORSO, 32) == ("wide",)
     calls, _ = grids(lowered_learn(runs=2, torso=TORSO))
     assert calls == [(1, 2), (2, 1), (TORSO[0] // 32, 2)]
 
 
+def facts(backend="gpu", runs=1, optimizer="rmsprop", fitting=("wide", "narrow"), **kw):
+    """`execution.Facts` of a CartPole DQN sweep (keyword overrides for the others)."""
+    base = dict(vmapped=True, dqn=True, replay_kernels="jax", batch_size=32, short_step=True)
+    return execution.Facts(backend, runs, optimizer=optimizer, kernels_fitting=fitting, **base | kw)
+
+
 @pytest.mark.parametrize(
-    "backend, fused_update, act_ahead, used",
+    "backend, update, act_ahead, used",
     [
-        ("cpu", None, None, False),
-        ("gpu", None, None, True),
-        ("cpu", True, None, True),
-        ("cpu", True, False, False),
-        ("gpu", False, True, False),
+        ("cpu", "auto", None, False),
+        ("gpu", "auto", None, True),
+        ("cpu", "fused", None, True),
+        ("cpu", "fused", False, False),
+        ("gpu", "xla", None, False),
     ],
 )
 def test_the_lookahead_is_used_where_the_update_is_fused_and_act_ahead_is_on(
-    monkeypatch, backend, fused_update, act_ahead, used
+    backend, update, act_ahead, used
 ):
-    """`Lookahead.used`: the update's default is XLA's on a CPU (not used) and fused on a GPU
-    (used); a fused update uses it unless ``act_ahead`` is False; an XLA update never (no sums
-    to act on)."""
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    """The resolved update is XLA's on a CPU and fused on a GPU; act-ahead follows a fused
+    update unless turned off, and `Lookahead.used` follows the agent built from it."""
+    how = execution.resolve(execution.Execution(update=update, act_ahead=act_ahead), facts(backend))
+    assert how.act_ahead is used
     agent = dueling_dqn.make_agent(
-        (4,), 2, torso=TORSO, fused_update=fused_update, act_ahead=act_ahead
+        (4,), 2, torso=TORSO, fused_update=how.update == "fused", act_ahead=how.act_ahead
     )
     assert agent.lookahead.used(BATCH) is used
+    with pytest.raises(ValueError, match="act_ahead=true needs update=fused"):
+        execution.resolve(execution.Execution(update="xla", act_ahead=True), facts(backend))
 
 
 @pytest.mark.parametrize("split", [False, True])
@@ -433,16 +432,15 @@ def test_in_place_aliases_the_weights_and_nu_and_fresh_outputs_are_the_same(monk
     fresh_kernel = dataclasses.replace(kernel, in_place=False)
     aliases = lambda text: re.findall(r"operand_index = (\d+)", text)  # noqa: E731
     if not split:
-        assert aliases(lowered_learn(one, monkeypatch)) == [
-            str(i) for i in (*range(7, 15), *range(23, 31))
-        ]
-    assert aliases(lowered_learn(fresh_kernel, monkeypatch)) == []
-    _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel, monkeypatch=monkeypatch)
+        assert aliases(lowered_learn(one)) == [str(i) for i in (*range(7, 15), *range(23, 31))]
+    assert aliases(lowered_learn(fresh_kernel)) == []
+    _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel)
     batch = batches(0, (4,), 2)
     weights = jnp.ones((2, BATCH))
     in_place = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
-    use_kernel(monkeypatch, fresh_kernel)
-    fresh_agent = dueling_dqn.make_agent((4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS)
+    fresh_agent = dueling_dqn.make_agent(
+        (4,), 2, torso=TORSO, fused_update=True, axis_name=AXIS, update_kernel=fresh_kernel
+    )
     fresh = jax.jit(jax.vmap(fresh_agent.learn, axis_name=AXIS))(start, batch, weights, hps)
     for a, b in zip(jax.tree.leaves(in_place), jax.tree.leaves(fresh), strict=True):
         np.testing.assert_array_equal(a, b)
@@ -527,7 +525,7 @@ def test_split_kernels_equal_the_one_kernel_within_rounding(monkeypatch):
     results = []
     for split, programs in ((False, 1), (True, 1), (True, 2)):
         kernel = fused_dqn.Kernel(chunk=16, split=split, forward_programs=programs)
-        _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel, monkeypatch=monkeypatch)
+        _, fused_agent, start, hps = two_runs((4,), 2, kernel=kernel)
         learn = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))
         result = learn(start, batches(0, (4,), 2), jnp.ones((2, BATCH)), hps)
         results.append(jax.tree.leaves(result))
@@ -543,7 +541,7 @@ def test_double_dqn_by_select_is_the_branch_s_update_bit_for_bit(monkeypatch):
     results = []
     for branch in (True, False):
         _, fused_agent, start, hps = two_runs(
-            (4,), 2, kernel=fused_dqn.Kernel(chunk=32, branch=branch), monkeypatch=monkeypatch
+            (4,), 2, kernel=fused_dqn.Kernel(chunk=32, branch=branch)
         )
         learn = jax.jit(jax.vmap(fused_agent.learn, axis_name=AXIS))
         results.append(learn(start, batches(0, (4,), 2), jnp.ones((2, BATCH)), hps))
@@ -565,26 +563,27 @@ def uses_the_kernel(agent, obs_shape=(4,), runs=None) -> bool:
 
 
 @pytest.mark.parametrize(
-    "backend, on_gpu, optimizer, torso, runs, expected",
+    "backend, optimizer, torso, runs, expected",
     [
-        ("cpu", True, "rmsprop", TORSO, 4, False),
-        ("gpu", True, "rmsprop", TORSO, 4, True),
-        ("gpu", True, "rmsprop", TORSO, 3, False),  # narrower than FUSED_UPDATE_MIN_RUNS
-        ("gpu", True, "rmsprop", TORSO, None, False),  # one run, no vmap
-        ("gpu", True, "adam", TORSO, 4, False),
-        ("gpu", False, "rmsprop", TORSO, 4, False),
-        ("gpu", True, "rmsprop", (64, 32, 32), 4, False),  # three torso layers: optax
+        ("cpu", "rmsprop", TORSO, 4, "xla"),
+        ("gpu", "rmsprop", TORSO, 4, "fused"),
+        ("gpu", "rmsprop", TORSO, 1, "fused"),
+        ("gpu", "adam", TORSO, 4, "xla"),
+        ("gpu", "rmsprop", (64, 32, 32), 4, "xla"),  # three torso layers: optax
     ],
 )
-def test_default_follows_the_gpu_switch_and_the_width(
-    monkeypatch, backend, on_gpu, optimizer, torso, runs, expected
+def test_auto_update_follows_the_backend_the_optimizer_and_the_network(
+    backend, optimizer, torso, runs, expected
 ):
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", on_gpu)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_MIN_RUNS", 4)
-    axis_name = None if runs is None else AXIS
-    agent = dueling_dqn.make_agent((4,), 2, torso=torso, optimizer=optimizer, axis_name=axis_name)
-    assert uses_the_kernel(agent, runs=runs) == expected
+    """``update=auto``: fused on a GPU with RMSprop where a kernel takes the network, at any
+    width; the agent built from the choice calls Pallas exactly then."""
+    fitting = dueling_dqn.kernels_fitting((4,), 2, torso, BATCH)
+    how = execution.resolve(execution.Execution(), facts(backend, runs, optimizer, fitting))
+    assert how.update == expected
+    agent = dueling_dqn.make_agent(
+        (4,), 2, torso=torso, optimizer=optimizer, axis_name=AXIS, fused_update=expected == "fused"
+    )
+    assert uses_the_kernel(agent, runs=runs) == (expected == "fused")
 
 
 def test_fused_update_needs_rmsprop_and_a_network_it_takes():

@@ -3,6 +3,7 @@ step from the fused kernel (Pallas' interpreter here), the same update as optax'
 rounding, per run under a named vmap; XLA drops the gradient kernel it replaces; the switch's
 checks and defaults; `fused_layers.apply_probed`'s inputs and output gradients."""
 
+import dataclasses
 import re
 
 import flax.linen as nn
@@ -11,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import loop
+from fper_jax import execution, loop
 from fper_jax.agents import dense_rmsprop, dueling_dqn, fused_layers
 from fper_jax.agents.base import AgentHParams
 from tests.agents.sweeps import UPDATES, trained_agents
@@ -89,7 +90,7 @@ def test_a_cartpole_sweep_trains_as_with_optax_within_rounding(monkeypatch, run_
 
     monkeypatch.setattr(fused_layers, "replace_steps", counted)
     variants = [{"fused_rmsprop": fused, "fused_input_grad": input_grad} for fused in (False, True)]
-    agents = trained_agents(monkeypatch, variants, specs, TORSO, BATCH, run_width)
+    agents = trained_agents(variants, specs, TORSO, BATCH, run_width)
     optax_agent, fused_agent = agents
     assert traced and all(layers == [("MLP_0", "Dense_1")] for layers in traced)
     np.testing.assert_array_equal(fused_agent.update_count, UPDATES)
@@ -149,21 +150,18 @@ def uses_the_kernel(agent) -> bool:
     return "pallas_call" in str(jaxpr)
 
 
-@pytest.mark.parametrize(
-    "backend, on_gpu, optimizer, expected",
-    [
-        ("cpu", True, "rmsprop", False),
-        ("gpu", True, "rmsprop", True),
-        ("gpu", True, "adam", False),
-        ("gpu", False, "rmsprop", False),
-    ],
-)
-def test_default_follows_the_gpu_switch(monkeypatch, backend, on_gpu, optimizer, expected):
-    monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_ON_GPU", on_gpu)
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", False)  # it would take precedence
-    agent = dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO, optimizer=optimizer)
-    assert uses_the_kernel(agent) == expected
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_the_kernel_runs_only_where_the_execution_asks_for_it(backend):
+    """`execution.resolve` never turns ``fused_rmsprop`` on by itself, on any backend, and
+    keeps it where asked; the agent's default is optax's step."""
+    facts = execution.Facts(backend, 1, False, True, "rmsprop", "jax", BATCH, (), True)
+    assert not execution.resolve(execution.Execution(update="xla"), facts).fused_rmsprop
+    asked = execution.Execution(update="xla", fused_rmsprop=True)
+    assert execution.resolve(asked, facts).fused_rmsprop
+    with pytest.raises(ValueError, match="fused_rmsprop=true needs optimizer=rmsprop"):
+        execution.resolve(asked, dataclasses.replace(facts, optimizer="adam"))
+    assert not uses_the_kernel(dueling_dqn.make_agent(OBS_SHAPE, 2, torso=TORSO))
+    assert uses_the_kernel(agents()[1])
 
 
 def test_layers_the_kernel_does_not_take_keep_optax():
@@ -248,13 +246,12 @@ def learn_args(agent):
 
 
 @pytest.mark.parametrize("after_backward", [True, False])
-def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatch, after_backward):
-    """Without the split, XLA's backward reads the old W (dz Wᵀ): `FUSED_RMSPROP_AFTER_BACKWARD`
+def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(after_backward):
+    """Without the split, XLA's backward reads the old W (dz Wᵀ): ``rmsprop_after_backward``
     puts W and ν through an optimization barrier with the other gradients, so the in-place
     kernel comes after that read; the barrier holds W2 [64, 32] and not the fused layer's own
     (dead) gradient, whose dot XLA still drops."""
-    monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_AFTER_BACKWARD", after_backward)
-    _, fused_agent = agents(False)
+    _, fused_agent = agents(False, rmsprop_after_backward=after_backward)
     args = learn_args(fused_agent)
     text = jax.jit(fused_agent.learn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     barriers = re.findall(r"stablehlo.optimization_barrier .*? : (.*)", text)
@@ -273,11 +270,10 @@ def test_the_in_place_kernel_waits_for_the_backward_through_a_barrier(monkeypatc
     assert all((v in barrier_out) == after_backward for v in weight_and_nu)
 
 
-def test_no_barrier_where_nothing_is_updated_in_place(monkeypatch):
+def test_no_barrier_where_nothing_is_updated_in_place():
     """Fresh outputs, or the step in jax.numpy (``grad_by="xla"``): no barrier is needed."""
-    _, fused_agent = agents(False)
-    args = learn_args(fused_agent)
     for kernel in (dense_rmsprop.Kernel(in_place=False), dense_rmsprop.Kernel(grad_by="xla")):
-        monkeypatch.setattr(dueling_dqn, "FUSED_RMSPROP_KERNEL", kernel)
+        _, fused_agent = agents(False, rmsprop_kernel=kernel)
+        args = learn_args(fused_agent)
         text = str(jax.make_jaxpr(fused_agent.learn)(*args))
         assert "optimization_barrier" not in text

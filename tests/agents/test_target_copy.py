@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fper_jax import loop
+from fper_jax import execution, loop
 from fper_jax.agents import dueling_dqn
 from fper_jax.agents.base import AgentHParams, copy_when_due
 from fper_jax.config import TracedConfig, TrainConfig
@@ -218,19 +218,19 @@ def test_joint_forward_defaults_off_on_the_cpu():
 @pytest.mark.parametrize(
     "runs, axis_name, joint",
     [
-        (dueling_dqn.JOINT_FORWARD_MAX_RUNS, AXIS, True),
-        (dueling_dqn.JOINT_FORWARD_MAX_RUNS + 1, AXIS, False),
+        (execution.JOINT_FORWARD_MAX_RUNS, AXIS, True),
+        (execution.JOINT_FORWARD_MAX_RUNS + 1, AXIS, False),
         (1, AXIS, True),
         (2, None, False),  # an unnamed vmap: its width is unknown, so two forwards
     ],
 )
-def test_joint_forward_default_on_a_gpu_follows_the_vmap_width(monkeypatch, runs, axis_name, joint):
-    """On a GPU backend the default is the joint forward up to `JOINT_FORWARD_MAX_RUNS` runs
-    of the named vmap (one conditional fewer: no Double DQN branch), two forwards above."""
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+def test_joint_forward_by_the_vmap_width_follows_it(runs, axis_name, joint):
+    """``joint_forward=None`` (what `execution.resolve` leaves off a CPU where the width is
+    not known): the joint forward up to `execution.JOINT_FORWARD_MAX_RUNS` runs of the named
+    vmap (one conditional fewer: no Double DQN branch), two forwards above."""
     # widths unlike 2B = 16, so that only the joint batch has the shape [runs, 16, 4]
     agent = dueling_dqn.make_agent(
-        OBS_SHAPE, 2, torso=(24, 12), target_period=PERIOD, axis_name=axis_name
+        OBS_SHAPE, 2, torso=(24, 12), target_period=PERIOD, axis_name=axis_name, joint_forward=None
     )
     states, hps, batches = stacked_states(agent, runs, [0] * runs)
     learn = jax.jit(jax.vmap(agent.learn, axis_name=axis_name))

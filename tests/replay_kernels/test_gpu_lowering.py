@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import pytest
 from jax.extend import core as jex_core
 
-from fper_jax import loop, presets, replay
-from fper_jax.agents import dueling_dqn
+from fper_jax import execution, loop, presets, replay
+from fper_jax.execution import Execution
 from fper_jax.replay import sum_tree
 from fper_jax.replay_kernels import buffer_kernels, tree_walk
 
@@ -270,9 +270,8 @@ def test_the_add_with_the_sample_and_the_update_each_take_one_packed_array():
 
 
 @pytest.mark.parametrize("run_width", [0, 1])
-def test_a_training_block_lowered_for_cuda_calls_the_kernels(monkeypatch, run_width):
+def test_a_training_block_lowered_for_cuda_calls_the_kernels(run_width):
     # the DQN update by XLA (on a GPU its default is Triton kernels too): the replay's alone
-    monkeypatch.setattr(dueling_dqn, "FUSED_UPDATE_ON_GPU", False)
     config = dataclasses.replace(
         presets.CARTPOLE.config,
         hidden=(32, 32),
@@ -283,6 +282,7 @@ def test_a_training_block_lowered_for_cuda_calls_the_kernels(monkeypatch, run_wi
         learning_starts=50,
         replay_kernels="pallas",
         run_width=run_width,
+        execution=Execution(update="xla"),
     )
     keys, hps = loop.sweep_inputs(
         presets.CARTPOLE.traced, loop.sweep_specs(["fper_lp"], [0.9], range(2))
@@ -337,9 +337,9 @@ def test_a_wide_write_runs_the_program_of_one_block_in_a_loop():
     assert (block_loop, wide_loop) == (False, True)
 
 
-def test_the_replay_kernels_take_their_warps_from_num_warps(monkeypatch):
-    layout = sum_tree.layout(10_000, 32)
-    tree = jax.ShapeDtypeStruct((layout.size, 4), jnp.float32)
+def test_the_replay_kernels_take_their_warps_from_the_tree_layout():
+    """`TreeLayout.warps` (`Execution.replay_warps`) reaches every Triton program."""
+    tree = jax.ShapeDtypeStruct((sum_tree.layout(10_000, 32).size, 4), jnp.float32)
     draws = jax.ShapeDtypeStruct((32,), jnp.float32)
     slots = jax.ShapeDtypeStruct((32,), jnp.int32)
     priority = jax.ShapeDtypeStruct((10_000,), jnp.float32)
@@ -347,24 +347,27 @@ def test_the_replay_kernels_take_their_warps_from_num_warps(monkeypatch):
     obs = jax.ShapeDtypeStruct((10_000, 4), jnp.float32)
     done = jax.ShapeDtypeStruct((10_000,), jnp.bool_)
 
-    def walk(tree, target):
-        return tree_walk.find_prefix_sum(tree, layout, target, interpret=False)
+    def programs(layout):
+        def walk(tree, target):
+            return tree_walk.find_prefix_sum(tree, layout, target, interpret=False)
 
-    def update_add_and_sample(tree, priority, count, obs, done, index, td, offset):
-        arrays = (tree, priority, priority, count, count)
-        return compiled_update_add_and_sample(layout, arrays, (obs, done), index, td, offset, 0.9)
+        def update_add_and_sample(tree, priority, count, obs, done, index, td, offset):
+            arrays = (tree, priority, priority, count, count)
+            slots = (obs, done)
+            return compiled_update_add_and_sample(layout, arrays, slots, index, td, offset, 0.9)
+
+        return walk, update_add_and_sample
 
     def warps(fn, *args):
         text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
         return [int(n) for n in re.findall(r"num_warps = (\d+) : i32", text)]
 
-    cases = (
-        (walk, (tree, draws)),
-        (update_add_and_sample, (tree, priority, count, obs, done, slots, draws, draws)),
-    )
-    for num_warps in (tree_walk.NUM_WARPS, 4, 2):
-        jax.clear_caches()  # a traced kernel keeps the warps it was traced with
-        monkeypatch.setattr(tree_walk, "NUM_WARPS", num_warps)
+    assert sum_tree.layout(10_000, 32).warps == execution.REPLAY_WARPS == 8
+    for num_warps in (execution.REPLAY_WARPS, 4, 2):
+        walk, update_add_and_sample = programs(sum_tree.layout(10_000, 32, warps=num_warps))
+        cases = (
+            (walk, (tree, draws)),
+            (update_add_and_sample, (tree, priority, count, obs, done, slots, draws, draws)),
+        )
         for fn, args in cases:
             assert warps(fn, *args) == [num_warps], fn.__name__
-    jax.clear_caches()
