@@ -132,7 +132,7 @@ def resolve(execution: Execution, facts: Facts) -> Execution:
     kernel = execution.update_kernel
     if kernel == "auto" and facts.runs is not None:
         kernel = update_kernel_for(facts.runs, facts.kernels_fitting)
-    elif update == "fused" and kernel not in facts.kernels_fitting:
+    elif update == "fused" and kernel != "auto" and kernel not in facts.kernels_fitting:
         raise ValueError(f"update_kernel={kernel} does not take this network, batch and env")
     act_ahead = execution.act_ahead
     if act_ahead and update != "fused":
