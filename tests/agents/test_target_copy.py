@@ -209,9 +209,13 @@ def test_joint_forward_learns_as_two_forwards_within_rounding(double):
 
 
 def test_joint_forward_defaults_off_on_the_cpu():
-    """Unless asked, the CPU keeps the two forwards (bit-equal to earlier results)."""
+    """Unless asked, the CPU keeps the two forwards (bit-equal to earlier results): the
+    resolved setting there is off at any width, and so is the agent's default."""
     assert jax.default_backend() == "cpu"
-    hlo = hlo_of_vmapped_learn(AXIS, joint_forward=None)
+    for runs in (1, 2, execution.JOINT_FORWARD_MAX_RUNS):
+        facts = execution.Facts("cpu", runs, True, True, "rmsprop", "jax", BATCH, (), True)
+        assert execution.resolve(execution.Execution(update="xla"), facts).joint_forward is False
+    hlo = hlo_of_vmapped_learn(AXIS)
     assert hlo.count(" conditional(") == 2
 
 
