@@ -76,7 +76,8 @@ def test_run_folder_schema(reference):
     assert [int(r["step"]) for r in rows[:10]] == list(range(200, 2001, 200))
 
     summary = json.loads((folder / "summary.json").read_text())
-    assert set(summary) == {"env", "threshold", "runs", "variants"}
+    assert set(summary) == {"env", "threshold", "runs", "variants", "execution"}
+    assert summary["execution"]["update"] == "xla" and summary["execution"]["scan_unroll"] == 1
     assert summary["env"] == "cartpole" and summary["threshold"] == 300.0
     assert len(summary["runs"]) == 4
     for run in summary["runs"]:
